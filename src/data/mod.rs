@@ -1,0 +1,1 @@
+//! K-Radar data: synthetic radar frames, file formats and readers.

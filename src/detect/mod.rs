@@ -1,0 +1,1 @@
+//! Detection head decoding: anchors, box coder, rotated IoU and NMS.

@@ -1,0 +1,60 @@
+//! The library's error type. Every variant names the file, tensor or key at
+//! fault, so a user can fix their input without reading the source.
+
+use std::path::PathBuf;
+
+/// Errors returned by the library. The binary wraps them with `anyhow`.
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    /// An operating-system error while reading or writing `path`.
+    #[error("{}: {source}", path.display())]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    /// A whole file is malformed (bad header, wrong dtype, wrong shape...).
+    #[error("{}: {msg}", path.display())]
+    Format { path: PathBuf, msg: String },
+    /// One line of a text file is malformed (1-based line number).
+    #[error("{}:{line}: {msg}", path.display())]
+    Line {
+        path: PathBuf,
+        line: usize,
+        msg: String,
+    },
+    /// A model file is inconsistent: unknown key, impossible wiring, bad shape.
+    /// `at` names the file and the layer or key.
+    #[error("model {at}: {msg}")]
+    Model { at: String, msg: String },
+    /// A weight tensor is missing, extra or mis-shaped.
+    #[error("tensor `{name}`: {msg}")]
+    Tensor { name: String, msg: String },
+    /// Input data is unusable (empty frame, non-finite values...).
+    #[error("input {at}: {msg}")]
+    Input { at: String, msg: String },
+    /// A configuration value is out of range or contradicts another one.
+    #[error("config: {0}")]
+    Config(String),
+}
+
+/// The library's result type.
+pub type Result<T, E = Error> = std::result::Result<T, E>;
+
+impl Error {
+    /// Wraps an I/O error with the path it concerns.
+    pub fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
+        Error::Io {
+            path: path.into(),
+            source,
+        }
+    }
+
+    /// A malformed file.
+    pub fn format(path: impl Into<PathBuf>, msg: impl Into<String>) -> Self {
+        Error::Format {
+            path: path.into(),
+            msg: msg.into(),
+        }
+    }
+}

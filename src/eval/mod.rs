@@ -1,0 +1,1 @@
+//! K-Radar evaluation: AP_3D and AP_BEV.

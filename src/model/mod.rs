@@ -1,0 +1,1 @@
+pub mod head_spec;
