@@ -1,1 +1,14 @@
 //! K-Radar data: synthetic radar frames, file formats and readers.
+//!
+//! File formats: [`points`] (`sprdr_*.npy`), [`labels`] (`info_label/*.txt`),
+//! [`calib`] (`calib_radar_lidar.txt`), [`layout`] (directories and split
+//! files), [`roi`] (ROI and evaluation filter).
+
+pub mod atomic;
+pub mod calib;
+pub mod labels;
+pub mod layout;
+pub mod points;
+pub mod roi;
+
+pub use points::{read_points, write_points, Points};

@@ -1,0 +1,202 @@
+//! The K-Radar directory layout and split files.
+//!
+//! Layout contract:
+//! - `{root}/{seq}/info_label/{name}` label files (`name` ends in `.txt`);
+//! - `{root}/{seq}/info_calib/calib_radar_lidar.txt`;
+//! - `{sparse_dir}/{seq}/sprdr_{rdr_idx}.npy` points (`rdr_idx` from the
+//!   label header), where `sparse_dir` is `{root}/rdr_sparse` for the data
+//!   `spikingrtnh synth` writes;
+//! - split files (`train.txt`, `test.txt`): one `seq,name` line per frame.
+//!
+//! [`load_split`] turns a split into frames with radar-frame boxes kept by the
+//! evaluation filter (ROI, +-53 degrees azimuth, detected classes, radar
+//! visible); frames left without an object are skipped, as K-Radar does.
+
+use std::path::{Path, PathBuf};
+
+use crate::boxes::Box3d;
+use crate::data::atomic::write_bytes_atomic;
+use crate::data::calib::{read_calib, Calib};
+use crate::data::labels::{read_labels, LabelHeader};
+use crate::data::roi::Roi;
+use crate::error::{Error, Result};
+
+/// Where a data set's files live.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Layout {
+    /// Holds `{seq}/info_label` and `{seq}/info_calib`.
+    pub root: PathBuf,
+    /// Holds `{seq}/sprdr_*.npy`.
+    pub sparse_dir: PathBuf,
+}
+
+/// One line of a split file.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct SplitEntry {
+    pub seq: String,
+    /// The label file name, with `.txt`.
+    pub name: String,
+}
+
+/// A frame ready for evaluation.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FrameRef {
+    pub seq: String,
+    pub name: String,
+    pub header: LabelHeader,
+    pub label_path: PathBuf,
+    pub points_path: PathBuf,
+    /// Radar-frame boxes that pass the evaluation filter.
+    pub boxes: Vec<Box3d>,
+}
+
+impl Layout {
+    /// The layout `spikingrtnh synth` writes: points under `{root}/rdr_sparse`.
+    pub fn synth(root: impl Into<PathBuf>) -> Self {
+        let root = root.into();
+        Layout {
+            sparse_dir: root.join("rdr_sparse"),
+            root,
+        }
+    }
+
+    /// A layout with a separate points directory (real K-Radar).
+    pub fn new(root: impl Into<PathBuf>, sparse_dir: impl Into<PathBuf>) -> Self {
+        Layout {
+            root: root.into(),
+            sparse_dir: sparse_dir.into(),
+        }
+    }
+
+    pub fn label_path(&self, seq: &str, name: &str) -> PathBuf {
+        self.root.join(seq).join("info_label").join(name)
+    }
+
+    pub fn calib_path(&self, seq: &str) -> PathBuf {
+        self.root
+            .join(seq)
+            .join("info_calib")
+            .join("calib_radar_lidar.txt")
+    }
+
+    pub fn points_path(&self, seq: &str, rdr_idx: &str) -> PathBuf {
+        self.sparse_dir
+            .join(seq)
+            .join(format!("sprdr_{rdr_idx}.npy"))
+    }
+
+    pub fn split_path(&self, split: &str) -> PathBuf {
+        self.root.join(format!("{split}.txt"))
+    }
+}
+
+/// Parses a split file's text: `seq,name` per line, blank lines ignored. A
+/// name without `.txt` gets it appended.
+pub fn parse_split(text: &str, path: &Path) -> Result<Vec<SplitEntry>> {
+    let mut out = Vec::new();
+    for (i, line) in text.lines().enumerate() {
+        let t = line.trim();
+        if t.is_empty() {
+            continue;
+        }
+        let bad = |msg: String| Error::Line {
+            path: path.to_path_buf(),
+            line: i + 1,
+            msg,
+        };
+        let (seq, name) = t
+            .split_once(',')
+            .ok_or_else(|| bad(format!("`{t}` is not `seq,name`")))?;
+        let (seq, name) = (seq.trim(), name.trim());
+        if seq.is_empty() || !seq.chars().all(|c| c.is_ascii_digit()) {
+            return Err(bad(format!("sequence `{seq}` is not a number")));
+        }
+        if name.is_empty() || name.contains(',') || name.contains('/') || name.contains('\\') {
+            return Err(bad(format!("bad frame name `{name}`")));
+        }
+        let name = if name.ends_with(".txt") {
+            name.to_string()
+        } else {
+            format!("{name}.txt")
+        };
+        out.push(SplitEntry {
+            seq: seq.to_string(),
+            name,
+        });
+    }
+    Ok(out)
+}
+
+/// Reads a split file.
+pub fn read_split(path: &Path) -> Result<Vec<SplitEntry>> {
+    let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+    parse_split(&text, path)
+}
+
+/// Writes a split file atomically.
+pub fn write_split(path: &Path, entries: &[SplitEntry]) -> Result<()> {
+    let mut s = String::new();
+    for e in entries {
+        s.push_str(&e.seq);
+        s.push(',');
+        s.push_str(&e.name);
+        s.push('\n');
+    }
+    write_bytes_atomic(path, s.as_bytes())
+}
+
+/// Reads one frame's label and calibration and applies the evaluation filter.
+/// `calib` overrides the sequence's calibration file when given.
+pub fn load_frame(
+    layout: &Layout,
+    entry: &SplitEntry,
+    roi: &Roi,
+    calib: Option<&Calib>,
+) -> Result<FrameRef> {
+    let label_path = layout.label_path(&entry.seq, &entry.name);
+    let labels = read_labels(&label_path, None)?;
+    let calib = match calib {
+        Some(c) => *c,
+        None => read_calib(&layout.calib_path(&entry.seq))?,
+    };
+    let boxes = labels
+        .objects
+        .iter()
+        .filter(|o| o.radar_visible())
+        .filter_map(|o| o.bbox_lidar())
+        .map(|b| calib.lidar_to_radar(&b))
+        .filter(|b| roi.keep_for_eval(b))
+        .collect();
+    Ok(FrameRef {
+        seq: entry.seq.clone(),
+        name: entry.name.clone(),
+        points_path: layout.points_path(&entry.seq, &labels.header.rdr_idx),
+        header: labels.header,
+        label_path,
+        boxes,
+    })
+}
+
+/// Reads a split (`{root}/{split}.txt`) and returns its frames that keep at
+/// least one object after the evaluation filter, in split order.
+pub fn load_split(layout: &Layout, split: &str, roi: &Roi) -> Result<Vec<FrameRef>> {
+    let entries = read_split(&layout.split_path(split))?;
+    let mut out = Vec::with_capacity(entries.len());
+    // Calibration is per sequence; read each file once.
+    let mut calibs: std::collections::HashMap<String, Calib> = Default::default();
+    for e in &entries {
+        let calib = match calibs.get(&e.seq) {
+            Some(c) => *c,
+            None => {
+                let c = read_calib(&layout.calib_path(&e.seq))?;
+                calibs.insert(e.seq.clone(), c);
+                c
+            }
+        };
+        let f = load_frame(layout, e, roi, Some(&calib))?;
+        if !f.boxes.is_empty() {
+            out.push(f);
+        }
+    }
+    Ok(out)
+}
