@@ -9,6 +9,9 @@
 
 use serde::{Deserialize, Serialize};
 
+use crate::boxes::ObjClass;
+use crate::error::{Error, Result};
+
 /// Anchor and target-assignment settings of one class.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -94,5 +97,111 @@ impl HeadSpec {
     /// Anchors in one BEV cell.
     pub fn anchors_per_cell(&self) -> usize {
         self.classes.len() * self.rotations()
+    }
+}
+
+impl HeadSpec {
+    /// The `[head]` of the wide K-Radar config used by SpikingRTNH
+    /// (REFERENCE.md): readout layers `conv_cls`, `conv_box`, `conv_dir_cls`,
+    /// Sedan [4.2, 2.1, 2.0] and Bus or Truck [9.5, 3.2, 3.7], rotations
+    /// [0, 1.57], bottom height -1.08, OpenPCDet post-processing defaults.
+    pub fn kradar_wide() -> Self {
+        let class = |name: &str, size: [f64; 3], matched: f64, unmatched: f64| AnchorClass {
+            name: name.to_string(),
+            size,
+            rotations: vec![0.0, 1.57],
+            bottom_height: -1.08,
+            matched_threshold: matched,
+            unmatched_threshold: unmatched,
+        };
+        HeadSpec {
+            cls: "conv_cls".to_string(),
+            box_: "conv_box".to_string(),
+            dir: "conv_dir_cls".to_string(),
+            align_center: false,
+            score_threshold: default_score_threshold(),
+            nms_iou: default_nms_iou(),
+            nms_pre: default_nms_pre(),
+            nms_post: default_nms_post(),
+            eval_score_threshold: default_eval_score(),
+            dir_offset: default_dir_offset(),
+            dir_limit_offset: 0.0,
+            dir_bins: default_dir_bins(),
+            classes: vec![
+                class("Sedan", [4.2, 2.1, 2.0], 0.5, 0.2),
+                class("Bus or Truck", [9.5, 3.2, 3.7], 0.45, 0.15),
+            ],
+        }
+    }
+
+    /// The detector class of each class index, from the K-Radar names.
+    pub fn obj_classes(&self) -> Result<Vec<ObjClass>> {
+        self.classes
+            .iter()
+            .map(|c| {
+                ObjClass::from_kradar_name(&c.name).ok_or_else(|| Error::Model {
+                    at: "[head] class".to_string(),
+                    msg: format!(
+                        "unknown class name `{}` (expected `Sedan` or `Bus or Truck`)",
+                        c.name
+                    ),
+                })
+            })
+            .collect()
+    }
+
+    /// Checks the values the decoder relies on; errors name the key at fault.
+    pub fn validate(&self) -> Result<()> {
+        let bad = |key: &str, msg: String| {
+            Err(Error::Model {
+                at: format!("[head] {key}"),
+                msg,
+            })
+        };
+        if self.classes.is_empty() {
+            return bad("class", "at least one class is needed".to_string());
+        }
+        self.obj_classes()?;
+        let rot = self.rotations();
+        for c in &self.classes {
+            if c.rotations.len() != rot || rot == 0 {
+                return bad(
+                    "class.rotations",
+                    format!(
+                        "every class needs the same non-zero number of rotations; `{}` has {}, the first class {}",
+                        c.name,
+                        c.rotations.len(),
+                        rot
+                    ),
+                );
+            }
+            if c.size.iter().any(|v| !(v.is_finite() && *v > 0.0)) {
+                return bad(
+                    "class.size",
+                    format!("`{}` size {:?} must be positive", c.name, c.size),
+                );
+            }
+            if !c.bottom_height.is_finite() || c.rotations.iter().any(|r| !r.is_finite()) {
+                return bad(
+                    "class",
+                    format!("`{}` has a non-finite rotation or bottom height", c.name),
+                );
+            }
+        }
+        if self.dir_bins == 0 {
+            return bad("dir_bins", "must be at least 1".to_string());
+        }
+        for (key, v) in [
+            ("score_threshold", self.score_threshold),
+            ("nms_iou", self.nms_iou),
+            ("eval_score_threshold", self.eval_score_threshold),
+            ("dir_offset", self.dir_offset),
+            ("dir_limit_offset", self.dir_limit_offset),
+        ] {
+            if !v.is_finite() {
+                return bad(key, format!("{v} is not finite"));
+            }
+        }
+        Ok(())
     }
 }
