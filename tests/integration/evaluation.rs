@@ -1,1 +1,356 @@
-//! (owner fills this in)
+//! K-Radar evaluation: AP by hand for the 41-point, R40 and R11 rules, the
+//! KITTI threshold sampling, matching, and the KITTI-style rows.
+
+use spikingrtnh::boxes::{Box3d, ObjClass};
+use spikingrtnh::detect::Detection;
+use spikingrtnh::eval::ap::{get_thresholds, pr_curve};
+use spikingrtnh::eval::kitti_rows::{
+    gt_row, pred_row, read_ground_truth, read_predictions, write_ground_truth, write_predictions,
+    DUMMY_ROW,
+};
+use spikingrtnh::eval::{evaluate, EvalConfig, IouConvention, Matching, Metric, RecallPoints};
+use spikingrtnh::Error;
+
+fn car(x: f64, y: f64) -> Box3d {
+    Box3d {
+        class: ObjClass::Sedan,
+        x,
+        y,
+        z: 0.0,
+        l: 4.0,
+        w: 2.0,
+        h: 2.0,
+        yaw: 0.0,
+    }
+}
+
+fn det(b: Box3d, score: f64) -> Detection {
+    Detection { bbox: b, score }
+}
+
+fn close(a: f64, b: f64) -> bool {
+    (a - b).abs() < 1e-9
+}
+
+fn cfg(recall: RecallPoints) -> EvalConfig {
+    EvalConfig {
+        recall,
+        ..EvalConfig::default()
+    }
+}
+
+#[test]
+fn perfect_predictions_give_100() {
+    // KITTI samples 41 score thresholds, so a perfect score needs at least
+    // 41 ground-truth objects; 50 frames with one car each.
+    let gt: Vec<Vec<Box3d>> = (0..50)
+        .map(|i| vec![car(10.0 + i as f64 * 0.1, 0.0)])
+        .collect();
+    let dt: Vec<Vec<Detection>> = gt
+        .iter()
+        .enumerate()
+        .map(|(i, g)| vec![det(g[0], 0.9 - i as f64 * 0.001)])
+        .collect();
+    for points in [RecallPoints::K41, RecallPoints::R40, RecallPoints::R11] {
+        let t = evaluate(&gt, &dt, &cfg(points)).unwrap();
+        for m in [Metric::Bev, Metric::ThreeD] {
+            for iou in [0.3, 0.5, 0.7] {
+                let ap = t.get(ObjClass::Sedan, m, iou).unwrap();
+                assert!(close(ap, 100.0), "{points:?} {m:?} {iou}: {ap}");
+            }
+        }
+        // No Bus or Truck ground truth: AP undefined.
+        assert_eq!(t.get(ObjClass::BusOrTruck, Metric::Bev, 0.3), None);
+    }
+}
+
+#[test]
+fn no_predictions_give_0() {
+    let gt: Vec<Vec<Box3d>> = (0..5).map(|_| vec![car(10.0, 0.0)]).collect();
+    let dt: Vec<Vec<Detection>> = vec![Vec::new(); 5];
+    let t = evaluate(&gt, &dt, &EvalConfig::default()).unwrap();
+    assert_eq!(t.get(ObjClass::Sedan, Metric::ThreeD, 0.3), Some(0.0));
+    // Predictions of the wrong class or far away count for nothing too.
+    let mut wrong = car(10.0, 0.0);
+    wrong.class = ObjClass::BusOrTruck;
+    let dt: Vec<Vec<Detection>> = (0..5)
+        .map(|_| vec![det(wrong, 0.9), det(car(40.0, 5.0), 0.8)])
+        .collect();
+    let t = evaluate(&gt, &dt, &EvalConfig::default()).unwrap();
+    assert_eq!(t.get(ObjClass::Sedan, Metric::Bev, 0.3), Some(0.0));
+}
+
+/// 80 frames with one car each. Cars 0..40 are found with scores above 40
+/// false positives; cars 40..80 are found with scores below them.
+fn half_then_fps() -> (Vec<Vec<Box3d>>, Vec<Vec<Detection>>) {
+    let mut gt = Vec::new();
+    let mut dt = Vec::new();
+    for i in 0..80 {
+        let g = car(10.0, 0.0);
+        let s = if i < 40 {
+            0.99 - i as f64 * 0.001
+        } else {
+            0.50 - (i - 40) as f64 * 0.001
+        };
+        gt.push(vec![g]);
+        let mut d = vec![det(g, s)];
+        if i < 40 {
+            // The false positives score 0.90 .. 0.861, far from every car.
+            d.push(det(car(50.0, 10.0), 0.90 - i as f64 * 0.001));
+        }
+        dt.push(d);
+    }
+    (gt, dt)
+}
+
+#[test]
+fn hand_example_41_point_r40_r11() {
+    // get_thresholds with 80 ground truths picks the TP scores at ranks 1, 2,
+    // 4, 6, ..., 80 (recall 1/80, then j/40 for j = 1..40): 41 thresholds.
+    // At threshold j <= 20 there are 2j TPs (1 at j = 0) and no FP:
+    // precision 1. At j >= 21 all 40 FPs are above it: 2j / (2j + 40), which
+    // grows with j, so the interpolated precision (max over later samples)
+    // is 80 / 120 = 2/3 for j = 21..40.
+    // 41 points: (21 * 1 + 20 * 2/3) / 41; R40: (20 + 20 * 2/3) / 40;
+    // R11 (j = 0, 4, ..., 40): (6 + 5 * 2/3) / 11.
+    let (gt, dt) = half_then_fps();
+    let k41 = (21.0 + 20.0 * 2.0 / 3.0) / 41.0 * 100.0;
+    let r40 = (20.0 + 20.0 * 2.0 / 3.0) / 40.0 * 100.0;
+    let r11 = (6.0 + 5.0 * 2.0 / 3.0) / 11.0 * 100.0;
+    for (points, want) in [
+        (RecallPoints::K41, k41),
+        (RecallPoints::R40, r40),
+        (RecallPoints::R11, r11),
+    ] {
+        for matching in [Matching::Kitti, Matching::ScoreGreedy] {
+            let c = EvalConfig {
+                recall: points,
+                matching,
+                ..EvalConfig::default()
+            };
+            let t = evaluate(&gt, &dt, &c).unwrap();
+            let ap = t.get(ObjClass::Sedan, Metric::Bev, 0.5).unwrap();
+            assert!(close(ap, want), "{points:?} {matching:?}: {ap} vs {want}");
+        }
+    }
+    let pr = pr_curve(
+        &gt,
+        &dt,
+        ObjClass::Sedan,
+        Metric::ThreeD,
+        0.7,
+        Matching::Kitti,
+        IouConvention::Exact,
+    )
+    .unwrap();
+    assert_eq!(pr.thresholds.len(), 41);
+    assert_eq!(pr.thresholds[0], 0.99);
+    assert!(close(pr.thresholds[1], 0.989));
+    assert!(close(pr.thresholds[20], 0.99 - 0.039));
+    assert!(close(pr.thresholds[21], 0.50 - 0.001));
+    assert!(close(pr.recall[40], 1.0));
+    assert_eq!((pr.num_gt, pr.num_det), (80, 120));
+}
+
+#[test]
+fn few_ground_truths_sample_few_thresholds() {
+    // Two cars, a TP at 0.9, an FP at 0.8, a TP at 0.7. get_thresholds keeps
+    // 0.9 and 0.7 only: precisions 1 and 2/3, the other 39 samples are 0, as
+    // in KITTI's code. 41 points: (1 + 2/3) / 41; R40: (2/3) / 40; R11: 1 / 11.
+    let gt = vec![vec![car(10.0, 0.0), car(20.0, 5.0)]];
+    let dt = vec![vec![
+        det(car(10.0, 0.0), 0.9),
+        det(car(30.0, -5.0), 0.8),
+        det(car(20.0, 5.0), 0.7),
+    ]];
+    let want = [
+        (RecallPoints::K41, (1.0 + 2.0 / 3.0) / 41.0 * 100.0),
+        (RecallPoints::R40, (2.0 / 3.0) / 40.0 * 100.0),
+        (RecallPoints::R11, 1.0 / 11.0 * 100.0),
+    ];
+    for (points, w) in want {
+        let t = evaluate(&gt, &dt, &cfg(points)).unwrap();
+        let ap = t.get(ObjClass::Sedan, Metric::ThreeD, 0.3).unwrap();
+        assert!(close(ap, w), "{points:?}: {ap} vs {w}");
+    }
+}
+
+#[test]
+fn get_thresholds_by_hand() {
+    // 4 ground truths, TP scores 0.9, 0.8, 0.6 (40 samples of recall):
+    // i=0 always taken (recall 1/4), i=1 taken since r - cur = 0.75 - 0.025
+    // is not below cur - l = 0.025 - 0.5, i=2 is the last: taken.
+    assert_eq!(get_thresholds(&[0.6, 0.9, 0.8], 4, 41), vec![0.9, 0.8, 0.6]);
+    // 11 sample points with 100 TPs of 100: one threshold near every 0.1 of
+    // recall (ranks 1, 10, 20, ..., 100).
+    let scores: Vec<f64> = (0..100).map(|i| 1.0 - i as f64 / 1000.0).collect();
+    let t = get_thresholds(&scores, 100, 11);
+    assert_eq!(t.len(), 11);
+    assert_eq!(t[0], 1.0);
+    assert!(close(t[1], 1.0 - 9.0 / 1000.0));
+    assert!(close(t[10], 1.0 - 99.0 / 1000.0));
+}
+
+#[test]
+fn iou_threshold_is_strict_and_per_metric() {
+    // A prediction shifted 2 m along a 4 m car: BEV IoU 4 / 12 = 1/3, so it
+    // matches at 0.3 but not 0.5. Raised by 1 m (height 2, overlap 1 m): 3D
+    // IoU is 4 / (16 + 16 - 4) = 1/7, no match at 0.3 in 3D.
+    let gt: Vec<Vec<Box3d>> = (0..41).map(|_| vec![car(10.0, 0.0)]).collect();
+    let mut p = car(12.0, 0.0);
+    p.z = 1.0;
+    let dt: Vec<Vec<Detection>> = (0..41).map(|_| vec![det(p, 0.8)]).collect();
+    let t = evaluate(&gt, &dt, &EvalConfig::default()).unwrap();
+    assert!(close(
+        t.get(ObjClass::Sedan, Metric::Bev, 0.3).unwrap(),
+        100.0
+    ));
+    assert_eq!(t.get(ObjClass::Sedan, Metric::Bev, 0.5), Some(0.0));
+    assert_eq!(t.get(ObjClass::Sedan, Metric::ThreeD, 0.3), Some(0.0));
+}
+
+#[test]
+fn kradar_rows_convention_swaps_length_and_width() {
+    // Shifted 2 m along the car: exact BEV IoU 1/3. KITTI's code on K-Radar
+    // rows sees the footprint turned by 90 degrees (2 m along x, 4 m along
+    // y), so the same shift leaves no overlap.
+    let a = car(10.0, 0.0);
+    let b = car(12.0, 0.0);
+    assert!(close(
+        IouConvention::Exact.iou(Metric::Bev, &a, &b),
+        1.0 / 3.0
+    ));
+    assert_eq!(IouConvention::KRadarRows.iou(Metric::Bev, &a, &b), 0.0);
+    // Sideways by 1 m: exact 4 x 1 = 4 of 12; rows convention 2 x 3 = 6 of
+    // 10, since the 4 m side now runs along y.
+    let c = car(10.0, 1.0);
+    assert!(close(
+        IouConvention::Exact.iou(Metric::Bev, &a, &c),
+        1.0 / 3.0
+    ));
+    assert!(close(
+        IouConvention::KRadarRows.iou(Metric::Bev, &a, &c),
+        6.0 / 10.0
+    ));
+    // Heights 2 and 4 with the same z = 0: exact extents [-1, 1] and
+    // [-2, 2], rows convention ([z - h, z]) [-2, 0] and [-4, 0]; both
+    // overlap by 2, so both give 16 / (16 + 32 - 16) = 1/2.
+    let mut tall = a;
+    tall.h = 4.0;
+    assert!(close(
+        IouConvention::Exact.iou(Metric::ThreeD, &a, &tall),
+        0.5
+    ));
+    assert!(close(
+        IouConvention::KRadarRows.iou(Metric::ThreeD, &a, &tall),
+        0.5
+    ));
+    // Tall box raised by 1: exact [-1, 3] vs [-1, 1] = 2 -> 1/2; rows
+    // [-3, 1] vs [-2, 0] = 2 -> 1/2; raised by 2: exact [0, 4] vs [-1, 1] = 1
+    // -> 8 / 40 = 1/5, rows [-2, 2] vs [-2, 0] = 2 -> 1/2.
+    tall.z = 2.0;
+    assert!(close(
+        IouConvention::Exact.iou(Metric::ThreeD, &a, &tall),
+        0.2
+    ));
+    assert!(close(
+        IouConvention::KRadarRows.iou(Metric::ThreeD, &a, &tall),
+        0.5
+    ));
+}
+
+#[test]
+fn evaluate_rejects_mismatched_frames_and_bad_scores() {
+    let gt = vec![vec![car(10.0, 0.0)]];
+    assert!(evaluate(&gt, &[], &EvalConfig::default()).is_err());
+    let dt = vec![vec![det(car(10.0, 0.0), f64::NAN)]];
+    assert!(evaluate(&gt, &dt, &EvalConfig::default()).is_err());
+}
+
+#[test]
+fn rows_have_the_kradar_layout() {
+    let b = Box3d {
+        class: ObjClass::BusOrTruck,
+        x: 30.5,
+        y: -2.25,
+        z: 0.75,
+        l: 10.0,
+        w: 3.0,
+        h: 3.5,
+        yaw: 0.125,
+    };
+    assert_eq!(
+        gt_row(&b),
+        "bus 0.00 0 0 50 50 150 150 3.5 3 10 -2.25 0.75 30.5 0.125"
+    );
+    assert_eq!(
+        pred_row(&det(b, 0.5)),
+        "bus -1 -1 0 50 50 150 150 3.5 3 10 -2.25 0.75 30.5 0.125 0.5"
+    );
+    assert_eq!(DUMMY_ROW.split(' ').count(), 16);
+}
+
+#[test]
+fn rows_round_trip_through_files_and_dummy() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("3").join("00012.txt");
+    let dets = vec![
+        det(car(11.123456789, -3.3), 0.31),
+        det(
+            Box3d {
+                class: ObjClass::BusOrTruck,
+                yaw: -1.2345678901234,
+                ..car(40.0, 7.0)
+            },
+            0.987654321,
+        ),
+    ];
+    write_predictions(&p, &dets).unwrap();
+    assert_eq!(read_predictions(&p).unwrap(), dets);
+    write_predictions(&p, &[]).unwrap();
+    assert_eq!(
+        std::fs::read_to_string(&p).unwrap(),
+        format!("{DUMMY_ROW}\n")
+    );
+    assert!(read_predictions(&p).unwrap().is_empty());
+    let g = dir.path().join("gt.txt");
+    let boxes = vec![car(5.0, 1.0), car(7.5, -1.0)];
+    write_ground_truth(&g, &boxes).unwrap();
+    assert_eq!(read_ground_truth(&g).unwrap(), boxes);
+    // No temporary files are left behind.
+    assert_eq!(std::fs::read_dir(p.parent().unwrap()).unwrap().count(), 1);
+}
+
+#[test]
+fn row_errors_name_file_and_line() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("bad.txt");
+    std::fs::write(
+        &p,
+        "sed -1 -1 0 50 50 150 150 2 2 4 0 0 10 0 0.9\n\nsed -1 -1 0 50 50 150 150 2 x 4 0 0 10 0 0.9\n",
+    )
+    .unwrap();
+    match read_predictions(&p) {
+        Err(Error::Line { path, line, msg }) => {
+            assert_eq!(path, p);
+            assert_eq!(line, 3);
+            assert!(msg.contains("`x`"), "{msg}");
+        }
+        other => panic!("expected a line error, got {other:?}"),
+    }
+    // A ground-truth file needs 15 fields; a score column is an error.
+    std::fs::write(&p, "sed -1 -1 0 50 50 150 150 2 2 4 0 0 10 0 0.9\n").unwrap();
+    assert!(matches!(
+        read_ground_truth(&p),
+        Err(Error::Line { line: 1, .. })
+    ));
+    // Unknown keywords are skipped; negative sizes are errors.
+    std::fs::write(&p, "ped -1 -1 0 50 50 150 150 2 2 4 0 0 10 0 0.9\n").unwrap();
+    assert!(read_predictions(&p).unwrap().is_empty());
+    std::fs::write(&p, "sed -1 -1 0 50 50 150 150 -2 2 4 0 0 10 0 0.9\n").unwrap();
+    assert!(read_predictions(&p).is_err());
+    assert!(matches!(
+        read_predictions(&dir.path().join("missing.txt")),
+        Err(Error::Io { .. })
+    ));
+}
