@@ -5,7 +5,11 @@ mod cli;
 use clap::{Parser, Subcommand};
 
 #[derive(Parser, Debug)]
-#[command(name = "spikingrtnh", version, about = "Event-driven SpikingRTNH simulator with an exact op ledger")]
+#[command(
+    name = "spikingrtnh",
+    version,
+    about = "Event-driven SpikingRTNH simulator with an exact op ledger"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -13,6 +17,14 @@ struct Cli {
 
 #[derive(Subcommand, Debug)]
 enum Command {
+    /// Run a seeded synthetic frame through seeded weights of the wide model (needs nothing).
+    Demo(cli::demo::Args),
+    /// Run one frame and print the exact op ledger.
+    Run(cli::run::Args),
+    /// Print the compiled synaptic graph of a model.
+    Graph(cli::graph::Args),
+    /// Write seeded random weights with calibrated BatchNorm statistics.
+    InitWeights(cli::init_weights::Args),
     /// Write a synthetic K-Radar-style data set.
     Synth(cli::synth::Args),
     /// Draw a bird's-eye-view picture of a frame.
@@ -24,6 +36,10 @@ enum Command {
 fn main() -> anyhow::Result<()> {
     let cli = Cli::parse();
     match cli.command {
+        Command::Demo(a) => cli::demo::run(a),
+        Command::Run(a) => cli::run::run(a),
+        Command::Graph(a) => cli::graph::run(a),
+        Command::InitWeights(a) => cli::init_weights::run(a),
         Command::Synth(a) => cli::synth::run(a),
         Command::Show(a) => cli::show::run(a),
         Command::Eval(a) => cli::eval::run(a),

@@ -1,0 +1,49 @@
+//! `spikingrtnh init-weights`: seeded random weights with calibrated
+//! BatchNorm statistics (the rule is in `model::init`).
+
+use std::path::PathBuf;
+
+use spikingrtnh::data::points::read_points;
+use spikingrtnh::input;
+use spikingrtnh::model::{init, topology::Topology, weights};
+
+/// Arguments of `spikingrtnh init-weights`.
+#[derive(clap::Args, Debug)]
+pub struct Args {
+    /// Model file (TOML).
+    #[arg(long)]
+    pub model: PathBuf,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Output checkpoint (safetensors).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Calibration frame (.npy); default: a seeded synthetic frame.
+    #[arg(long)]
+    pub points: Option<PathBuf>,
+    #[arg(long)]
+    pub threads: Option<usize>,
+}
+
+pub fn run(a: Args) -> anyhow::Result<()> {
+    let topo = Topology::from_file(&a.model)?;
+    let threads = a
+        .threads
+        .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+    let points = match &a.points {
+        Some(p) => read_points(p)?,
+        None => crate::cli::demo::synthetic_frame(&topo, a.seed),
+    };
+    let frame = input::step_inputs(&topo.geometry, &points, 1, None, "calibration frame")?.remove(0);
+    let mut map = init::random_tensors(&topo, a.seed);
+    init::calibrate(&topo, &mut map, &frame, threads)?;
+    weights::save(&a.out, &topo, &map)?;
+    println!(
+        "wrote {} ({} tensors, seed {}, BatchNorm calibrated on {} voxels)",
+        a.out.display(),
+        map.len(),
+        a.seed,
+        frame.len()
+    );
+    Ok(())
+}

@@ -1,0 +1,118 @@
+//! `spikingrtnh run`: one frame through the simulator, with the per-layer
+//! table, an optional JSON report and an optional spike dump.
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::Context;
+use spikingrtnh::data::points::read_points;
+use spikingrtnh::engine::{EngineKind, RunOptions};
+use spikingrtnh::ledger::energy::CostTable;
+use spikingrtnh::pipeline::{FrameOptions, Plan};
+use spikingrtnh::report::Report;
+
+/// Options shared by every command that runs frames.
+#[derive(clap::Args, Debug, Clone)]
+pub struct FrameArgs {
+    /// Time steps T.
+    #[arg(long, default_value_t = 1)]
+    pub steps: usize,
+    /// BTI density ratio r: step t keeps the top r^(t-1) of the points by power.
+    #[arg(long)]
+    pub ratio: Option<f64>,
+    /// Engine: the event-driven simulator or the dense reference.
+    #[arg(long, value_enum, default_value_t = EngineKind::Event)]
+    pub engine: EngineKind,
+    /// Worker threads (results do not depend on it); default: all cores.
+    #[arg(long)]
+    pub threads: Option<usize>,
+    /// Energy cost table (TOML, `[energy]` in pJ per op); default: the paper's 45 nm model.
+    #[arg(long)]
+    pub costs: Option<PathBuf>,
+}
+
+impl FrameArgs {
+    pub fn threads(&self) -> usize {
+        self.threads
+            .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
+            .max(1)
+    }
+
+    pub fn options(&self, record_spikes: bool) -> FrameOptions {
+        FrameOptions {
+            steps: self.steps,
+            ratio: self.ratio,
+            engine: self.engine,
+            run: RunOptions {
+                threads: self.threads(),
+                record_spikes,
+                probe: None,
+            },
+        }
+    }
+
+    pub fn costs(&self) -> anyhow::Result<CostTable> {
+        Ok(match &self.costs {
+            Some(p) => CostTable::from_file(p)?,
+            None => CostTable::horowitz_45nm(),
+        })
+    }
+}
+
+/// Arguments of `spikingrtnh run`.
+#[derive(clap::Args, Debug)]
+pub struct Args {
+    /// Model file (TOML), e.g. models/spikingrtnh-wide.toml.
+    #[arg(long)]
+    pub model: PathBuf,
+    /// Checkpoint (safetensors, the authors' tensor names).
+    #[arg(long)]
+    pub weights: PathBuf,
+    /// Radar points (.npy, N x 4 or N x 5).
+    #[arg(long)]
+    pub points: PathBuf,
+    /// Run the ANN (ReLU) variant of the model (needs --engine dense).
+    #[arg(long)]
+    pub ann: bool,
+    #[command(flatten)]
+    pub frame: FrameArgs,
+    /// Write the JSON report here.
+    #[arg(long)]
+    pub report: Option<PathBuf>,
+    /// Write every spike as int32 .npy files into this directory.
+    #[arg(long)]
+    pub dump_spikes: Option<PathBuf>,
+}
+
+pub fn run(a: Args) -> anyhow::Result<()> {
+    let plan = Plan::load(&a.model, &a.weights, a.ann)?;
+    let points = read_points(&a.points)?;
+    let opts = a.frame.options(a.dump_spikes.is_some());
+    let costs = a.frame.costs()?;
+    let start = Instant::now();
+    let res = plan.run_points(&points, &opts, &a.points.display().to_string())?;
+    let wall = start.elapsed().as_secs_f64();
+    let report = Report::new(&plan.graph, &res, &costs, opts.engine, opts.ratio, opts.run.threads, wall);
+    print!("{}", report.table());
+    finish(&plan, &res, &report, a.report.as_deref(), a.dump_spikes.as_deref())
+}
+
+/// Writes the JSON report and the spike dump when asked.
+pub fn finish(
+    plan: &Plan,
+    res: &spikingrtnh::engine::RunResult,
+    report: &Report,
+    report_path: Option<&std::path::Path>,
+    dump: Option<&std::path::Path>,
+) -> anyhow::Result<()> {
+    if let Some(p) = report_path {
+        let json = serde_json::to_vec_pretty(report)?;
+        spikingrtnh::io::write_atomic(p, &json).with_context(|| format!("writing report {}", p.display()))?;
+        println!("report written to {}", p.display());
+    }
+    if let (Some(dir), Some(rec)) = (dump, &res.spikes) {
+        spikingrtnh::spikes::dump(dir, &plan.graph, rec)?;
+        println!("spikes written to {}", dir.display());
+    }
+    Ok(())
+}

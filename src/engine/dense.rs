@@ -1,0 +1,209 @@
+//! The clock-driven dense reference engine.
+//!
+//! Every neuron of every population is updated at every step, and every
+//! in-range synapse is evaluated as `acc += input * weight`, gathering over
+//! presynaptic sites in ascending order and channels in ascending order:
+//! the same order in which the event engine's accumulators receive their
+//! events, so both engines produce bit-identical currents. (Adding the
+//! product of a zero input is an exact identity.) Its ledger counts the
+//! event-equivalent work (ops whose input was a spike, a non-zero ReLU value
+//! or an occupied voxel) so that the two ledgers can be compared entry by
+//! entry; `dense_synaptic_ops` is the work it actually did.
+
+use crate::error::Result;
+use crate::graph::{PopKind, Projection, SynapticGraph};
+use crate::input::VoxelFrame;
+use crate::ledger::{Ledger, OpCounts, OpKind};
+
+use super::{head_output, pack, RunOptions, RunResult, SpikeRecord};
+
+/// Runs one frame densely.
+pub fn run(graph: &SynapticGraph, inputs: &[VoxelFrame], opts: RunOptions) -> Result<RunResult> {
+    let steps = inputs.len();
+    let np = graph.pops.len();
+    let mut ledger = Ledger::new(graph, steps);
+    let mut record = opts.record_spikes.then(|| SpikeRecord {
+        per_pop: vec![vec![Vec::new(); steps]; np],
+    });
+    let mut membranes: Vec<Vec<f32>> = graph
+        .pops
+        .iter()
+        .enumerate()
+        .map(|(i, p)| match p.kind {
+            PopKind::Lif(l) => (0..p.neurons()).map(|k| l.initial(i, k)).collect(),
+            _ => Vec::new(),
+        })
+        .collect();
+    let mut sums: Vec<Vec<f32>> = graph
+        .pops
+        .iter()
+        .map(|p| if p.kind == PopKind::Readout { vec![0.0; p.neurons()] } else { Vec::new() })
+        .collect();
+    let threads = opts.threads.max(1);
+    for (t, inp) in inputs.iter().enumerate() {
+        // Dense outputs of this step, and which input sites hold a voxel.
+        let mut outs: Vec<Vec<f32>> = vec![Vec::new(); np];
+        let p0 = &graph.pops[0];
+        let mut occupied = vec![false; p0.grid.sites()];
+        let mut x0 = vec![0.0f32; p0.neurons()];
+        for (i, &s) in inp.sites.iter().enumerate() {
+            occupied[s as usize] = true;
+            x0[s as usize * p0.channels..(s as usize + 1) * p0.channels]
+                .copy_from_slice(&inp.feats[i * inp.channels..(i + 1) * inp.channels]);
+        }
+        outs[0] = x0;
+        ledger.layers[0].per_step[t].add(OpKind::SpikesOut, (inp.len() * inp.channels) as u64);
+        for p in 1..np {
+            let pop = &graph.pops[p];
+            let c = pop.channels;
+            let mut acc = vec![0.0f32; pop.neurons()];
+            let mut has_input = vec![false; pop.grid.sites()];
+            let mut counts = OpCounts::default();
+            for &j in &pop.incoming {
+                let proj = &graph.projs[j];
+                let src_out = &outs[proj.src];
+                let live: Vec<bool> = if proj.src == 0 {
+                    occupied.clone()
+                } else {
+                    src_out.chunks_exact(proj.c_in).map(|r| r.iter().any(|&v| v != 0.0)).collect()
+                };
+                let spikes_in = if proj.src == 0 {
+                    (inp.len() * inp.channels) as u64
+                } else {
+                    src_out.iter().filter(|&&v| v != 0.0).count() as u64
+                };
+                counts.add(OpKind::SpikesIn, spikes_in);
+                let (eq_ops, _dense_ops) = gather(proj, src_out, &live, &mut acc, &mut has_input, threads);
+                let kind = if proj.src == 0 || graph.pops[proj.src].kind == PopKind::Relu {
+                    OpKind::Mac
+                } else {
+                    OpKind::SynapticAc
+                };
+                counts.add(kind, eq_ops);
+            }
+            let with_input = has_input.iter().filter(|&&b| b).count() as u64;
+            let neurons = pop.neurons() as u64;
+            counts.add(OpKind::UpdatesWithInput, with_input * c as u64);
+            counts.add(OpKind::UpdatesWithoutInput, neurons - with_input * c as u64);
+            counts.add(OpKind::BiasAdds, neurons);
+            let mut out = vec![0.0f32; pop.neurons()];
+            match pop.kind {
+                PopKind::Lif(params) => {
+                    let u = &mut membranes[p];
+                    let mut spikes = Vec::new();
+                    for (i, (a, o)) in acc.iter().zip(out.iter_mut()).enumerate() {
+                        let x = a + pop.bias[i % c];
+                        if params.step(&mut u[i], x) {
+                            *o = 1.0;
+                            spikes.push(pack(i / c, i % c));
+                        }
+                    }
+                    counts.add(OpKind::SpikesOut, spikes.len() as u64);
+                    if let Some(rec) = record.as_mut() {
+                        rec.per_pop[p][t] = spikes;
+                    }
+                }
+                PopKind::Relu => {
+                    let mut nz = 0u64;
+                    for (i, (a, o)) in acc.iter().zip(out.iter_mut()).enumerate() {
+                        let x = a + pop.bias[i % c];
+                        if x > 0.0 {
+                            *o = x;
+                            nz += 1;
+                        }
+                    }
+                    counts.add(OpKind::SpikesOut, nz);
+                }
+                PopKind::Readout => {
+                    for (i, (a, s)) in acc.iter().zip(sums[p].iter_mut()).enumerate() {
+                        *s += a + pop.bias[i % c];
+                    }
+                }
+                PopKind::Input => unreachable!("population 0 is the only input"),
+            }
+            outs[p] = out;
+            ledger.layers[p].per_step[t] += counts;
+        }
+    }
+    let sums: Vec<(usize, Vec<f32>)> = graph
+        .readouts()
+        .into_iter()
+        .map(|p| (p, std::mem::take(&mut sums[p])))
+        .collect();
+    Ok(RunResult {
+        head: head_output(graph, &sums, steps),
+        ledger,
+        spikes: record,
+        voxels_per_step: inputs.iter().map(VoxelFrame::len).collect(),
+        probe: None,
+    })
+}
+
+/// Gathers one projection into `acc` for every postsynaptic site, in
+/// parallel over site ranges. Returns (event-equivalent ops, dense ops).
+fn gather(
+    p: &Projection,
+    src: &[f32],
+    live: &[bool],
+    acc: &mut [f32],
+    has_input: &mut [bool],
+    threads: usize,
+) -> (u64, u64) {
+    let sites = p.dst_grid.sites();
+    let c = p.c_out;
+    let nchunks = threads.min(sites).max(1);
+    let mut parts = Vec::with_capacity(nchunks);
+    {
+        let mut a: &mut [f32] = acc;
+        let mut h: &mut [bool] = has_input;
+        for i in 0..nchunks {
+            let s0 = sites * i / nchunks;
+            let s1 = sites * (i + 1) / nchunks;
+            let (x, ra) = std::mem::take(&mut a).split_at_mut((s1 - s0) * c);
+            let (y, rh) = std::mem::take(&mut h).split_at_mut(s1 - s0);
+            a = ra;
+            h = rh;
+            parts.push((s0, s1, x, y));
+        }
+    }
+    let work = |(s0, s1, a, h): (usize, usize, &mut [f32], &mut [bool])| -> (u64, u64) {
+        let (mut eq, mut dense) = (0u64, 0u64);
+        let sg = p.src_grid;
+        for s in s0..s1 {
+            let [oz, oy, ox] = p.dst_grid.coords(s);
+            let out = &mut a[(s - s0) * c..(s - s0 + 1) * c];
+            for &(iz, kz) in p.inv[0].of(oz) {
+                for &(iy, ky) in p.inv[1].of(oy) {
+                    for &(ix, kx) in p.inv[2].of(ox) {
+                        let ss = sg.site(iz as usize, iy as usize, ix as usize);
+                        let k = p.k_index(kz, ky, kx);
+                        let vals = &src[ss * p.c_in..(ss + 1) * p.c_in];
+                        for (ci, &v) in vals.iter().enumerate() {
+                            let w = p.row(k, ci);
+                            for (o, w) in out.iter_mut().zip(w) {
+                                *o += v * *w;
+                            }
+                            dense += c as u64;
+                            if (live[ss] && p.src == 0) || (p.src != 0 && v != 0.0) {
+                                eq += c as u64;
+                                h[s - s0] = true;
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        (eq, dense)
+    };
+    if nchunks == 1 {
+        parts.into_iter().map(work).fold((0, 0), |x, y| (x.0 + y.0, x.1 + y.1))
+    } else {
+        std::thread::scope(|sc| {
+            let handles: Vec<_> = parts.into_iter().map(|part| sc.spawn(move || work(part))).collect();
+            handles
+                .into_iter()
+                .map(|h| h.join().expect("dense worker"))
+                .fold((0, 0), |x, y| (x.0 + y.0, x.1 + y.1))
+        })
+    }
+}

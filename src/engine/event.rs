@@ -1,0 +1,490 @@
+//! The asynchronous spike-event engine.
+//!
+//! Per time step the voxel input and then every population, in layer order,
+//! emit one batch of events into the scheduler; a batch is delivered through
+//! the forward tables of the source's outgoing projections, touching only the
+//! postsynaptic neurons it reaches. A population integrates and fires once
+//! every batch ordered before it has been delivered.
+//!
+//! State per population: an accumulator and a dirty stamp per site (the
+//! step in which the site last received input), and for LIF populations the
+//! membrane of every *tracked* site. A site becomes tracked the first time it
+//! receives input (with `init = uniform` every site is tracked from the
+//! start). Untracked neurons all have u0 = 0 and no input, so the neurons of
+//! one channel share one trajectory `u <- decay * u + bias`, computed once per
+//! channel per step; when that trajectory fires, every untracked neuron of
+//! the channel emits a real spike with real fan-out.
+
+use crate::error::{Error, Result};
+use crate::graph::{PopKind, Population, Projection, SynapticGraph};
+use crate::input::VoxelFrame;
+use crate::ledger::{Ledger, OpCounts, OpKind};
+use crate::neuron::{InitMode, LifParams};
+
+use super::scheduler::Scheduler;
+use super::{head_output, pack, unpack, ChannelStats, RunOptions, RunResult, SpikeRecord};
+
+struct LifState {
+    params: LifParams,
+    u: Vec<f32>,
+    tracked: Vec<bool>,
+    tracked_list: Vec<u32>,
+    background: Vec<f32>,
+}
+
+struct PopState {
+    acc: Vec<f32>,
+    stamp: Vec<u32>,
+    dirty: Vec<u32>,
+    lif: Option<LifState>,
+    readout_sum: Option<Vec<f32>>,
+}
+
+enum Payload {
+    Input(usize),
+    Spikes(Vec<u64>),
+}
+
+/// Events of one batch as the delivery kernels see them.
+#[derive(Clone, Copy)]
+enum Events<'a> {
+    Spikes(&'a [u64]),
+    Voxels(&'a VoxelFrame),
+}
+
+/// Runs one frame event by event.
+pub fn run(graph: &SynapticGraph, inputs: &[VoxelFrame], opts: RunOptions) -> Result<RunResult> {
+    let steps = inputs.len();
+    let mut states = Vec::with_capacity(graph.pops.len());
+    for (i, p) in graph.pops.iter().enumerate() {
+        states.push(new_state(i, p)?);
+    }
+    let mut ledger = Ledger::new(graph, steps);
+    let mut record = opts.record_spikes.then(|| SpikeRecord {
+        per_pop: vec![vec![Vec::new(); steps]; graph.pops.len()],
+    });
+    let threads = opts.threads.max(1);
+    let mut sched: Scheduler<Payload> = Scheduler::default();
+    let npop = graph.pops.len();
+    for t in 0..steps {
+        let cur = t as u32 + 1;
+        let inp = &inputs[t];
+        ledger.layers[0].per_step[t].add(OpKind::SpikesOut, (inp.len() * inp.channels) as u64);
+        sched.push(t, 0, Payload::Input(t));
+        for p in 1..=npop {
+            while let Some((key, payload)) = sched.pop_before((t, p)) {
+                let src = key.layer as usize;
+                let events = match &payload {
+                    Payload::Input(s) => Events::Voxels(&inputs[*s]),
+                    Payload::Spikes(v) => Events::Spikes(v),
+                };
+                for &j in &graph.pops[src].outgoing {
+                    let proj = &graph.projs[j];
+                    let counts = deliver(proj, events, &mut states[proj.dst], cur, threads);
+                    ledger.layers[proj.dst].per_step[t] += counts;
+                }
+                if let (Some(rec), Payload::Spikes(v)) = (record.as_mut(), payload) {
+                    rec.per_pop[src][t] = v;
+                }
+            }
+            if p == npop {
+                break;
+            }
+            let pop = &graph.pops[p];
+            let st = &mut states[p];
+            if opts.probe == Some(p) {
+                let stats = probe_stats(pop, st);
+                return Ok(RunResult {
+                    head: head_output(graph, &[], steps),
+                    ledger,
+                    spikes: record,
+                    voxels_per_step: inputs.iter().map(VoxelFrame::len).collect(),
+                    probe: Some(stats),
+                });
+            }
+            let counts = &mut ledger.layers[p].per_step[t];
+            match pop.kind {
+                PopKind::Lif(_) => {
+                    let spikes = fire_lif(pop, st, cur, counts);
+                    sched.push(t, p, Payload::Spikes(spikes));
+                }
+                PopKind::Readout => integrate_readout(pop, st, cur, counts),
+                PopKind::Input | PopKind::Relu => unreachable!("rejected by new_state"),
+            }
+        }
+        debug_assert!(sched.is_empty());
+    }
+    let sums: Vec<(usize, Vec<f32>)> = graph
+        .readouts()
+        .into_iter()
+        .map(|p| (p, states[p].readout_sum.take().expect("readout state")))
+        .collect();
+    Ok(RunResult {
+        head: head_output(graph, &sums, steps),
+        ledger,
+        spikes: record,
+        voxels_per_step: inputs.iter().map(VoxelFrame::len).collect(),
+        probe: None,
+    })
+}
+
+/// Per-channel statistics of the accumulated input over the dirty sites.
+fn probe_stats(pop: &Population, st: &PopState) -> Vec<ChannelStats> {
+    let c = pop.channels;
+    let mut sum = vec![0.0f64; c];
+    let mut sq = vec![0.0f64; c];
+    for &s in &st.dirty {
+        let s = s as usize;
+        for ch in 0..c {
+            let v = st.acc[s * c + ch] as f64;
+            sum[ch] += v;
+            sq[ch] += v * v;
+        }
+    }
+    let n = st.dirty.len() as u64;
+    (0..c)
+        .map(|ch| ChannelStats {
+            count: n,
+            mean: if n > 0 { sum[ch] / n as f64 } else { 0.0 },
+            mean_square: if n > 0 { sq[ch] / n as f64 } else { 0.0 },
+        })
+        .collect()
+}
+
+fn new_state(index: usize, p: &Population) -> Result<PopState> {
+    let sites = p.grid.sites();
+    let n = p.neurons();
+    let mut st = PopState {
+        acc: Vec::new(),
+        stamp: Vec::new(),
+        dirty: Vec::new(),
+        lif: None,
+        readout_sum: None,
+    };
+    match p.kind {
+        PopKind::Input => return Ok(st),
+        PopKind::Relu => {
+            return Err(Error::Config(format!(
+                "layer `{}` is a ReLU: the event engine runs spiking networks; use --engine dense for the ANN",
+                p.name
+            )))
+        }
+        PopKind::Lif(params) => {
+            let mut lif = LifState {
+                params,
+                u: vec![0.0; n],
+                tracked: vec![false; sites],
+                tracked_list: Vec::new(),
+                background: vec![0.0; p.channels],
+            };
+            if params.init == InitMode::Uniform {
+                for (i, u) in lif.u.iter_mut().enumerate() {
+                    *u = params.initial(index, i);
+                }
+                lif.tracked.fill(true);
+                lif.tracked_list = (0..sites as u32).collect();
+            }
+            st.lif = Some(lif);
+        }
+        PopKind::Readout => st.readout_sum = Some(vec![0.0; n]),
+    }
+    st.acc = vec![0.0; n];
+    st.stamp = vec![0; sites];
+    Ok(st)
+}
+
+/// Half-open presynaptic site range that can reach postsynaptic rows
+/// `[r0, r1)` (row = z * Y + y), or `None` when nothing reaches them.
+fn src_site_range(p: &Projection, r0: usize, r1: usize) -> Option<(usize, usize)> {
+    let ny = p.dst_grid.y;
+    let (oz0, oz1) = (r0 / ny, (r1 - 1) / ny);
+    let minmax = |t: &crate::ops::AxisTable, a: usize, b: usize| {
+        let mut lo = usize::MAX;
+        let mut hi = 0;
+        for o in a..=b {
+            for &(i, _) in t.of(o) {
+                lo = lo.min(i as usize);
+                hi = hi.max(i as usize);
+            }
+        }
+        (lo != usize::MAX).then_some((lo, hi))
+    };
+    let (zlo, zhi) = minmax(&p.inv[0], oz0, oz1)?;
+    let (ylo, yhi) = if oz0 == oz1 {
+        minmax(&p.inv[1], r0 % ny, (r1 - 1) % ny)?
+    } else {
+        (0, p.src_grid.y - 1)
+    };
+    let (sy, sx) = (p.src_grid.y, p.src_grid.x);
+    Some(((zlo * sy + ylo) * sx, (zhi * sy + yhi) * sx + sx))
+}
+
+/// The postsynaptic rows one worker writes during one delivery.
+struct Target<'a> {
+    r0: usize,
+    r1: usize,
+    acc: &'a mut [f32],
+    stamp: &'a mut [u32],
+    cur: u32,
+}
+
+struct Chunk<'a> {
+    r0: usize,
+    r1: usize,
+    acc: &'a mut [f32],
+    stamp: &'a mut [u32],
+}
+
+/// Delivers one batch through one projection. Postsynaptic rows are split in
+/// chunks that workers take from a queue; each chunk owns its slice of the
+/// accumulators, and within a chunk events are applied in batch order, so
+/// every accumulator sums its inputs in the same order on any thread count.
+fn deliver(p: &Projection, events: Events<'_>, dst: &mut PopState, cur: u32, threads: usize) -> OpCounts {
+    let mut counts = OpCounts::default();
+    let n_events = match events {
+        Events::Spikes(s) => s.len(),
+        Events::Voxels(v) => v.len() * v.channels,
+    };
+    counts.add(OpKind::SpikesIn, n_events as u64);
+    if n_events == 0 {
+        return counts;
+    }
+    let rows = p.dst_grid.z * p.dst_grid.y;
+    let nchunks = if threads <= 1 { 1 } else { rows.min(threads * 4) };
+    let row_sites = p.dst_grid.x;
+    let c = p.c_out;
+    let mut chunks = Vec::with_capacity(nchunks);
+    {
+        let mut acc: &mut [f32] = &mut dst.acc;
+        let mut stamp: &mut [u32] = &mut dst.stamp;
+        for i in 0..nchunks {
+            let r0 = rows * i / nchunks;
+            let r1 = rows * (i + 1) / nchunks;
+            let (a, rest_a) = std::mem::take(&mut acc).split_at_mut((r1 - r0) * row_sites * c);
+            let (s, rest_s) = std::mem::take(&mut stamp).split_at_mut((r1 - r0) * row_sites);
+            acc = rest_a;
+            stamp = rest_s;
+            chunks.push(Chunk { r0, r1, acc: a, stamp: s });
+        }
+    }
+    let work = |ch: Chunk<'_>| -> (usize, Vec<u32>, u64) {
+        let Chunk { r0, r1, acc, stamp } = ch;
+        let mut tgt = Target { r0, r1, acc, stamp, cur };
+        let mut dirty = Vec::new();
+        let mut n = 0u64;
+        if let Some((lo, hi)) = src_site_range(p, r0, r1) {
+            match events {
+                Events::Spikes(sp) => {
+                    let a = sp.partition_point(|&s| unpack(s).0 < lo);
+                    let b = sp.partition_point(|&s| unpack(s).0 < hi);
+                    for &s in &sp[a..b] {
+                        let (site, chn) = unpack(s);
+                        n += scatter::<false>(p, site, chn, 1.0, &mut tgt, &mut dirty);
+                    }
+                }
+                Events::Voxels(v) => {
+                    let a = v.sites.partition_point(|&s| (s as usize) < lo);
+                    let b = v.sites.partition_point(|&s| (s as usize) < hi);
+                    for i in a..b {
+                        let site = v.sites[i] as usize;
+                        for ci in 0..v.channels {
+                            let val = v.feats[i * v.channels + ci];
+                            n += scatter::<true>(p, site, ci, val, &mut tgt, &mut dirty);
+                        }
+                    }
+                }
+            }
+        }
+        (r0, dirty, n)
+    };
+    let mut results: Vec<(usize, Vec<u32>, u64)> = if nchunks == 1 {
+        chunks.into_iter().map(work).collect()
+    } else {
+        let queue = crossbeam::queue::SegQueue::new();
+        for ch in chunks {
+            queue.push(ch);
+        }
+        let out = std::sync::Mutex::new(Vec::with_capacity(nchunks));
+        std::thread::scope(|sc| {
+            for _ in 0..threads {
+                sc.spawn(|| {
+                    while let Some(ch) = queue.pop() {
+                        let r = work(ch);
+                        out.lock().expect("no worker panics while holding the lock").push(r);
+                    }
+                });
+            }
+        });
+        out.into_inner().expect("workers finished")
+    };
+    results.sort_unstable_by_key(|r| r.0);
+    let mut ops = 0u64;
+    for (_, d, n) in results {
+        dst.dirty.extend(d);
+        ops += n;
+    }
+    let kind = if matches!(events, Events::Voxels(_)) {
+        OpKind::Mac
+    } else {
+        OpKind::SynapticAc
+    };
+    counts.add(kind, ops);
+    counts
+}
+
+/// Adds one presynaptic event to every in-range postsynaptic site of the
+/// chunk; returns the synaptic ops done (one per weight added).
+#[inline(always)]
+fn scatter<const MUL: bool>(
+    p: &Projection,
+    site: usize,
+    ci: usize,
+    val: f32,
+    ch: &mut Target<'_>,
+    dirty: &mut Vec<u32>,
+) -> u64 {
+    let c = p.c_out;
+    let cur = ch.cur;
+    let [iz, iy, ix] = p.src_grid.coords(site);
+    let (ny, nx) = (p.dst_grid.y, p.dst_grid.x);
+    let base = ch.r0 * nx;
+    let mut n = 0u64;
+    for &(oz, kz) in p.fwd[0].of(iz) {
+        for &(oy, ky) in p.fwd[1].of(iy) {
+            let row = oz as usize * ny + oy as usize;
+            if row < ch.r0 || row >= ch.r1 {
+                continue;
+            }
+            let row_site = row * nx;
+            for &(ox, kx) in p.fwd[2].of(ix) {
+                let s = row_site + ox as usize;
+                let ls = s - base;
+                let w = p.row(p.k_index(kz, ky, kx), ci);
+                let a = &mut ch.acc[ls * c..ls * c + c];
+                if MUL {
+                    for (a, w) in a.iter_mut().zip(w) {
+                        *a += val * *w;
+                    }
+                } else {
+                    for (a, w) in a.iter_mut().zip(w) {
+                        *a += *w;
+                    }
+                }
+                if ch.stamp[ls] != cur {
+                    ch.stamp[ls] = cur;
+                    dirty.push(s as u32);
+                }
+                n += c as u64;
+            }
+        }
+    }
+    n
+}
+
+/// Integrates and fires a LIF population; returns its spikes, sorted.
+fn fire_lif(pop: &Population, st: &mut PopState, cur: u32, counts: &mut OpCounts) -> Vec<u64> {
+    let c = pop.channels;
+    let sites = pop.grid.sites();
+    let lif = st.lif.as_mut().expect("LIF state");
+    let params = lif.params;
+    st.dirty.sort_unstable();
+    let newly: Vec<u32> = st.dirty.iter().copied().filter(|&s| !lif.tracked[s as usize]).collect();
+    if !newly.is_empty() {
+        for &s in &newly {
+            let s = s as usize;
+            lif.tracked[s] = true;
+            lif.u[s * c..s * c + c].copy_from_slice(&lif.background);
+        }
+        lif.tracked_list = merge_sorted(&lif.tracked_list, &newly);
+    }
+    let mut spikes = Vec::new();
+    let mut with_input = 0u64;
+    for &s in &lif.tracked_list {
+        let s = s as usize;
+        let u = &mut lif.u[s * c..s * c + c];
+        let a = &mut st.acc[s * c..s * c + c];
+        for ch in 0..c {
+            let x = a[ch] + pop.bias[ch];
+            if params.step(&mut u[ch], x) {
+                spikes.push(pack(s, ch));
+            }
+        }
+        if st.stamp[s] == cur {
+            a.fill(0.0);
+            with_input += 1;
+        }
+    }
+    let tracked = lif.tracked_list.len() as u64;
+    let cc = c as u64;
+    counts.add(OpKind::UpdatesWithInput, with_input * cc);
+    counts.add(OpKind::UpdatesWithoutInput, (tracked - with_input) * cc);
+    counts.add(OpKind::IdleNeurons, (sites as u64 - tracked) * cc);
+    counts.add(OpKind::BiasAdds, tracked * cc + cc);
+    let mut bg_fired = Vec::new();
+    for ch in 0..c {
+        if params.step(&mut lif.background[ch], 0.0 + pop.bias[ch]) {
+            bg_fired.push(ch);
+        }
+    }
+    if !bg_fired.is_empty() && (tracked as usize) < sites {
+        // Every untracked neuron of these channels fires: merge their spikes
+        // into site order.
+        let mut out = Vec::with_capacity(spikes.len() + (sites - tracked as usize) * bg_fired.len());
+        let mut k = 0;
+        for s in 0..sites {
+            if lif.tracked[s] {
+                while k < spikes.len() && unpack(spikes[k]).0 == s {
+                    out.push(spikes[k]);
+                    k += 1;
+                }
+            } else {
+                out.extend(bg_fired.iter().map(|&ch| pack(s, ch)));
+            }
+        }
+        spikes = out;
+    }
+    st.dirty.clear();
+    counts.add(OpKind::SpikesOut, spikes.len() as u64);
+    spikes
+}
+
+/// Adds one step's output of a readout population to its running sum.
+fn integrate_readout(pop: &Population, st: &mut PopState, cur: u32, counts: &mut OpCounts) {
+    let c = pop.channels;
+    let sum = st.readout_sum.as_mut().expect("readout state");
+    let mut with_input = 0u64;
+    for s in 0..pop.grid.sites() {
+        let a = &mut st.acc[s * c..s * c + c];
+        let out = &mut sum[s * c..s * c + c];
+        for ch in 0..c {
+            out[ch] += a[ch] + pop.bias[ch];
+        }
+        if st.stamp[s] == cur {
+            a.fill(0.0);
+            with_input += 1;
+        }
+    }
+    let sites = pop.grid.sites() as u64;
+    let cc = c as u64;
+    counts.add(OpKind::UpdatesWithInput, with_input * cc);
+    counts.add(OpKind::UpdatesWithoutInput, (sites - with_input) * cc);
+    counts.add(OpKind::BiasAdds, sites * cc);
+    st.dirty.clear();
+}
+
+fn merge_sorted(a: &[u32], b: &[u32]) -> Vec<u32> {
+    let mut out = Vec::with_capacity(a.len() + b.len());
+    let (mut i, mut j) = (0, 0);
+    while i < a.len() && j < b.len() {
+        if a[i] <= b[j] {
+            out.push(a[i]);
+            i += 1;
+        } else {
+            out.push(b[j]);
+            j += 1;
+        }
+    }
+    out.extend_from_slice(&a[i..]);
+    out.extend_from_slice(&b[j..]);
+    out
+}

@@ -1,0 +1,141 @@
+//! Stage 4: a run of the compiled graph over the T time steps of one frame.
+//!
+//! Two engines share one contract: given the same graph and voxel inputs
+//! they produce the same spikes, the same readout values (bit for bit) and
+//! the same synaptic counts.
+//!
+//! * `event`: the asynchronous spike-event engine. Work is done only where
+//!   events arrive; neurons never stimulated follow their channel's shared
+//!   bias-only trajectory.
+//! * `dense`: the clock-driven reference. Every neuron, every synapse, every
+//!   step; the test oracle and the engine that runs the ANN.
+
+pub mod dense;
+pub mod event;
+pub mod scheduler;
+
+use serde::Serialize;
+
+use crate::error::{Error, Result};
+use crate::graph::{PopKind, SynapticGraph};
+use crate::input::VoxelFrame;
+use crate::ledger::Ledger;
+use crate::output::{HeadOutput, ReadoutMap};
+
+/// Which engine runs a frame.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, clap::ValueEnum)]
+#[serde(rename_all = "snake_case")]
+pub enum EngineKind {
+    Event,
+    Dense,
+}
+
+/// Options of one run.
+#[derive(Debug, Clone, Copy)]
+pub struct RunOptions {
+    /// Worker threads (results do not depend on it).
+    pub threads: usize,
+    /// Keep every spike (needed for `--dump-spikes` and the tests).
+    pub record_spikes: bool,
+    /// Event engine only: stop at step 1 just before population `probe`
+    /// fires and report the statistics of its input currents (calibration).
+    pub probe: Option<usize>,
+}
+
+impl Default for RunOptions {
+    fn default() -> Self {
+        RunOptions {
+            threads: 1,
+            record_spikes: false,
+            probe: None,
+        }
+    }
+}
+
+/// A spike packed as `site << 32 | channel`; sorting packed spikes sorts them
+/// by (site, channel), the canonical order.
+#[inline(always)]
+pub fn pack(site: usize, channel: usize) -> u64 {
+    (site as u64) << 32 | channel as u64
+}
+
+/// The (site, channel) of a packed spike.
+#[inline(always)]
+pub fn unpack(s: u64) -> (usize, usize) {
+    ((s >> 32) as usize, (s & 0xffff_ffff) as usize)
+}
+
+/// Every spike of a run: `[population][step]`, packed and sorted. Populations
+/// that do not spike (input, ReLU, readout) have empty lists.
+#[derive(Debug, Clone, PartialEq, Eq, Default)]
+pub struct SpikeRecord {
+    pub per_pop: Vec<Vec<Vec<u64>>>,
+}
+
+/// What a run produces.
+#[derive(Debug, Clone)]
+pub struct RunResult {
+    pub head: HeadOutput,
+    pub ledger: Ledger,
+    pub spikes: Option<SpikeRecord>,
+    /// Occupied voxels per step.
+    pub voxels_per_step: Vec<usize>,
+    /// With `RunOptions::probe`: per channel, the statistics of the summed
+    /// synaptic input over the sites that received input.
+    pub probe: Option<Vec<ChannelStats>>,
+}
+
+/// Mean and second moment of one channel's input current.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize)]
+pub struct ChannelStats {
+    pub count: u64,
+    pub mean: f64,
+    pub mean_square: f64,
+}
+
+/// Runs one frame with the chosen engine.
+pub fn run(graph: &SynapticGraph, inputs: &[VoxelFrame], kind: EngineKind, opts: RunOptions) -> Result<RunResult> {
+    check_inputs(graph, inputs)?;
+    match kind {
+        EngineKind::Event => event::run(graph, inputs, opts),
+        EngineKind::Dense => dense::run(graph, inputs, opts),
+    }
+}
+
+fn check_inputs(graph: &SynapticGraph, inputs: &[VoxelFrame]) -> Result<()> {
+    if inputs.is_empty() {
+        return Err(Error::Config("a run needs at least one time step".into()));
+    }
+    let p = &graph.pops[0];
+    for (t, f) in inputs.iter().enumerate() {
+        if f.grid != p.grid || f.channels != p.channels {
+            return Err(Error::Input {
+                at: format!("step {}", t + 1),
+                msg: format!(
+                    "voxel input is {} x {} but the model's input is {} x {}",
+                    f.channels, f.grid, p.channels, p.grid
+                ),
+            });
+        }
+    }
+    Ok(())
+}
+
+/// Collects the readout populations' time-summed values into a head output.
+fn head_output(graph: &SynapticGraph, sums: &[(usize, Vec<f32>)], steps: usize) -> HeadOutput {
+    let mut maps = Vec::new();
+    let (mut y, mut x) = (0, 0);
+    for (p, sum) in sums {
+        let pop = &graph.pops[*p];
+        debug_assert_eq!(pop.kind, PopKind::Readout);
+        y = pop.grid.y;
+        x = pop.grid.x;
+        let t = steps as f32;
+        maps.push(ReadoutMap {
+            name: pop.name.clone(),
+            channels: pop.channels,
+            data: sum.iter().map(|v| v / t).collect(),
+        });
+    }
+    HeadOutput { y, x, maps }
+}

@@ -1,0 +1,312 @@
+//! Stage 3 of the pipeline: the static synaptic graph.
+//!
+//! A network compiles, once, into populations (one neuron per channel per
+//! grid site) and projections (one per weighted layer and input; a concat is
+//! compiled away into one projection per concatenated input, each holding its
+//! slice of the consumer's weights). A projection keeps its weights in the
+//! delivery layout and, per axis, the forward table (presynaptic coordinate ->
+//! postsynaptic coordinates and kernel index) the event engine pushes spikes
+//! through, and the inverse table the dense engine gathers with. Connectivity
+//! is separable per axis, so the tables are a few kilobytes even for the
+//! 24 x 80 x 180 grid; padding never appears in them.
+
+use serde::Serialize;
+
+use crate::error::{Error, Result};
+use crate::model::network::Network;
+use crate::model::topology::OpName;
+use crate::neuron::{Activation, LifParams};
+use crate::ops::{AxisTable, Grid, Kernel};
+
+/// What a population's neurons do with their input current.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub enum PopKind {
+    /// The voxel grid: real-valued features, no neurons.
+    Input,
+    /// LIF neurons emitting binary spikes.
+    Lif(LifParams),
+    /// ReLU units emitting real values (the ANN).
+    Relu,
+    /// Real-valued readout averaged over time steps (detection head).
+    Readout,
+}
+
+/// A population of neurons on a grid.
+#[derive(Debug, Clone)]
+pub struct Population {
+    pub name: String,
+    pub grid: Grid,
+    pub channels: usize,
+    pub kind: PopKind,
+    /// Folded bias per channel (empty for the input).
+    pub bias: Vec<f32>,
+    /// A BatchNorm was folded into this layer (thop counts it separately).
+    pub bn: bool,
+    /// Projections into this population, sorted by source population: the
+    /// order in which both engines accumulate.
+    pub incoming: Vec<usize>,
+    pub outgoing: Vec<usize>,
+}
+
+impl Population {
+    pub fn neurons(&self) -> usize {
+        self.grid.sites() * self.channels
+    }
+}
+
+/// The synapses from one population into another.
+#[derive(Debug, Clone)]
+pub struct Projection {
+    /// Name of the layer whose weights it holds (and, for a concat slice,
+    /// the source): e.g. `conv_cls<-convtrans2d_1`.
+    pub name: String,
+    pub op: OpName,
+    pub src: usize,
+    pub dst: usize,
+    pub c_in: usize,
+    pub c_out: usize,
+    pub kernel: Kernel,
+    pub src_grid: Grid,
+    pub dst_grid: Grid,
+    /// Per axis (z, y, x): presynaptic coordinate -> (postsynaptic, k).
+    pub fwd: [AxisTable; 3],
+    /// Per axis: postsynaptic coordinate -> (presynaptic, k), ascending.
+    pub inv: [AxisTable; 3],
+    /// `[kz][ky][kx][c_in][c_out]`.
+    pub weight: Vec<f32>,
+}
+
+impl Projection {
+    /// The weight row of presynaptic channel `ci` at kernel offset `k`.
+    #[inline(always)]
+    pub fn row(&self, k: usize, ci: usize) -> &[f32] {
+        let start = (k * self.c_in + ci) * self.c_out;
+        &self.weight[start..start + self.c_out]
+    }
+
+    /// Flat kernel index of per-axis kernel indices.
+    #[inline(always)]
+    pub fn k_index(&self, kz: u32, ky: u32, kx: u32) -> usize {
+        let [_, sy, sx] = self.kernel.size;
+        (kz as usize * sy + ky as usize) * sx + kx as usize
+    }
+
+    /// In-range synapses (padding excluded), counted by enumerating the tables.
+    pub fn synapses(&self) -> u64 {
+        self.fwd.iter().map(|t| t.links() as u64).product::<u64>() * (self.c_in * self.c_out) as u64
+    }
+
+    /// Largest number of synapses out of one presynaptic neuron.
+    pub fn max_fan_out(&self) -> u64 {
+        self.fwd.iter().map(|t| t.max_links() as u64).product::<u64>() * self.c_out as u64
+    }
+
+    /// Largest number of synapses into one postsynaptic neuron.
+    pub fn max_fan_in(&self) -> u64 {
+        self.inv.iter().map(|t| t.max_links() as u64).product::<u64>() * self.c_in as u64
+    }
+
+    /// Bytes of weights and tables.
+    pub fn bytes(&self) -> usize {
+        self.weight.len() * 4 + self.fwd.iter().chain(&self.inv).map(AxisTable::bytes).sum::<usize>()
+    }
+}
+
+/// The compiled network.
+#[derive(Debug, Clone)]
+pub struct SynapticGraph {
+    pub name: String,
+    /// Population 0 is the voxel input; the rest follow the model's layer
+    /// order, which is a topological order.
+    pub pops: Vec<Population>,
+    pub projs: Vec<Projection>,
+}
+
+impl SynapticGraph {
+    /// Compiles a network.
+    pub fn compile(net: &Network) -> Result<Self> {
+        let t = &net.topology;
+        let mut pops: Vec<Population> = Vec::new();
+        let mut pop_of_node: Vec<Option<usize>> = vec![None; t.nodes.len()];
+        for (i, n) in t.nodes.iter().enumerate() {
+            if i > 0 && n.op == OpName::Concat {
+                continue;
+            }
+            let kind = if i == 0 {
+                PopKind::Input
+            } else {
+                match n.activation {
+                    None => PopKind::Readout,
+                    Some(Activation::Lif) => PopKind::Lif(t.lif),
+                    Some(Activation::Relu) => PopKind::Relu,
+                }
+            };
+            let bias = net.layers[i].as_ref().map(|b| b.bias.clone()).unwrap_or_default();
+            pop_of_node[i] = Some(pops.len());
+            pops.push(Population {
+                name: n.name.clone(),
+                grid: n.out_grid,
+                channels: n.out_channels,
+                kind,
+                bias,
+                bn: n.bn.is_some(),
+                incoming: vec![],
+                outgoing: vec![],
+            });
+        }
+        let mut projs = Vec::new();
+        for (i, n) in t.nodes.iter().enumerate().skip(1) {
+            let (Some(kernel), Some(bound)) = (n.kernel, &net.layers[i]) else {
+                continue;
+            };
+            let dst = pop_of_node[i].expect("weighted layers are populations");
+            let src_node = n.inputs[0];
+            // A concat feeds the consumer through one projection per input.
+            let sources: Vec<(usize, usize, usize)> = if t.nodes[src_node].op == OpName::Concat && src_node > 0 {
+                let mut off = 0;
+                t.nodes[src_node]
+                    .inputs
+                    .iter()
+                    .map(|&s| {
+                        let c = t.nodes[s].out_channels;
+                        off += c;
+                        (s, off - c, c)
+                    })
+                    .collect()
+            } else {
+                vec![(src_node, 0, n.in_channels)]
+            };
+            for (s, off, c_in) in sources {
+                let src = pop_of_node[s].ok_or_else(|| Error::Model {
+                    at: format!("{}: layer `{}`", t.source, n.name),
+                    msg: format!("input `{}` is not a population", t.nodes[s].name),
+                })?;
+                let sg = pops[src].grid;
+                let dg = pops[dst].grid;
+                let tables: Vec<(AxisTable, AxisTable)> =
+                    (0..3).map(|a| kernel.axis_tables(a, sg.dims()[a], dg.dims()[a])).collect();
+                let [(fz, iz), (fy, iy), (fx, ix)]: [(AxisTable, AxisTable); 3] =
+                    tables.try_into().expect("three axes");
+                // Slice this source's input channels out of the consumer's weights.
+                let c_all = n.in_channels;
+                let c_out = n.out_channels;
+                let mut weight = Vec::with_capacity(kernel.volume() * c_in * c_out);
+                for k in 0..kernel.volume() {
+                    let base = (k * c_all + off) * c_out;
+                    weight.extend_from_slice(&bound.weight[base..base + c_in * c_out]);
+                }
+                let name = if off > 0 || c_in != c_all {
+                    format!("{}<-{}", n.name, t.nodes[s].name)
+                } else {
+                    n.name.clone()
+                };
+                projs.push(Projection {
+                    name,
+                    op: n.op,
+                    src,
+                    dst,
+                    c_in,
+                    c_out,
+                    kernel,
+                    src_grid: sg,
+                    dst_grid: dg,
+                    fwd: [fz, fy, fx],
+                    inv: [iz, iy, ix],
+                    weight,
+                });
+            }
+        }
+        for (j, p) in projs.iter().enumerate() {
+            pops[p.dst].incoming.push(j);
+            pops[p.src].outgoing.push(j);
+        }
+        for p in &mut pops {
+            let order: Vec<usize> = p.incoming.clone();
+            let mut order = order;
+            order.sort_by_key(|&j| projs[j].src);
+            p.incoming = order;
+        }
+        Ok(SynapticGraph {
+            name: t.name.clone(),
+            pops,
+            projs,
+        })
+    }
+
+    /// Index of the population called `name`.
+    pub fn pop(&self, name: &str) -> Option<usize> {
+        self.pops.iter().position(|p| p.name == name)
+    }
+
+    /// Populations whose output is a readout map, in order.
+    pub fn readouts(&self) -> Vec<usize> {
+        (0..self.pops.len()).filter(|&i| self.pops[i].kind == PopKind::Readout).collect()
+    }
+
+    /// Bytes of weights and tables.
+    pub fn bytes(&self) -> usize {
+        self.projs.iter().map(Projection::bytes).sum::<usize>()
+            + self.pops.iter().map(|p| p.bias.len() * 4).sum::<usize>()
+    }
+}
+
+/// A printable summary: populations, projections with synapses, fan-in and
+/// fan-out, and memory.
+pub fn describe(g: &SynapticGraph, t: &crate::model::topology::Topology) -> String {
+    use std::fmt::Write;
+    let mut s = String::new();
+    let _ = writeln!(s, "model {} ({} parameters incl. BatchNorm statistics)", g.name, t.parameter_count());
+    let _ = writeln!(s, "\npopulations");
+    let _ = writeln!(s, "{:<16} {:<10} {:>12} {:>5} {:>12}", "name", "kind", "grid", "ch", "neurons");
+    let mut neurons = 0;
+    for p in &g.pops {
+        let kind = match p.kind {
+            PopKind::Input => "input",
+            PopKind::Lif(_) => "lif",
+            PopKind::Relu => "relu",
+            PopKind::Readout => "readout",
+        };
+        neurons += if p.kind == PopKind::Input { 0 } else { p.neurons() };
+        let _ = writeln!(s, "{:<16} {:<10} {:>12} {:>5} {:>12}", p.name, kind, p.grid.to_string(), p.channels, p.neurons());
+    }
+    let _ = writeln!(s, "{:<16} {:<10} {:>12} {:>5} {:>12}", "total", "", "", "", neurons);
+    let _ = writeln!(s, "\nprojections");
+    let _ = writeln!(
+        s,
+        "{:<28} {:<16} {:>9} {:>15} {:>11} {:>11} {:>11}",
+        "name", "source", "kernel", "synapses", "max fan-in", "max fan-out", "bytes"
+    );
+    let mut syn = 0u64;
+    for p in &g.projs {
+        syn += p.synapses();
+        let k = p.kernel.size;
+        let _ = writeln!(
+            s,
+            "{:<28} {:<16} {:>9} {:>15} {:>11} {:>11} {:>11}",
+            p.name,
+            g.pops[p.src].name,
+            format!("{}x{}x{}", k[0], k[1], k[2]),
+            p.synapses(),
+            p.max_fan_in(),
+            p.max_fan_out(),
+            p.bytes()
+        );
+    }
+    let _ = writeln!(s, "{:<28} {:<16} {:>9} {:>15}", "total", "", "", syn);
+    let state: usize = g
+        .pops
+        .iter()
+        .map(|p| match p.kind {
+            PopKind::Input => 0,
+            // Accumulator + membrane (or running sum) per neuron, a stamp and a flag per site.
+            _ => p.neurons() * 8 + p.grid.sites() * 5,
+        })
+        .sum();
+    let _ = writeln!(
+        s,
+        "\nmemory: weights and tables {:.1} MiB; event-engine state {:.1} MiB",
+        g.bytes() as f64 / 1048576.0,
+        state as f64 / 1048576.0
+    );
+    s
+}

@@ -1,0 +1,106 @@
+//! Seeded random weights whose firing is realistic: neither silent nor
+//! saturated.
+//!
+//! The rule (`spikingrtnh init-weights`):
+//! 1. Every conv weight and bias is drawn uniform in `[-1/sqrt(fan_in),
+//!    1/sqrt(fan_in)]` (PyTorch's default), from a ChaCha8 generator seeded
+//!    by (seed, layer index). The class readout's bias is `-log(99)` as in
+//!    the authors' head.
+//! 2. BatchNorm statistics are set the way BatchNorm itself would set them,
+//!    from data: layer by layer in order, a calibration frame runs (T = 1)
+//!    up to the layer, and for each channel `running_mean` is the conv bias
+//!    (so a neuron that receives no input gets exactly `beta`), and
+//!    `running_var` the mean square of the summed synaptic input over the
+//!    sites that received input (so stimulated neurons see a current of
+//!    unit scale). `gamma = 0.8`, `beta = -0.05`: a stimulated neuron fires
+//!    when its normalised input exceeds about 0.69, and a never-stimulated
+//!    one settles at -0.067 and never fires.
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use super::network::Network;
+use super::topology::Topology;
+use super::weights::{expected_tensors, Tensor, TensorMap};
+use crate::engine::{self, EngineKind, RunOptions};
+use crate::error::Result;
+use crate::graph::SynapticGraph;
+use crate::input::VoxelFrame;
+
+/// BatchNorm gain of the rule.
+pub const GAMMA: f32 = 0.8;
+/// BatchNorm shift of the rule.
+pub const BETA: f32 = -0.05;
+
+/// Draws the conv weights and biases, with identity BatchNorm statistics.
+pub fn random_tensors(t: &Topology, seed: u64) -> TensorMap {
+    let mut map = TensorMap::new();
+    for (li, l) in t.nodes.iter().enumerate() {
+        let (Some(k), Some(w)) = (l.kernel, &l.weight) else {
+            continue;
+        };
+        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ (li as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15));
+        let fan_in = (l.in_channels * k.volume()) as f32;
+        let a = 1.0 / fan_in.sqrt();
+        let exp = expected_tensors(t);
+        let shape = exp
+            .iter()
+            .find(|e| e.name == format!("{w}.weight"))
+            .map(|e| e.shape.clone())
+            .expect("every weighted layer has an expected weight");
+        let n: usize = shape.iter().product();
+        let data: Vec<f32> = (0..n).map(|_| rng.gen_range(-a..a)).collect();
+        map.insert(format!("{w}.weight"), Tensor::new(shape, data));
+        let bias: Vec<f32> = if l.is_readout() && l.name == t.head.cls {
+            vec![-(99.0f32.ln()); l.out_channels]
+        } else {
+            (0..l.out_channels).map(|_| rng.gen_range(-a..a)).collect()
+        };
+        map.insert(format!("{w}.bias"), Tensor::new(vec![l.out_channels], bias));
+        if let Some(bn) = &l.bn {
+            let c = l.out_channels;
+            map.insert(format!("{bn}.weight"), Tensor::new(vec![c], vec![1.0; c]));
+            map.insert(format!("{bn}.bias"), Tensor::new(vec![c], vec![0.0; c]));
+            map.insert(format!("{bn}.running_mean"), Tensor::new(vec![c], vec![0.0; c]));
+            map.insert(format!("{bn}.running_var"), Tensor::new(vec![c], vec![1.0; c]));
+        }
+    }
+    map
+}
+
+/// Sets every BatchNorm's statistics from a calibration frame (see the
+/// module docs). `frame` holds the voxel input of one step.
+pub fn calibrate(t: &Topology, map: &mut TensorMap, frame: &VoxelFrame, threads: usize) -> Result<()> {
+    let snn = t.clone().with_activation(crate::neuron::Activation::Lif);
+    for l in snn.nodes.iter().skip(1) {
+        let (Some(bn), Some(w)) = (&l.bn, &l.weight) else {
+            continue;
+        };
+        // Identity BatchNorm while probing, so the probe sees raw conv sums.
+        let c = l.out_channels;
+        map.insert(format!("{bn}.weight"), Tensor::new(vec![c], vec![1.0; c]));
+        map.insert(format!("{bn}.bias"), Tensor::new(vec![c], vec![0.0; c]));
+        map.insert(format!("{bn}.running_mean"), Tensor::new(vec![c], vec![0.0; c]));
+        map.insert(format!("{bn}.running_var"), Tensor::new(vec![c], vec![1.0 - snn.bn_eps as f32; c]));
+        let net = Network::new(snn.clone(), map)?;
+        let graph = SynapticGraph::compile(&net)?;
+        let p = graph.pop(&l.name).expect("weighted layers are populations");
+        let opts = RunOptions {
+            threads,
+            record_spikes: false,
+            probe: Some(p),
+        };
+        let res = engine::run(&graph, std::slice::from_ref(frame), EngineKind::Event, opts)?;
+        let stats = res.probe.expect("probe requested");
+        let bias = map[&format!("{w}.bias")].data.clone();
+        let var: Vec<f32> = stats
+            .iter()
+            .map(|s| if s.count > 0 && s.mean_square > 1e-12 { s.mean_square as f32 } else { 1.0 })
+            .collect();
+        map.insert(format!("{bn}.weight"), Tensor::new(vec![c], vec![GAMMA; c]));
+        map.insert(format!("{bn}.bias"), Tensor::new(vec![c], vec![BETA; c]));
+        map.insert(format!("{bn}.running_mean"), Tensor::new(vec![c], bias));
+        map.insert(format!("{bn}.running_var"), Tensor::new(vec![c], var));
+    }
+    Ok(())
+}

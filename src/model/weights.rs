@@ -1,0 +1,172 @@
+//! Checkpoint tensors: reading and writing safetensors files with the tensor
+//! names of the authors' PyTorch state_dict, and the list of tensors a model
+//! file expects.
+//!
+//! Shape contract: conv weights in PyTorch layout (see `ops`), biases and
+//! BatchNorm vectors `(c_out)`, `num_batches_tracked` a scalar (optional).
+//! f32, f16, bf16 and f64 tensors load (converted to f32); integer tensors are
+//! accepted only for `num_batches_tracked`.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use safetensors::{Dtype, SafeTensors};
+
+use super::topology::{OpName, Topology};
+use crate::error::{Error, Result};
+use crate::ops;
+
+/// A named f32 tensor.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Tensor {
+    pub shape: Vec<usize>,
+    pub data: Vec<f32>,
+}
+
+impl Tensor {
+    pub fn new(shape: Vec<usize>, data: Vec<f32>) -> Self {
+        debug_assert_eq!(shape.iter().product::<usize>(), data.len());
+        Tensor { shape, data }
+    }
+}
+
+/// All tensors of a checkpoint, by name (sorted, so files are reproducible).
+pub type TensorMap = BTreeMap<String, Tensor>;
+
+/// One tensor a model expects.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Expected {
+    pub name: String,
+    pub shape: Vec<usize>,
+    /// `num_batches_tracked` may be absent.
+    pub optional: bool,
+}
+
+/// The BatchNorm suffixes of a state_dict.
+pub const BN_PARTS: [&str; 4] = ["weight", "bias", "running_mean", "running_var"];
+
+/// Every tensor the model file names, with its PyTorch shape.
+pub fn expected_tensors(t: &Topology) -> Vec<Expected> {
+    let mut out = Vec::new();
+    for l in &t.nodes[1..] {
+        let (Some(k), Some(w)) = (l.kernel, &l.weight) else {
+            continue;
+        };
+        let shape = match l.op {
+            OpName::Conv3d | OpName::ToBev => ops::conv3d::torch_weight_shape(l.in_channels, l.out_channels, k.size),
+            OpName::ConvTranspose2d => ops::conv_transpose2d::torch_weight_shape(l.in_channels, l.out_channels, k.size),
+            OpName::Conv2d => ops::conv2d::torch_weight_shape(l.in_channels, l.out_channels, k.size),
+            OpName::Concat => unreachable!("concat has no kernel"),
+        };
+        let req = |name: String, shape: Vec<usize>| Expected {
+            name,
+            shape,
+            optional: false,
+        };
+        out.push(req(format!("{w}.weight"), shape));
+        out.push(req(format!("{w}.bias"), vec![l.out_channels]));
+        if let Some(b) = &l.bn {
+            for p in BN_PARTS {
+                out.push(req(format!("{b}.{p}"), vec![l.out_channels]));
+            }
+            out.push(Expected {
+                name: format!("{b}.num_batches_tracked"),
+                shape: vec![],
+                optional: true,
+            });
+        }
+    }
+    out
+}
+
+/// Reads a safetensors file and checks it against the model: a missing,
+/// extra or mis-shaped tensor is an error naming it.
+pub fn load(path: &Path, t: &Topology) -> Result<TensorMap> {
+    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    let st = SafeTensors::deserialize(&bytes)
+        .map_err(|e| Error::format(path, format!("not a safetensors file: {e}")))?;
+    let mut map = TensorMap::new();
+    let expected = expected_tensors(t);
+    for (name, view) in st.tensors() {
+        let Some(exp) = expected.iter().find(|e| e.name == name) else {
+            return Err(Error::Tensor {
+                name,
+                msg: format!("in {} is not used by model {} (unexpected tensor)", path.display(), t.name),
+            });
+        };
+        if exp.optional {
+            continue; // num_batches_tracked: informational only.
+        }
+        let shape = view.shape().to_vec();
+        if shape != exp.shape {
+            return Err(Error::Tensor {
+                name,
+                msg: format!("in {} has shape {:?}; model {} expects {:?}", path.display(), shape, t.name, exp.shape),
+            });
+        }
+        let data = to_f32(view.dtype(), view.data()).ok_or_else(|| Error::Tensor {
+            name: name.clone(),
+            msg: format!("in {} has dtype {:?}; expected f32, f16, bf16 or f64", path.display(), view.dtype()),
+        })?;
+        if let Some(i) = data.iter().position(|v| !v.is_finite()) {
+            return Err(Error::Tensor {
+                name,
+                msg: format!("in {} holds a non-finite value at flat index {i}", path.display()),
+            });
+        }
+        map.insert(name, Tensor::new(shape, data));
+    }
+    for e in &expected {
+        if !e.optional && !map.contains_key(&e.name) {
+            return Err(Error::Tensor {
+                name: e.name.clone(),
+                msg: format!("missing from {}; model {} expects shape {:?}", path.display(), t.name, e.shape),
+            });
+        }
+    }
+    Ok(map)
+}
+
+fn to_f32(dtype: Dtype, raw: &[u8]) -> Option<Vec<f32>> {
+    Some(match dtype {
+        Dtype::F32 => raw.chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect(),
+        Dtype::F64 => raw
+            .chunks_exact(8)
+            .map(|b| f64::from_le_bytes(b.try_into().expect("chunk of 8")) as f32)
+            .collect(),
+        Dtype::F16 => raw
+            .chunks_exact(2)
+            .map(|b| half::f16::from_le_bytes([b[0], b[1]]).to_f32())
+            .collect(),
+        Dtype::BF16 => raw
+            .chunks_exact(2)
+            .map(|b| half::bf16::from_le_bytes([b[0], b[1]]).to_f32())
+            .collect(),
+        _ => return None,
+    })
+}
+
+/// Writes tensors as an f32 safetensors file, atomically (temp file, then
+/// rename), with a `num_batches_tracked` (i64, value 0) beside each BatchNorm.
+pub fn save(path: &Path, t: &Topology, map: &TensorMap) -> Result<()> {
+    let mut owned: Vec<(String, Vec<usize>, Dtype, Vec<u8>)> = Vec::new();
+    for (name, ten) in map {
+        let bytes: Vec<u8> = ten.data.iter().flat_map(|v| v.to_le_bytes()).collect();
+        owned.push((name.clone(), ten.shape.clone(), Dtype::F32, bytes));
+    }
+    for e in expected_tensors(t).into_iter().filter(|e| e.optional) {
+        owned.push((e.name, vec![], Dtype::I64, 0i64.to_le_bytes().to_vec()));
+    }
+    let views: Vec<(String, safetensors::tensor::TensorView<'_>)> = owned
+        .iter()
+        .map(|(n, s, d, b)| {
+            let v = safetensors::tensor::TensorView::new(*d, s.clone(), b).map_err(|e| Error::Tensor {
+                name: n.clone(),
+                msg: format!("cannot serialise: {e}"),
+            })?;
+            Ok((n.clone(), v))
+        })
+        .collect::<Result<_>>()?;
+    let bytes = safetensors::serialize(views, None).map_err(|e| Error::format(path, format!("cannot serialise: {e}")))?;
+    crate::io::write_atomic(path, &bytes)
+}

@@ -1,0 +1,213 @@
+//! Geometry shared by every weighted op: grids, kernels and the per-axis
+//! connection tables that the synaptic graph is compiled into.
+//!
+//! Every op is expressed as a (possibly transposed) 3D convolution over a
+//! `Grid` of Z x Y x X sites; 2D ops use Z = 1. Weights are kept in the
+//! delivery layout `[kz][ky][kx][c_in][c_out]`, so that one presynaptic spike
+//! at one kernel offset adds one contiguous row of `c_out` weights.
+
+pub mod concat;
+pub mod conv2d;
+pub mod conv3d;
+pub mod conv_transpose2d;
+pub mod to_bev;
+
+use serde::Serialize;
+
+/// A Z x Y x X grid of sites; site index `(z * Y + y) * X + x` (raster order).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize)]
+pub struct Grid {
+    pub z: usize,
+    pub y: usize,
+    pub x: usize,
+}
+
+impl Grid {
+    pub fn new(z: usize, y: usize, x: usize) -> Self {
+        Grid { z, y, x }
+    }
+    pub fn sites(&self) -> usize {
+        self.z * self.y * self.x
+    }
+    pub fn dims(&self) -> [usize; 3] {
+        [self.z, self.y, self.x]
+    }
+    /// The (z, y, x) coordinates of a site index.
+    #[inline]
+    pub fn coords(&self, site: usize) -> [usize; 3] {
+        let x = site % self.x;
+        let r = site / self.x;
+        [r / self.y, r % self.y, x]
+    }
+    #[inline]
+    pub fn site(&self, z: usize, y: usize, x: usize) -> usize {
+        (z * self.y + y) * self.x + x
+    }
+}
+
+impl std::fmt::Display for Grid {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{}x{}x{}", self.z, self.y, self.x)
+    }
+}
+
+/// Kernel geometry of a (transposed) convolution, per axis (z, y, x).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+pub struct Kernel {
+    pub size: [usize; 3],
+    pub stride: [usize; 3],
+    pub pad: [usize; 3],
+    /// ConvTranspose semantics: output `o = i * stride - pad + k`.
+    /// Otherwise convolution: input `i = o * stride - pad + k`.
+    pub transposed: bool,
+}
+
+impl Kernel {
+    /// Kernel offsets in one position: `kz * ky * kx`.
+    pub fn volume(&self) -> usize {
+        self.size.iter().product()
+    }
+
+    /// Output length along `axis` for an input of length `n`, PyTorch rules.
+    pub fn out_len(&self, axis: usize, n: usize) -> Option<usize> {
+        let (k, s, p) = (self.size[axis], self.stride[axis], self.pad[axis]);
+        if s == 0 || k == 0 || n == 0 {
+            return None;
+        }
+        if self.transposed {
+            ((n - 1) * s + k).checked_sub(2 * p).filter(|&o| o > 0)
+        } else {
+            (n + 2 * p).checked_sub(k).map(|v| v / s + 1)
+        }
+    }
+
+    /// Output grid for an input grid, or `None` when the geometry is impossible.
+    pub fn out_grid(&self, g: Grid) -> Option<Grid> {
+        Some(Grid::new(
+            self.out_len(0, g.z)?,
+            self.out_len(1, g.y)?,
+            self.out_len(2, g.x)?,
+        ))
+    }
+
+    /// Every in-range (input, output, kernel index) triple along one axis,
+    /// padding excluded.
+    fn axis_links(&self, axis: usize, n_in: usize, n_out: usize) -> Vec<(u32, u32, u32)> {
+        let (k, s, p) = (
+            self.size[axis] as i64,
+            self.stride[axis] as i64,
+            self.pad[axis] as i64,
+        );
+        let mut links = Vec::new();
+        for o in 0..n_out as i64 {
+            for kk in 0..k {
+                let i = if self.transposed {
+                    // o = i * s - p + kk
+                    let num = o + p - kk;
+                    if num < 0 || num % s != 0 {
+                        continue;
+                    }
+                    num / s
+                } else {
+                    o * s - p + kk
+                };
+                if i >= 0 && i < n_in as i64 {
+                    links.push((i as u32, o as u32, kk as u32));
+                }
+            }
+        }
+        links
+    }
+
+    /// The forward (presynaptic -> postsynaptic) and inverse tables of one axis.
+    pub fn axis_tables(&self, axis: usize, n_in: usize, n_out: usize) -> (AxisTable, AxisTable) {
+        let links = self.axis_links(axis, n_in, n_out);
+        let fwd = AxisTable::build(n_in, links.iter().map(|&(i, o, k)| (i, o, k)));
+        let inv = AxisTable::build(n_out, links.iter().map(|&(i, o, k)| (o, i, k)));
+        (fwd, inv)
+    }
+}
+
+/// For each coordinate `a` along one axis, the list of `(b, kernel index)`
+/// it connects to, sorted by `b` ascending. Forward tables map a presynaptic
+/// coordinate to postsynaptic ones; inverse tables the other way round.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct AxisTable {
+    start: Vec<u32>,
+    entries: Vec<(u32, u32)>,
+}
+
+impl AxisTable {
+    fn build(n: usize, links: impl Iterator<Item = (u32, u32, u32)>) -> Self {
+        let mut rows: Vec<Vec<(u32, u32)>> = vec![Vec::new(); n];
+        for (a, b, k) in links {
+            rows[a as usize].push((b, k));
+        }
+        let mut start = Vec::with_capacity(n + 1);
+        let mut entries = Vec::new();
+        start.push(0);
+        for mut r in rows {
+            r.sort_unstable();
+            entries.extend(r);
+            start.push(entries.len() as u32);
+        }
+        AxisTable { start, entries }
+    }
+
+    /// Connections of coordinate `a`, sorted by the other coordinate.
+    #[inline]
+    pub fn of(&self, a: usize) -> &[(u32, u32)] {
+        &self.entries[self.start[a] as usize..self.start[a + 1] as usize]
+    }
+
+    /// Number of coordinates the table covers.
+    pub fn len(&self) -> usize {
+        self.start.len() - 1
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// Total links along this axis.
+    pub fn links(&self) -> usize {
+        self.entries.len()
+    }
+
+    /// Largest number of links of one coordinate.
+    pub fn max_links(&self) -> usize {
+        (0..self.len()).map(|a| self.of(a).len()).max().unwrap_or(0)
+    }
+
+    /// Bytes held by the table.
+    pub fn bytes(&self) -> usize {
+        self.start.len() * 4 + self.entries.len() * 8
+    }
+}
+
+/// Reorders a PyTorch weight tensor into the delivery layout
+/// `[kz][ky][kx][c_in][c_out]`. `index(co, ci, kz, ky, kx)` gives the flat
+/// PyTorch offset of one weight.
+pub fn to_delivery_layout(
+    torch: &[f32],
+    c_in: usize,
+    c_out: usize,
+    kernel: [usize; 3],
+    index: impl Fn(usize, usize, usize, usize, usize) -> usize,
+) -> Vec<f32> {
+    let [kz, ky, kx] = kernel;
+    let mut out = vec![0.0f32; kz * ky * kx * c_in * c_out];
+    for z in 0..kz {
+        for y in 0..ky {
+            for x in 0..kx {
+                let k = (z * ky + y) * kx + x;
+                for ci in 0..c_in {
+                    for co in 0..c_out {
+                        out[(k * c_in + ci) * c_out + co] = torch[index(co, ci, z, y, x)];
+                    }
+                }
+            }
+        }
+    }
+    out
+}
