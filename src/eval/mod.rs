@@ -1,8 +1,12 @@
-//! K-Radar evaluation: AP_3D and AP_BEV, KITTI-style text rows and reports.
+//! K-Radar evaluation: AP_3D and AP_BEV, KITTI-style text rows, split
+//! readers, the simulator run over a split, and reports.
 
 pub mod ap;
 pub mod atomic;
 pub mod kitti_rows;
+pub mod report;
+pub mod runner;
+pub mod split;
 
 pub use ap::{
     evaluate, ApEntry, ApTable, EvalConfig, IouConvention, Matching, Metric, RecallPoints,

@@ -1,0 +1,100 @@
+//! The printed AP table and the JSON report of an evaluation.
+//!
+//! Shape contract: the table has one row per (class, metric) and one column
+//! per IoU threshold, AP in percent with two decimals (`-` when the class
+//! has no ground truth). The JSON report is `EvalReport` serialised.
+
+use std::fmt::Write as _;
+use std::path::Path;
+
+use serde::Serialize;
+
+use crate::error::{Error, Result};
+use crate::eval::ap::ApTable;
+use crate::eval::atomic::write_atomic;
+
+/// Energy and op totals of a simulated split (mode B).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct EnergySummary {
+    /// Frames the totals cover.
+    pub frames: usize,
+    /// Op counts summed over frames, by op key.
+    pub ops_total: std::collections::BTreeMap<String, u64>,
+    /// Joules summed over frames.
+    pub joules_total: f64,
+    /// `joules_total / frames`.
+    pub joules_per_frame: f64,
+}
+
+/// Everything `spikingrtnh eval` reports.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct EvalReport {
+    pub table: ApTable,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub energy: Option<EnergySummary>,
+}
+
+/// The AP table as text.
+pub fn format_table(t: &ApTable) -> String {
+    let mut s = String::new();
+    let _ = writeln!(
+        s,
+        "AP ({:?} recall points, {:?} matching, {:?} IoU), {} frames",
+        t.config.recall, t.config.matching, t.config.convention, t.frames
+    );
+    let _ = write!(s, "{:<14} {:<4} {:>6} {:>6}", "class", "kind", "gt", "det");
+    for iou in &t.config.iou_thresholds {
+        let _ = write!(s, " {:>8}", format!("@{iou}"));
+    }
+    s.push('\n');
+    for &class in &t.config.classes {
+        for &metric in &t.config.metrics {
+            let row: Vec<_> = t
+                .entries
+                .iter()
+                .filter(|e| e.class == class && e.metric == metric)
+                .collect();
+            let (gt, det) = row.first().map_or((0, 0), |e| (e.num_gt, e.num_det));
+            let _ = write!(
+                s,
+                "{:<14} {:<4} {:>6} {:>6}",
+                class.kradar_name(),
+                metric.label(),
+                gt,
+                det
+            );
+            for e in row {
+                let v = e.ap.map_or("-".to_string(), |a| format!("{a:.2}"));
+                let _ = write!(s, " {v:>8}");
+            }
+            s.push('\n');
+        }
+    }
+    s
+}
+
+/// The energy totals as text.
+pub fn format_energy(e: &EnergySummary) -> String {
+    let mut s = String::new();
+    let _ = writeln!(
+        s,
+        "energy: {:.6} J total over {} frames, {:.6} J/frame",
+        e.joules_total, e.frames, e.joules_per_frame
+    );
+    for (k, v) in &e.ops_total {
+        let per = if e.frames > 0 {
+            *v as f64 / e.frames as f64
+        } else {
+            0.0
+        };
+        let _ = writeln!(s, "  {k:<24} {v:>18} total {per:>18.1} /frame");
+    }
+    s
+}
+
+/// Writes any serialisable value as pretty JSON, atomically.
+pub fn write_json<T: Serialize>(path: &Path, value: &T) -> Result<()> {
+    let text = serde_json::to_string_pretty(value)
+        .map_err(|e| Error::format(path, format!("cannot serialise: {e}")))?;
+    write_atomic(path, text.as_bytes())
+}

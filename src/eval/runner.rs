@@ -1,0 +1,238 @@
+//! Mode B of `spikingrtnh eval`: run the simulator on every frame of a
+//! split, decode the head, write per-frame predictions, resume interrupted
+//! runs.
+//!
+//! Shape contract: frame `{seq},{name}` (name ends in `.txt`) writes
+//! `{out}/pred/{seq}/{name}` (KITTI prediction rows of the detections with
+//! score > the head's `eval_score_threshold`, the dummy row if none) and then
+//! `{out}/pred/{seq}/{stem}.json` (a `FrameResult`: every post-NMS
+//! detection, the op counts and joules). The JSON is written last, so its
+//! presence marks a finished frame; a rerun with the same settings reuses
+//! it. Frames run in parallel (`jobs` workers, one engine thread each) and
+//! the results, kept in split order, are identical to a serial run.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::Mutex;
+
+use serde::{Deserialize, Serialize};
+
+use crate::data::layout::FrameRef;
+use crate::data::points::read_points;
+use crate::detect::{above_score, Detection, HeadDecoder};
+use crate::engine::EngineKind;
+use crate::error::{Error, Result};
+use crate::eval::kitti_rows::write_predictions;
+use crate::eval::report::{write_json, EnergySummary};
+use crate::ledger::energy::CostTable;
+use crate::pipeline::{FrameOptions, Plan};
+
+/// The settings a stored frame result was made with; a resumed run reuses a
+/// frame only when they match.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RunSettings {
+    pub model: String,
+    pub weights: String,
+    pub steps: usize,
+    pub ratio: Option<f64>,
+    pub engine: String,
+    pub ann: bool,
+}
+
+/// One frame's stored result.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FrameResult {
+    pub seq: String,
+    pub name: String,
+    pub settings: RunSettings,
+    /// Every detection after NMS, by descending score.
+    pub detections: Vec<Detection>,
+    /// The threshold the evaluation applies (`score > threshold`).
+    pub eval_score_threshold: f64,
+    /// Op counts of the run, summed over layers and steps, by op key.
+    pub ops: BTreeMap<String, u64>,
+    /// Joules of those ops under the cost table.
+    pub joules: f64,
+}
+
+impl FrameResult {
+    /// The detections the evaluation scores.
+    pub fn eval_detections(&self) -> Vec<Detection> {
+        above_score(&self.detections, self.eval_score_threshold)
+    }
+}
+
+/// The engine's name as stored in `RunSettings`.
+pub fn engine_name(e: EngineKind) -> &'static str {
+    match e {
+        EngineKind::Event => "event",
+        EngineKind::Dense => "dense",
+    }
+}
+
+/// A split run's fixed parts.
+pub struct SplitRunner<'a> {
+    pub plan: &'a Plan,
+    pub decoder: &'a HeadDecoder,
+    pub opts: FrameOptions,
+    pub costs: CostTable,
+    pub settings: RunSettings,
+    /// Results go under `{out_dir}/pred`.
+    pub out_dir: PathBuf,
+    /// Frames run at once (at least 1).
+    pub jobs: usize,
+}
+
+/// Whether a frame was computed or taken from an earlier run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum FrameSource {
+    Computed,
+    Resumed,
+}
+
+fn stem(name: &str) -> &str {
+    name.strip_suffix(".txt").unwrap_or(name)
+}
+
+impl SplitRunner<'_> {
+    /// The prediction rows file of a frame.
+    pub fn rows_path(&self, seq: &str, name: &str) -> PathBuf {
+        self.out_dir.join("pred").join(seq).join(name)
+    }
+
+    /// The JSON result file of a frame.
+    pub fn json_path(&self, seq: &str, name: &str) -> PathBuf {
+        self.out_dir
+            .join("pred")
+            .join(seq)
+            .join(format!("{}.json", stem(name)))
+    }
+
+    fn load_done(&self, f: &FrameRef) -> Option<FrameResult> {
+        let text = std::fs::read_to_string(self.json_path(&f.seq, &f.name)).ok()?;
+        let r: FrameResult = serde_json::from_str(&text).ok()?;
+        (r.seq == f.seq && r.name == f.name && r.settings == self.settings).then_some(r)
+    }
+
+    /// Runs (or resumes) one frame and writes its files.
+    pub fn frame(&self, f: &FrameRef) -> Result<(FrameResult, FrameSource)> {
+        let rows = self.rows_path(&f.seq, &f.name);
+        if let Some(r) = self.load_done(f) {
+            if !rows.exists() {
+                write_predictions(&rows, &r.eval_detections())?;
+            }
+            return Ok((r, FrameSource::Resumed));
+        }
+        let points = read_points(&f.points_path)?;
+        let at = format!("{},{}", f.seq, f.name);
+        let run = self.plan.run_points(&points, &self.opts, &at)?;
+        let detections = self.decoder.decode(&run.head)?;
+        let total = run.ledger.total();
+        let ops = match serde_json::to_value(total) {
+            Ok(serde_json::Value::Object(m)) => m
+                .into_iter()
+                .filter_map(|(k, v)| v.as_u64().map(|n| (k, n)))
+                .collect(),
+            _ => BTreeMap::new(),
+        };
+        let r = FrameResult {
+            seq: f.seq.clone(),
+            name: f.name.clone(),
+            settings: self.settings.clone(),
+            detections,
+            eval_score_threshold: self.decoder.spec().eval_score_threshold,
+            ops,
+            joules: self.costs.joules(&total),
+        };
+        write_predictions(&rows, &r.eval_detections())?;
+        write_json(&self.json_path(&f.seq, &f.name), &r)?;
+        Ok((r, FrameSource::Computed))
+    }
+
+    /// Runs every frame, `jobs` at a time; `on_done` is called once per
+    /// finished frame. Results are in frame order. On an error the remaining
+    /// frames are not started and the error of the earliest failed frame is
+    /// returned.
+    pub fn run(
+        &self,
+        frames: &[FrameRef],
+        on_done: &(dyn Fn(FrameSource) + Sync),
+    ) -> Result<Vec<FrameResult>> {
+        let jobs = self.jobs.max(1).min(frames.len().max(1));
+        let next = AtomicUsize::new(0);
+        let failed = AtomicBool::new(false);
+        let slots: Vec<Mutex<Option<Result<FrameResult>>>> =
+            frames.iter().map(|_| Mutex::new(None)).collect();
+        std::thread::scope(|s| {
+            for _ in 0..jobs {
+                s.spawn(|| loop {
+                    if failed.load(Ordering::Relaxed) {
+                        break;
+                    }
+                    let i = next.fetch_add(1, Ordering::Relaxed);
+                    if i >= frames.len() {
+                        break;
+                    }
+                    let r = self.frame(&frames[i]);
+                    match &r {
+                        Ok((_, src)) => on_done(*src),
+                        Err(_) => failed.store(true, Ordering::Relaxed),
+                    }
+                    if let Ok(mut slot) = slots[i].lock() {
+                        *slot = Some(r.map(|(fr, _)| fr));
+                    }
+                });
+            }
+        });
+        let mut out = Vec::with_capacity(frames.len());
+        for (i, slot) in slots.into_iter().enumerate() {
+            let v = slot.into_inner().map_err(|_| Error::Input {
+                at: format!("frame {},{}", frames[i].seq, frames[i].name),
+                msg: "a worker panicked".to_string(),
+            })?;
+            match v {
+                Some(Ok(r)) => out.push(r),
+                Some(Err(e)) => return Err(e),
+                // Not started because an earlier frame failed; that error
+                // comes first in frame order or was already returned.
+                None => continue,
+            }
+        }
+        if out.len() != frames.len() {
+            return Err(Error::Input {
+                at: "eval".to_string(),
+                msg: "a frame did not finish".to_string(),
+            });
+        }
+        Ok(out)
+    }
+}
+
+/// Sums the op counts and joules of frame results.
+pub fn energy_summary(results: &[FrameResult]) -> EnergySummary {
+    let mut ops_total: BTreeMap<String, u64> = BTreeMap::new();
+    let mut joules_total = 0.0;
+    for r in results {
+        for (k, v) in &r.ops {
+            *ops_total.entry(k.clone()).or_default() += v;
+        }
+        joules_total += r.joules;
+    }
+    let frames = results.len();
+    EnergySummary {
+        frames,
+        ops_total,
+        joules_total,
+        joules_per_frame: if frames > 0 {
+            joules_total / frames as f64
+        } else {
+            0.0
+        },
+    }
+}
+
+/// The directory the per-frame files of a run live in.
+pub fn pred_dir(out_dir: &Path) -> PathBuf {
+    out_dir.join("pred")
+}
