@@ -354,3 +354,210 @@ fn row_errors_name_file_and_line() {
         Err(Error::Io { .. })
     ));
 }
+
+mod split_runs {
+    use super::{car, det};
+    use spikingrtnh::boxes::Box3d;
+    use spikingrtnh::data::calib::{write_calib, Calib};
+    use spikingrtnh::data::labels::{write_labels_v2_0, LabelHeader};
+    use spikingrtnh::data::layout::{load_split, write_split, Layout, SplitEntry};
+    use spikingrtnh::data::points::{write_points, Points};
+    use spikingrtnh::data::roi::Roi;
+    use spikingrtnh::detect::HeadDecoder;
+    use spikingrtnh::eval::kitti_rows::write_predictions;
+    use spikingrtnh::eval::runner::{energy_summary, FrameSource, RunSettings, SplitRunner};
+    use spikingrtnh::eval::split::{ground_truth, read_split_predictions};
+    use spikingrtnh::eval::{evaluate, EvalConfig, Metric};
+    use spikingrtnh::ledger::energy::CostTable;
+    use spikingrtnh::model::init::random_tensors;
+    use spikingrtnh::model::topology::Topology;
+    use spikingrtnh::pipeline::{FrameOptions, Plan};
+    use std::path::Path;
+    use std::sync::atomic::{AtomicUsize, Ordering};
+
+    /// Three frames of sequence 1, labels in the LiDAR frame with the
+    /// identity-xy calibration (radar z = label z + 0.7).
+    fn write_dataset(root: &Path) -> Vec<Vec<Box3d>> {
+        let layout = Layout::synth(root);
+        write_calib(&layout.calib_path("1"), &Calib::new(0.0, 0.0)).unwrap();
+        let mut entries = Vec::new();
+        let mut all = Vec::new();
+        for f in 0..3usize {
+            let boxes = vec![car(10.0 + 5.0 * f as f64, 1.0), car(30.0, -4.0 + f as f64)];
+            let name = format!("{:05}.txt", f + 1);
+            let header = LabelHeader {
+                rdr_idx: format!("{:05}", f + 1),
+                other_idx: vec!["1".into(), "1".into(), "1".into(), "1".into()],
+                timestamp: None,
+                old_style: false,
+            };
+            write_labels_v2_0(&layout.label_path("1", &name), &header, &boxes).unwrap();
+            // A few points on each car, power 1.
+            let mut data = Vec::new();
+            for b in &boxes {
+                for k in 0..5 {
+                    data.extend_from_slice(&[
+                        (b.x + 0.3 * k as f64) as f32,
+                        b.y as f32,
+                        (b.z + 0.7) as f32,
+                        1.0,
+                    ]);
+                }
+            }
+            write_points(
+                &layout.points_path("1", &header.rdr_idx),
+                &Points { cols: 4, data },
+            )
+            .unwrap();
+            entries.push(SplitEntry {
+                seq: "1".into(),
+                name,
+            });
+            all.push(boxes.iter().map(|b| Box3d { z: b.z + 0.7, ..*b }).collect());
+        }
+        write_split(&layout.split_path("test"), &entries).unwrap();
+        all
+    }
+
+    #[test]
+    fn mode_a_reads_predictions_per_frame() {
+        let dir = tempfile::tempdir().unwrap();
+        let radar_boxes = write_dataset(dir.path());
+        let frames = load_split(&Layout::synth(dir.path()), "test", &Roi::WIDE).unwrap();
+        assert_eq!(ground_truth(&frames), radar_boxes);
+        let pdir = dir.path().join("preds");
+        // Frame 1 perfect, frame 2 only its first car, frame 3 nothing.
+        for (i, f) in frames.iter().enumerate() {
+            let d: Vec<_> = radar_boxes[i]
+                .iter()
+                .take(2 - i.min(2))
+                .map(|b| det(*b, 0.9))
+                .collect();
+            write_predictions(&pdir.join(&f.seq).join(&f.name), &d).unwrap();
+        }
+        let dt = read_split_predictions(&pdir, &frames, None).unwrap();
+        assert_eq!(dt.iter().map(Vec::len).collect::<Vec<_>>(), vec![2, 1, 0]);
+        // min_score is strict.
+        let none = read_split_predictions(&pdir, &frames, Some(0.9)).unwrap();
+        assert!(none.iter().all(Vec::is_empty));
+        let t = evaluate(&ground_truth(&frames), &dt, &EvalConfig::default()).unwrap();
+        let e = t
+            .entries
+            .iter()
+            .find(|e| e.metric == Metric::Bev && e.iou == 0.7)
+            .unwrap();
+        assert_eq!((e.num_gt, e.num_det), (6, 3));
+        // A missing prediction file is an error naming it.
+        std::fs::remove_file(pdir.join("1").join("00002.txt")).unwrap();
+        let err = read_split_predictions(&pdir, &frames, None).unwrap_err();
+        assert!(err.to_string().contains("00002.txt"), "{err}");
+    }
+
+    #[test]
+    fn mode_b_parallel_equals_serial_and_resumes() {
+        let dir = tempfile::tempdir().unwrap();
+        write_dataset(dir.path());
+        let model = Path::new(env!("CARGO_MANIFEST_DIR")).join("models/spikingrtnh-tiny.toml");
+        let topo = Topology::from_file(&model).unwrap();
+        let tensors = random_tensors(&topo, 3);
+        let plan = Plan::from_tensors(topo, &tensors).unwrap();
+        let g = plan.topology.geometry.clone();
+        let (ny, nx) = plan.topology.head_grid().unwrap();
+        let roi6 = [
+            g.roi[0][0],
+            g.roi[1][0],
+            g.roi[2][0],
+            g.roi[0][1],
+            g.roi[1][1],
+            g.roi[2][1],
+        ];
+        // Random weights score about sigmoid(-log 99) = 0.01: lower the
+        // thresholds so that detections exist.
+        let mut spec = plan.topology.head.clone();
+        spec.score_threshold = 0.0;
+        spec.eval_score_threshold = 0.0;
+        spec.nms_post = 20;
+        let decoder = HeadDecoder::new(&spec, ny, nx, roi6).unwrap();
+        assert_eq!(decoder.anchors().anchors.len(), ny * nx * 4);
+        let roi = Roi {
+            x: g.roi[0],
+            y: g.roi[1],
+            z: g.roi[2],
+            voxel: g.voxel_size,
+        };
+        let frames = load_split(&Layout::synth(dir.path()), "test", &roi).unwrap();
+        assert_eq!(frames.len(), 3);
+        let runner = |out: &Path, jobs: usize| SplitRunner {
+            plan: &plan,
+            decoder: &decoder,
+            opts: FrameOptions::default(),
+            costs: CostTable::default(),
+            settings: RunSettings {
+                model: "tiny".into(),
+                weights: "random-3".into(),
+                steps: 1,
+                ratio: None,
+                engine: "event".into(),
+                ann: false,
+            },
+            out_dir: out.to_path_buf(),
+            jobs,
+        };
+        let (out1, out2) = (dir.path().join("o1"), dir.path().join("o2"));
+        let done = AtomicUsize::new(0);
+        let serial = runner(&out1, 1)
+            .run(&frames, &|_| {
+                done.fetch_add(1, Ordering::Relaxed);
+            })
+            .unwrap();
+        assert_eq!(done.load(Ordering::Relaxed), 3);
+        let parallel = runner(&out2, 3).run(&frames, &|_| {}).unwrap();
+        assert_eq!(serial, parallel);
+        assert!(serial
+            .iter()
+            .all(|r| !r.detections.is_empty() && r.detections.len() <= 20));
+        assert!(serial.iter().all(|r| r.joules > 0.0));
+        for f in &frames {
+            let a = std::fs::read(out1.join("pred").join(&f.seq).join(&f.name)).unwrap();
+            let b = std::fs::read(out2.join("pred").join(&f.seq).join(&f.name)).unwrap();
+            assert_eq!(a, b);
+        }
+        // The rows files are what mode A reads back.
+        let back = read_split_predictions(&out1.join("pred"), &frames, None).unwrap();
+        let want: Vec<_> = serial.iter().map(|r| r.eval_detections()).collect();
+        assert_eq!(back, want);
+        // A rerun resumes every frame, even with a rows file deleted.
+        std::fs::remove_file(out1.join("pred").join("1").join("00002.txt")).unwrap();
+        let resumed = AtomicUsize::new(0);
+        let again = runner(&out1, 2)
+            .run(&frames, &|s| {
+                if s == FrameSource::Resumed {
+                    resumed.fetch_add(1, Ordering::Relaxed);
+                }
+            })
+            .unwrap();
+        assert_eq!(resumed.load(Ordering::Relaxed), 3);
+        assert_eq!(again, serial);
+        // The rewritten rows file equals the one written by the first run.
+        assert_eq!(
+            std::fs::read(out1.join("pred").join("1").join("00002.txt")).unwrap(),
+            std::fs::read(out2.join("pred").join("1").join("00002.txt")).unwrap()
+        );
+        // Other settings do not reuse the stored frames.
+        let mut other = runner(&out1, 1);
+        other.settings.steps = 2;
+        other.opts.steps = 2;
+        let recomputed = AtomicUsize::new(0);
+        other
+            .run(&frames, &|s| {
+                if s == FrameSource::Computed {
+                    recomputed.fetch_add(1, Ordering::Relaxed);
+                }
+            })
+            .unwrap();
+        assert_eq!(recomputed.load(Ordering::Relaxed), 3);
+        let e = energy_summary(&serial);
+        assert_eq!(e.frames, 3);
+        assert!((e.joules_total - serial.iter().map(|r| r.joules).sum::<f64>()).abs() < 1e-15);
+    }
+}
