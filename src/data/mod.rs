@@ -12,3 +12,11 @@ pub mod points;
 pub mod roi;
 
 pub use points::{read_points, write_points, Points};
+pub mod preprocess;
+pub mod radar;
+pub mod scene;
+pub mod synth;
+pub mod weather;
+
+pub use synth::{generate_frame, SynthConfig, SynthFrame};
+pub use weather::{Weather, WeatherChoice};

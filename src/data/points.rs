@@ -33,11 +33,8 @@ impl Points {
 
     /// Number of points.
     pub fn len(&self) -> usize {
-        if self.cols == 0 {
-            0
-        } else {
-            self.data.len() / self.cols
-        }
+        // A zero-column cloud (never valid on disk) counts as empty.
+        self.data.len().checked_div(self.cols).unwrap_or(0)
     }
 
     /// True when the cloud holds no point.
