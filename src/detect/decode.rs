@@ -145,14 +145,13 @@ impl HeadDecoder {
 
         let mut boxes = Vec::new();
         let mut scores = Vec::new();
-        let mut labels = Vec::new();
         for (i, anchor) in self.anchors.anchors.iter().enumerate() {
             let logits = &cls.data[i * k..(i + 1) * k];
             let Some(label) = argmax(logits) else {
                 continue;
             };
             let score = sigmoid(f64::from(logits[label]));
-            if !(score >= self.spec.score_threshold) {
+            if score.is_nan() || score < self.spec.score_threshold {
                 continue;
             }
             let mut code = [0.0; CODE_SIZE];
@@ -179,7 +178,6 @@ impl HeadDecoder {
             if finite {
                 boxes.push(b);
                 scores.push(score);
-                labels.push(label);
             }
         }
         let cfg = NmsConfig {

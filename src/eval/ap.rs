@@ -46,6 +46,7 @@ impl RecallPoints {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
 pub enum Metric {
     /// Rotated BEV IoU.
+    #[serde(rename = "bev")]
     Bev,
     /// 3D IoU (BEV intersection x height overlap).
     #[serde(rename = "3d")]
@@ -183,7 +184,8 @@ fn match_frame(
                         continue;
                     }
                     let ov = f.iou[d][g];
-                    if !(ov > min_overlap) {
+                    // NaN overlaps never match.
+                    if ov.is_nan() || ov <= min_overlap {
                         continue;
                     }
                     if thresh.is_none() {
@@ -214,9 +216,9 @@ fn match_frame(
             for d in order {
                 let mut best: Option<usize> = None;
                 let mut best_ov = min_overlap;
-                for g in 0..f.num_gt {
-                    if !taken[g] && f.iou[d][g] > best_ov {
-                        best_ov = f.iou[d][g];
+                for (g, &ov) in f.iou[d].iter().enumerate() {
+                    if !taken[g] && ov > best_ov {
+                        best_ov = ov;
                         best = Some(g);
                     }
                 }

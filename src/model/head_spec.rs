@@ -45,6 +45,8 @@ fn default_nms_post() -> usize {
 fn default_eval_score() -> f64 {
     0.3
 }
+// 0.78539 is the authors' config value (DIR_OFFSET), kept as written.
+#[allow(clippy::approx_constant)]
 fn default_dir_offset() -> f64 {
     0.78539
 }
