@@ -78,7 +78,7 @@ pub fn format_energy(e: &EnergySummary) -> String {
     let mut s = String::new();
     let _ = writeln!(
         s,
-        "energy: {:.6} J total over {} frames, {:.6} J/frame",
+        "energy: {:.6e} J total over {} frames, {:.6e} J/frame",
         e.joules_total, e.frames, e.joules_per_frame
     );
     for (k, v) in &e.ops_total {
