@@ -17,6 +17,7 @@ pub mod radar;
 pub mod scene;
 pub mod synth;
 pub mod weather;
+pub mod writer;
 
 pub use synth::{generate_frame, SynthConfig, SynthFrame};
 pub use weather::{Weather, WeatherChoice};

@@ -142,7 +142,8 @@ impl Pattern {
     }
 }
 
-/// Simulates the polar cube of `scene` for range bins `0..range_bins_used`.
+/// Simulates the polar cube of `scene` for range bins `0..range_bins_used`;
+/// `rng` draws the noise power, `doppler_rng` the noise Doppler.
 // The loop indices address the cube as well as the 1-D patterns.
 #[allow(clippy::needless_range_loop)]
 pub fn measure(
@@ -152,6 +153,7 @@ pub fn measure(
     doppler: bool,
     range_bins_used: usize,
     rng: &mut ChaCha8Rng,
+    doppler_rng: &mut ChaCha8Rng,
 ) -> PolarCube {
     let (nr, na, ne) = (
         range_bins_used.min(cfg.range_bins),
@@ -323,7 +325,8 @@ pub fn measure(
                     let u: f32 = rng.gen();
                     let v = -mean * (1.0 - u).ln();
                     *p += v;
-                    let dop: f32 = rng.gen_range(-1.0..1.0) * cfg.doppler_max as f32;
+                    // A separate generator keeps the power identical with or without Doppler.
+                    let dop: f32 = doppler_rng.gen_range(-1.0..1.0) * cfg.doppler_max as f32;
                     *dv += v * dop;
                 }
             }

@@ -128,6 +128,7 @@ pub fn generate_cube(cfg: &SynthConfig, frame_index: u64) -> SynthCube {
     let mut obj_rng = frame_rng(cfg.seed, frame_index, 0);
     let mut clutter_rng = frame_rng(cfg.seed, frame_index, 1);
     let mut noise_rng = frame_rng(cfg.seed, frame_index, 2);
+    let mut doppler_rng = frame_rng(cfg.seed, frame_index, 4);
     let scene = build_scene(&cfg.scene, weather, &mut obj_rng, &mut clutter_rng);
     let resampler = Resampler::shared(&cfg.radar, &cfg.roi);
     let cube = measure(
@@ -137,6 +138,7 @@ pub fn generate_cube(cfg: &SynthConfig, frame_index: u64) -> SynthCube {
         cfg.doppler,
         resampler.range_bins_used,
         &mut noise_rng,
+        &mut doppler_rng,
     );
     let (power, doppler) = resampler.resample(&cube);
     SynthCube {

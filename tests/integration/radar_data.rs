@@ -139,3 +139,263 @@ fn bad_points_files_are_errors() {
     };
     assert!(write_points(&dir.path().join("w.npy"), &p).is_err());
 }
+
+// ---------------------------------------------------------------------------
+// The synthetic generator.
+
+use spikingrtnh::boxes::Box3d;
+use spikingrtnh::data::layout::{load_split, Layout};
+use spikingrtnh::data::preprocess::quantile;
+use spikingrtnh::data::roi::Roi;
+use spikingrtnh::data::synth::{
+    frame_from_cube, generate_cube, generate_frame, generate_frames, in_box_fraction,
+    points_in_box, SynthConfig,
+};
+use spikingrtnh::data::weather::{Weather, WeatherChoice};
+use spikingrtnh::data::writer::{write_dataset, DatasetOptions};
+
+const CELLS: usize = 180 * 80 * 24;
+
+fn cfg(seed: u64, weather: Weather) -> SynthConfig {
+    SynthConfig {
+        seed,
+        weather: WeatherChoice::Fixed(weather),
+        ..Default::default()
+    }
+}
+
+#[test]
+fn quantile_interpolates_like_torch() {
+    assert_eq!(quantile(&[4.0, 1.0, 3.0, 2.0], 0.5), 2.5);
+    assert_eq!(quantile(&[4.0, 1.0, 3.0, 2.0], 0.0), 1.0);
+    assert_eq!(quantile(&[4.0, 1.0, 3.0, 2.0], 1.0), 4.0);
+    assert!((quantile(&[0.0, 10.0], 0.99) - 9.9).abs() < 1e-5);
+}
+
+#[test]
+fn frame_shape_matches_sprdr_files() {
+    let c = SynthConfig {
+        doppler: true,
+        ..cfg(11, Weather::Clear)
+    };
+    let f = generate_frame(&c, 0);
+    assert_eq!(f.points.cols, 5);
+    // The cells strictly above the 99th percentile: 1% of the cube.
+    let want = CELLS as f64 * 0.01;
+    assert!(
+        (f.points.len() as f64 - want).abs() <= 2.0,
+        "{}",
+        f.points.len()
+    );
+    let roi = Roi::WIDE;
+    let mut doppler_nonzero = 0;
+    for r in f.points.rows() {
+        assert!(roi.contains(r[0] as f64, r[1] as f64, r[2] as f64), "{r:?}");
+        // Cell centres of the 0.4 m grid.
+        for (v, lo) in [(r[0], 0.0f32), (r[1], -16.0), (r[2], -2.0)] {
+            let k = (v - lo) / 0.4 - 0.5;
+            assert!((k - k.round()).abs() < 1e-3, "{v} is not a cell centre");
+        }
+        assert!(r[3] > f.threshold && r[3].is_finite());
+        if r[4] != 0.0 {
+            doppler_nonzero += 1;
+        }
+    }
+    assert!(doppler_nonzero > f.points.len() / 2);
+    // Without Doppler: 4 columns, same cells and powers.
+    let g = generate_frame(&cfg(11, Weather::Clear), 0);
+    assert_eq!(g.points.cols, 4);
+    assert_eq!(g.points.len(), f.points.len());
+    assert_eq!(g.points.row(7), &f.points.row(7)[..4]);
+}
+
+#[test]
+fn deterministic_density_independent_and_parallel_equals_serial() {
+    let c = cfg(5, Weather::Clear);
+    let a = generate_frame(&c, 3);
+    assert_eq!(a, generate_frame(&c, 3));
+    assert_ne!(a.points, generate_frame(&cfg(6, Weather::Clear), 3).points);
+    assert_ne!(a.points, generate_frame(&c, 4).points);
+    // Another density: the same scene, and the 1% cells are a subset of the 10% cells.
+    let dense = generate_frame(&SynthConfig { density: 0.1, ..c }, 3);
+    assert_eq!(dense.objects, a.objects);
+    assert_eq!(dense.boxes, a.boxes);
+    assert!(dense.points.len() > 9 * a.points.len());
+    let dense_set: std::collections::HashSet<[u32; 4]> = dense
+        .points
+        .rows()
+        .map(|r| {
+            [
+                r[0].to_bits(),
+                r[1].to_bits(),
+                r[2].to_bits(),
+                r[3].to_bits(),
+            ]
+        })
+        .collect();
+    assert!(a.points.rows().all(|r| dense_set.contains(&[
+        r[0].to_bits(),
+        r[1].to_bits(),
+        r[2].to_bits(),
+        r[3].to_bits()
+    ])));
+    // Weather changes the measurement but not the objects.
+    let rain = generate_frame(&cfg(5, Weather::Rain), 3);
+    assert_eq!(rain.objects.len(), a.objects.len());
+    for (p, q) in rain.objects.iter().zip(&a.objects) {
+        assert_eq!(p.bbox, q.bbox);
+    }
+    assert_ne!(rain.points, a.points);
+    // Threads do not change results.
+    let idx = [0u64, 1, 2, 7];
+    let serial: Vec<_> = idx.iter().map(|&i| generate_frame(&c, i)).collect();
+    assert_eq!(generate_frames(&c, &idx, 3), serial);
+}
+
+/// Mean in-box share over frames `0..n` at each density, from one cube per frame.
+fn in_box_by_density(c: &SynthConfig, n: u64, qs: &[f64]) -> Vec<f64> {
+    let mut acc = vec![0.0; qs.len()];
+    for i in 0..n {
+        let cube = generate_cube(c, i);
+        for (k, &q) in qs.iter().enumerate() {
+            let f = frame_from_cube(c, &cube, q);
+            acc[k] += in_box_fraction(&f.points, &f.labelled) / n as f64;
+        }
+    }
+    acc
+}
+
+#[test]
+fn in_box_share_rises_as_density_falls() {
+    let c = cfg(21, Weather::Clear);
+    let v = in_box_by_density(&c, 4, &[0.1, 0.01, 0.001]);
+    assert!(v[0] < v[1] && v[1] < v[2], "{v:?}");
+    // Dense clouds are mostly sidelobes, clutter and noise; the sparsest
+    // keep mostly object returns.
+    assert!(v[0] < 0.15, "{v:?}");
+    assert!(v[2] > 0.3, "{v:?}");
+    assert!(v[2] > 3.0 * v[0], "{v:?}");
+}
+
+#[test]
+fn visible_objects_within_50m_have_points_at_1_percent() {
+    let c = cfg(31, Weather::Clear);
+    let mut checked = 0;
+    for i in 0..5 {
+        let f = generate_frame(&c, i);
+        for o in &f.objects {
+            let b: Box3d = o.bbox;
+            let inside_fov = b.y.atan2(b.x).abs() < 50f64.to_radians();
+            if o.visible_fraction >= 0.5
+                && b.x.hypot(b.y) < 50.0
+                && inside_fov
+                && c.roi.contains(b.x, b.y, b.z)
+            {
+                checked += 1;
+                assert!(
+                    points_in_box(&f.points, &b) > 0,
+                    "frame {i}: visible object without points: {b:?}"
+                );
+            }
+        }
+    }
+    assert!(checked >= 10, "only {checked} objects checked");
+}
+
+#[test]
+fn weather_raises_the_clutter_share() {
+    let clutter = |w: Weather| 1.0 - in_box_by_density(&cfg(41, w), 3, &[0.01])[0];
+    let clear = clutter(Weather::Clear);
+    for w in [Weather::Rain, Weather::Sleet, Weather::Snow] {
+        let c = clutter(w);
+        assert!(c > clear, "{w:?}: clutter share {c:.3} vs clear {clear:.3}");
+    }
+}
+
+#[test]
+fn mixed_weather_draws_several_conditions() {
+    let c = SynthConfig {
+        weather: WeatherChoice::Mixed,
+        ..cfg(2, Weather::Clear)
+    };
+    let ws: std::collections::HashSet<Weather> =
+        (0..16).map(|i| generate_cube(&c, i).weather).collect();
+    assert!(ws.len() >= 2, "{ws:?}");
+    assert!(ws.contains(&Weather::Clear), "{ws:?}");
+    for bad in [0.0, -0.1, 1.5, f64::NAN] {
+        assert!(SynthConfig { density: bad, ..c }.validate().is_err());
+    }
+}
+
+#[test]
+fn written_data_set_reads_back_and_resumes() {
+    let dir = tempfile::tempdir().unwrap();
+    let c = cfg(9, Weather::Clear);
+    let opts = DatasetOptions {
+        out: dir.path().to_path_buf(),
+        frames: 5,
+        test_fraction: 0.4,
+        threads: 2,
+        frames_per_seq: 3,
+    };
+    let calls = std::sync::atomic::AtomicUsize::new(0);
+    let s = write_dataset(&c, &opts, &|| {
+        calls.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    })
+    .unwrap();
+    assert_eq!(s.written.len(), 5);
+    assert_eq!(calls.into_inner(), 5);
+    let layout = Layout::synth(dir.path());
+    let train = std::fs::read_to_string(layout.split_path("train")).unwrap();
+    let test = std::fs::read_to_string(layout.split_path("test")).unwrap();
+    assert_eq!(train.lines().count(), 3);
+    assert_eq!(test, "1,00003_00003.txt\n2,00002_00002.txt\n");
+    let mut frames = load_split(&layout, "train", &Roi::WIDE).unwrap();
+    frames.extend(load_split(&layout, "test", &Roi::WIDE).unwrap());
+    assert!(!frames.is_empty());
+    for f in &frames {
+        let seq: u64 = f.seq.parse().unwrap();
+        let rdr: u64 = f.header.rdr_idx.parse().unwrap();
+        let g = generate_frame(&c, (seq - 1) * 3 + rdr - 1);
+        assert_eq!(read_points(&f.points_path).unwrap(), g.points);
+        // Labels went through the LiDAR frame and back.
+        assert_eq!(f.boxes.len(), g.boxes.len());
+        for (a, b) in f.boxes.iter().zip(&g.boxes) {
+            assert_eq!(a.class, b.class);
+            for (u, v) in [
+                (a.x, b.x),
+                (a.y, b.y),
+                (a.z, b.z),
+                (a.l, b.l),
+                (a.yaw, b.yaw),
+            ] {
+                assert!((u - v).abs() < 1e-9, "{u} vs {v}");
+            }
+        }
+    }
+    // Resume: nothing to do; a lost frame is regenerated identically.
+    let label = layout.label_path("2", "00001_00001.txt");
+    let pts = layout.points_path("2", "00001");
+    let before = std::fs::read(&pts).unwrap();
+    let s2 = write_dataset(&c, &opts, &|| {}).unwrap();
+    assert_eq!((s2.written.len(), s2.skipped), (0, 5));
+    std::fs::remove_file(&label).unwrap();
+    let s3 = write_dataset(&c, &opts, &|| {}).unwrap();
+    assert_eq!((s3.written.len(), s3.skipped), (1, 4));
+    assert_eq!(s3.written[0].frame_index, 3);
+    assert_eq!(std::fs::read(&pts).unwrap(), before);
+    assert!(label.is_file());
+    // No temporary files anywhere.
+    fn walk(p: &Path, out: &mut Vec<String>) {
+        for e in std::fs::read_dir(p).unwrap().flatten() {
+            if e.path().is_dir() {
+                walk(&e.path(), out);
+            } else {
+                out.push(e.file_name().to_string_lossy().into_owned());
+            }
+        }
+    }
+    let mut names = Vec::new();
+    walk(dir.path(), &mut names);
+    assert!(names.iter().all(|n| !n.starts_with(".tmp")), "{names:?}");
+}
