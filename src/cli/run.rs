@@ -46,7 +46,6 @@ impl FrameArgs {
             run: RunOptions {
                 threads: self.threads(),
                 record_spikes,
-                probe: None,
             },
         }
     }

@@ -135,7 +135,6 @@ pub fn run(graph: &SynapticGraph, inputs: &[VoxelFrame], opts: RunOptions) -> Re
         ledger,
         spikes: record,
         voxels_per_step: inputs.iter().map(VoxelFrame::len).collect(),
-        probe: None,
     })
 }
 
@@ -166,6 +165,9 @@ fn gather(
             parts.push((s0, s1, x, y));
         }
     }
+    let kern = super::kernel::select();
+    let all: Vec<u32> = (0..p.c_in as u32).collect();
+    let block = p.c_in * c;
     let work = |(s0, s1, a, h): (usize, usize, &mut [f32], &mut [bool])| -> (u64, u64) {
         let (mut eq, mut dense) = (0u64, 0u64);
         let sg = p.src_grid;
@@ -178,16 +180,17 @@ fn gather(
                         let ss = sg.site(iz as usize, iy as usize, ix as usize);
                         let k = p.k_index(kz, ky, kx);
                         let vals = &src[ss * p.c_in..(ss + 1) * p.c_in];
-                        for (ci, &v) in vals.iter().enumerate() {
-                            let w = p.row(k, ci);
-                            for (o, w) in out.iter_mut().zip(w) {
-                                *o += v * *w;
-                            }
-                            dense += c as u64;
-                            if (live[ss] && p.src == 0) || (p.src != 0 && v != 0.0) {
-                                eq += c as u64;
-                                h[s - s0] = true;
-                            }
+                        // Every weight times its input, zero or not: a dense pass.
+                        kern(out, &p.weight[k * block..(k + 1) * block], c, &all, Some(vals));
+                        dense += block as u64;
+                        let nz = if p.src == 0 {
+                            if live[ss] { p.c_in as u64 } else { 0 }
+                        } else {
+                            vals.iter().filter(|&&v| v != 0.0).count() as u64
+                        };
+                        if nz > 0 {
+                            eq += nz * c as u64;
+                            h[s - s0] = true;
                         }
                     }
                 }

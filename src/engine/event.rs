@@ -52,8 +52,12 @@ enum Events<'a> {
     Voxels(&'a VoxelFrame),
 }
 
-/// Runs one frame event by event.
-pub fn run(graph: &SynapticGraph, inputs: &[VoxelFrame], opts: RunOptions) -> Result<RunResult> {
+fn run_with(
+    graph: &SynapticGraph,
+    inputs: &[VoxelFrame],
+    opts: RunOptions,
+    mut hook: Option<CalibrationHook<'_>>,
+) -> Result<RunResult> {
     let steps = inputs.len();
     let mut states = Vec::with_capacity(graph.pops.len());
     for (i, p) in graph.pops.iter().enumerate() {
@@ -92,20 +96,19 @@ pub fn run(graph: &SynapticGraph, inputs: &[VoxelFrame], opts: RunOptions) -> Re
             }
             let pop = &graph.pops[p];
             let st = &mut states[p];
-            if opts.probe == Some(p) {
-                let stats = probe_stats(pop, st);
-                return Ok(RunResult {
-                    head: head_output(graph, &[], steps),
-                    ledger,
-                    spikes: record,
-                    voxels_per_step: inputs.iter().map(VoxelFrame::len).collect(),
-                    probe: Some(stats),
-                });
+            let mut bias: &[f32] = &pop.bias;
+            let replaced;
+            if let Some(h) = hook.as_mut() {
+                if let Some((scale, shift)) = h(p, &probe_stats(pop, st)) {
+                    rescale_dirty(st, &scale, pop.channels);
+                    replaced = shift;
+                    bias = &replaced;
+                }
             }
             let counts = &mut ledger.layers[p].per_step[t];
             match pop.kind {
                 PopKind::Lif(_) => {
-                    let spikes = fire_lif(pop, st, cur, counts);
+                    let spikes = fire_lif(pop, bias, st, cur, counts);
                     sched.push(t, p, Payload::Spikes(spikes));
                 }
                 PopKind::Readout => integrate_readout(pop, st, cur, counts),
@@ -124,8 +127,35 @@ pub fn run(graph: &SynapticGraph, inputs: &[VoxelFrame], opts: RunOptions) -> Re
         ledger,
         spikes: record,
         voxels_per_step: inputs.iter().map(VoxelFrame::len).collect(),
-        probe: None,
     })
+}
+
+/// A calibration hook: called before each LIF population fires with the
+/// statistics of its accumulated input; it may return a per-channel scale
+/// for that input and a replacement bias.
+pub type CalibrationHook<'a> = &'a mut dyn FnMut(usize, &[ChannelStats]) -> Option<(Vec<f32>, Vec<f32>)>;
+
+/// Runs one frame event by event.
+pub fn run(graph: &SynapticGraph, inputs: &[VoxelFrame], opts: RunOptions) -> Result<RunResult> {
+    run_with(graph, inputs, opts, None)
+}
+
+/// Runs one step with a calibration hook (see `model::init`).
+pub fn run_calibration(graph: &SynapticGraph, input: &VoxelFrame, threads: usize, hook: CalibrationHook<'_>) -> Result<RunResult> {
+    let opts = RunOptions {
+        threads,
+        record_spikes: false,
+    };
+    run_with(graph, std::slice::from_ref(input), opts, Some(hook))
+}
+
+fn rescale_dirty(st: &mut PopState, scale: &[f32], c: usize) {
+    for &s in &st.dirty {
+        let s = s as usize;
+        for (a, k) in st.acc[s * c..s * c + c].iter_mut().zip(scale) {
+            *a *= *k;
+        }
+    }
 }
 
 /// Per-channel statistics of the accumulated input over the dirty sites.
@@ -267,30 +297,39 @@ fn deliver(p: &Projection, events: Events<'_>, dst: &mut PopState, cur: u32, thr
             chunks.push(Chunk { r0, r1, acc: a, stamp: s });
         }
     }
+    let kern = super::kernel::select();
     let work = |ch: Chunk<'_>| -> (usize, Vec<u32>, u64) {
         let Chunk { r0, r1, acc, stamp } = ch;
         let mut tgt = Target { r0, r1, acc, stamp, cur };
         let mut dirty = Vec::new();
         let mut n = 0u64;
+        let mut chans: Vec<u32> = Vec::new();
         if let Some((lo, hi)) = src_site_range(p, r0, r1) {
             match events {
                 Events::Spikes(sp) => {
                     let a = sp.partition_point(|&s| unpack(s).0 < lo);
                     let b = sp.partition_point(|&s| unpack(s).0 < hi);
-                    for &s in &sp[a..b] {
-                        let (site, chn) = unpack(s);
-                        n += scatter::<false>(p, site, chn, 1.0, &mut tgt, &mut dirty);
+                    let sp = &sp[a..b];
+                    let mut i = 0;
+                    // Spikes of one presynaptic site are applied together.
+                    while i < sp.len() {
+                        let site = unpack(sp[i]).0;
+                        chans.clear();
+                        while i < sp.len() && unpack(sp[i]).0 == site {
+                            chans.push(unpack(sp[i]).1 as u32);
+                            i += 1;
+                        }
+                        n += scatter_site(p, kern, site, &chans, None, &mut tgt, &mut dirty);
                     }
                 }
                 Events::Voxels(v) => {
                     let a = v.sites.partition_point(|&s| (s as usize) < lo);
                     let b = v.sites.partition_point(|&s| (s as usize) < hi);
+                    chans.extend(0..v.channels as u32);
                     for i in a..b {
                         let site = v.sites[i] as usize;
-                        for ci in 0..v.channels {
-                            let val = v.feats[i * v.channels + ci];
-                            n += scatter::<true>(p, site, ci, val, &mut tgt, &mut dirty);
-                        }
+                        let vals = &v.feats[i * v.channels..(i + 1) * v.channels];
+                        n += scatter_site(p, kern, site, &chans, Some(vals), &mut tgt, &mut dirty);
                     }
                 }
             }
@@ -332,14 +371,16 @@ fn deliver(p: &Projection, events: Events<'_>, dst: &mut PopState, cur: u32, thr
     counts
 }
 
-/// Adds one presynaptic event to every in-range postsynaptic site of the
-/// chunk; returns the synaptic ops done (one per weight added).
+/// Adds the events of one presynaptic site (channels `chans`, with values
+/// for real-valued input) to every in-range postsynaptic site of the chunk;
+/// returns the synaptic ops done (one per weight added).
 #[inline(always)]
-fn scatter<const MUL: bool>(
+fn scatter_site(
     p: &Projection,
+    kern: super::kernel::AccumulateFn,
     site: usize,
-    ci: usize,
-    val: f32,
+    chans: &[u32],
+    vals: Option<&[f32]>,
     ch: &mut Target<'_>,
     dirty: &mut Vec<u32>,
 ) -> u64 {
@@ -347,6 +388,7 @@ fn scatter<const MUL: bool>(
     let cur = ch.cur;
     let [iz, iy, ix] = p.src_grid.coords(site);
     let (ny, nx) = (p.dst_grid.y, p.dst_grid.x);
+    let block = p.c_in * c;
     let base = ch.r0 * nx;
     let mut n = 0u64;
     for &(oz, kz) in p.fwd[0].of(iz) {
@@ -359,17 +401,8 @@ fn scatter<const MUL: bool>(
             for &(ox, kx) in p.fwd[2].of(ix) {
                 let s = row_site + ox as usize;
                 let ls = s - base;
-                let w = p.row(p.k_index(kz, ky, kx), ci);
-                let a = &mut ch.acc[ls * c..ls * c + c];
-                if MUL {
-                    for (a, w) in a.iter_mut().zip(w) {
-                        *a += val * *w;
-                    }
-                } else {
-                    for (a, w) in a.iter_mut().zip(w) {
-                        *a += *w;
-                    }
-                }
+                let k = p.k_index(kz, ky, kx);
+                kern(&mut ch.acc[ls * c..ls * c + c], &p.weight[k * block..(k + 1) * block], c, chans, vals);
                 if ch.stamp[ls] != cur {
                     ch.stamp[ls] = cur;
                     dirty.push(s as u32);
@@ -378,11 +411,11 @@ fn scatter<const MUL: bool>(
             }
         }
     }
-    n
+    n * chans.len() as u64
 }
 
 /// Integrates and fires a LIF population; returns its spikes, sorted.
-fn fire_lif(pop: &Population, st: &mut PopState, cur: u32, counts: &mut OpCounts) -> Vec<u64> {
+fn fire_lif(pop: &Population, bias: &[f32], st: &mut PopState, cur: u32, counts: &mut OpCounts) -> Vec<u64> {
     let c = pop.channels;
     let sites = pop.grid.sites();
     let lif = st.lif.as_mut().expect("LIF state");
@@ -404,7 +437,7 @@ fn fire_lif(pop: &Population, st: &mut PopState, cur: u32, counts: &mut OpCounts
         let u = &mut lif.u[s * c..s * c + c];
         let a = &mut st.acc[s * c..s * c + c];
         for ch in 0..c {
-            let x = a[ch] + pop.bias[ch];
+            let x = a[ch] + bias[ch];
             if params.step(&mut u[ch], x) {
                 spikes.push(pack(s, ch));
             }
@@ -422,7 +455,7 @@ fn fire_lif(pop: &Population, st: &mut PopState, cur: u32, counts: &mut OpCounts
     counts.add(OpKind::BiasAdds, tracked * cc + cc);
     let mut bg_fired = Vec::new();
     for ch in 0..c {
-        if params.step(&mut lif.background[ch], 0.0 + pop.bias[ch]) {
+        if params.step(&mut lif.background[ch], 0.0 + bias[ch]) {
             bg_fired.push(ch);
         }
     }

@@ -12,6 +12,7 @@
 
 pub mod dense;
 pub mod event;
+pub mod kernel;
 pub mod scheduler;
 
 use serde::Serialize;
@@ -37,9 +38,6 @@ pub struct RunOptions {
     pub threads: usize,
     /// Keep every spike (needed for `--dump-spikes` and the tests).
     pub record_spikes: bool,
-    /// Event engine only: stop at step 1 just before population `probe`
-    /// fires and report the statistics of its input currents (calibration).
-    pub probe: Option<usize>,
 }
 
 impl Default for RunOptions {
@@ -47,7 +45,6 @@ impl Default for RunOptions {
         RunOptions {
             threads: 1,
             record_spikes: false,
-            probe: None,
         }
     }
 }
@@ -80,9 +77,6 @@ pub struct RunResult {
     pub spikes: Option<SpikeRecord>,
     /// Occupied voxels per step.
     pub voxels_per_step: Vec<usize>,
-    /// With `RunOptions::probe`: per channel, the statistics of the summed
-    /// synaptic input over the sites that received input.
-    pub probe: Option<Vec<ChannelStats>>,
 }
 
 /// Mean and second moment of one channel's input current.

@@ -22,7 +22,7 @@ use rand_chacha::ChaCha8Rng;
 use super::network::Network;
 use super::topology::Topology;
 use super::weights::{expected_tensors, Tensor, TensorMap};
-use crate::engine::{self, EngineKind, RunOptions};
+use crate::engine::{self, ChannelStats};
 use crate::error::Result;
 use crate::graph::SynapticGraph;
 use crate::input::VoxelFrame;
@@ -69,34 +69,43 @@ pub fn random_tensors(t: &Topology, seed: u64) -> TensorMap {
 }
 
 /// Sets every BatchNorm's statistics from a calibration frame (see the
-/// module docs). `frame` holds the voxel input of one step.
+/// module docs), in one run: each layer is normalised, as it fires, with the
+/// statistics of its own input. `frame` is the voxel input of one step.
 pub fn calibrate(t: &Topology, map: &mut TensorMap, frame: &VoxelFrame, threads: usize) -> Result<()> {
     let snn = t.clone().with_activation(crate::neuron::Activation::Lif);
+    // Identity BatchNorm (var + eps = 1), so the hook sees raw conv sums.
+    let eps = snn.bn_eps;
     for l in snn.nodes.iter().skip(1) {
-        let (Some(bn), Some(w)) = (&l.bn, &l.weight) else {
-            continue;
-        };
-        // Identity BatchNorm while probing, so the probe sees raw conv sums.
-        let c = l.out_channels;
-        map.insert(format!("{bn}.weight"), Tensor::new(vec![c], vec![1.0; c]));
-        map.insert(format!("{bn}.bias"), Tensor::new(vec![c], vec![0.0; c]));
-        map.insert(format!("{bn}.running_mean"), Tensor::new(vec![c], vec![0.0; c]));
-        map.insert(format!("{bn}.running_var"), Tensor::new(vec![c], vec![1.0 - snn.bn_eps as f32; c]));
-        let net = Network::new(snn.clone(), map)?;
-        let graph = SynapticGraph::compile(&net)?;
-        let p = graph.pop(&l.name).expect("weighted layers are populations");
-        let opts = RunOptions {
-            threads,
-            record_spikes: false,
-            probe: Some(p),
-        };
-        let res = engine::run(&graph, std::slice::from_ref(frame), EngineKind::Event, opts)?;
-        let stats = res.probe.expect("probe requested");
-        let bias = map[&format!("{w}.bias")].data.clone();
+        if let Some(bn) = &l.bn {
+            let c = l.out_channels;
+            map.insert(format!("{bn}.weight"), Tensor::new(vec![c], vec![1.0; c]));
+            map.insert(format!("{bn}.bias"), Tensor::new(vec![c], vec![0.0; c]));
+            map.insert(format!("{bn}.running_mean"), Tensor::new(vec![c], vec![0.0; c]));
+            map.insert(format!("{bn}.running_var"), Tensor::new(vec![c], vec![(1.0 - eps) as f32; c]));
+        }
+    }
+    let net = Network::new(snn.clone(), map)?;
+    let graph = SynapticGraph::compile(&net)?;
+    let mut found: Vec<(usize, Vec<f32>)> = Vec::new();
+    let mut hook = |p: usize, stats: &[ChannelStats]| {
+        let name = &graph.pops[p].name;
+        let layer = snn.nodes.iter().find(|n| &n.name == name)?;
+        layer.bn.as_ref()?;
         let var: Vec<f32> = stats
             .iter()
             .map(|s| if s.count > 0 && s.mean_square > 1e-12 { s.mean_square as f32 } else { 1.0 })
             .collect();
+        let scale = var.iter().map(|v| (GAMMA as f64 / (*v as f64 + eps).sqrt()) as f32).collect();
+        found.push((p, var));
+        Some((scale, vec![BETA; stats.len()]))
+    };
+    engine::event::run_calibration(&graph, frame, threads, &mut hook)?;
+    for (p, var) in found {
+        let name = &graph.pops[p].name;
+        let l = snn.nodes.iter().find(|n| &n.name == name).expect("population of a layer");
+        let (Some(bn), Some(w)) = (&l.bn, &l.weight) else { continue };
+        let c = l.out_channels;
+        let bias = map[&format!("{w}.bias")].data.clone();
         map.insert(format!("{bn}.weight"), Tensor::new(vec![c], vec![GAMMA; c]));
         map.insert(format!("{bn}.bias"), Tensor::new(vec![c], vec![BETA; c]));
         map.insert(format!("{bn}.running_mean"), Tensor::new(vec![c], bias));
