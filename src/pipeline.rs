@@ -4,6 +4,7 @@
 use std::path::Path;
 
 use crate::data::points::Points;
+use crate::detect::decode::HeadDecoder;
 use crate::engine::{self, EngineKind, RunOptions, RunResult};
 use crate::error::Result;
 use crate::graph::SynapticGraph;
@@ -61,6 +62,13 @@ impl Plan {
             topology: net.topology,
             graph,
         })
+    }
+
+    /// The detection-head decoder of this model (anchors over its BEV grid).
+    pub fn decoder(&self) -> Result<HeadDecoder> {
+        let (ny, nx) = self.topology.head_grid()?;
+        let r = self.topology.geometry.roi;
+        HeadDecoder::new(&self.topology.head, ny, nx, [r[0][0], r[1][0], r[2][0], r[0][1], r[1][1], r[2][1]])
     }
 
     /// The voxel inputs of the T steps of a frame.

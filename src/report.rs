@@ -3,6 +3,7 @@
 
 use serde::Serialize;
 
+use crate::detect::decode::Detection;
 use crate::engine::{EngineKind, RunResult};
 use crate::graph::SynapticGraph;
 use crate::ledger::energy::CostTable;
@@ -71,6 +72,8 @@ pub struct Report {
     pub estimate: Estimate,
     pub ann: AnnFigures,
     pub head: Vec<MapSummary>,
+    /// Decoded detections after NMS (score above the head's threshold).
+    pub detections: Vec<Detection>,
     pub wall_time_s: f64,
 }
 
@@ -147,6 +150,7 @@ impl Report {
             },
             estimate: est,
             head,
+            detections: Vec::new(),
             wall_time_s,
         }
     }
@@ -215,6 +219,23 @@ impl Report {
             "ANN (ReLU), one dense pass: {} MAC = {:.6} J/frame; thop convention {} ops = {:.6} J ({:.4} J x10)",
             e.ann_dense_mac, e.ann_energy_j, e.thop_ann_ops, e.thop_ann_energy_j, e.thop_ann_paper_table_energy_j
         );
+        let _ = writeln!(s, "detections (score > head threshold, after NMS): {}", self.detections.len());
+        for d in self.detections.iter().take(10) {
+            let b = &d.bbox;
+            let _ = writeln!(
+                s,
+                "  {:<13} score {:.3}  x {:7.2} y {:7.2} z {:6.2}  l {:5.2} w {:5.2} h {:5.2}  yaw {:6.3}",
+                b.class.kradar_name(),
+                d.score,
+                b.x,
+                b.y,
+                b.z,
+                b.l,
+                b.w,
+                b.h,
+                b.yaw
+            );
+        }
         let _ = writeln!(s, "wall time {:.3} s", self.wall_time_s);
         s
     }

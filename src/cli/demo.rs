@@ -60,7 +60,8 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let start = Instant::now();
     let res = plan.run_points(&points, &opts, "demo frame")?;
     let wall = start.elapsed().as_secs_f64();
-    let report = Report::new(&plan.graph, &res, &costs, opts.engine, opts.ratio, threads, wall);
+    let mut report = Report::new(&plan.graph, &res, &costs, opts.engine, opts.ratio, threads, wall);
+    report.detections = plan.decoder()?.decode(&res.head)?;
     print!("{}", report.table());
     super::run::finish(&plan, &res, &report, a.report.as_deref(), None)
 }

@@ -13,7 +13,6 @@ use indicatif::{ProgressBar, ProgressStyle};
 
 use spikingrtnh::data::layout::{load_split, Layout};
 use spikingrtnh::data::roi::Roi;
-use spikingrtnh::detect::HeadDecoder;
 use spikingrtnh::engine::{EngineKind, RunOptions};
 use spikingrtnh::eval::report::{format_energy, format_table, write_json, EvalReport};
 use spikingrtnh::eval::runner::{
@@ -184,16 +183,7 @@ fn run_model(
         z: g.roi[2],
         voxel: g.voxel_size,
     };
-    let (ny, nx) = plan.topology.head_grid()?;
-    let roi6 = [
-        g.roi[0][0],
-        g.roi[1][0],
-        g.roi[2][0],
-        g.roi[0][1],
-        g.roi[1][1],
-        g.roi[2][1],
-    ];
-    let decoder = HeadDecoder::new(&plan.topology.head, ny, nx, roi6)?;
+    let decoder = plan.decoder()?;
     let frames = load_split(layout, &args.split, &roi)
         .with_context(|| format!("reading split `{}` of {}", args.split, args.data.display()))?;
     let jobs = args

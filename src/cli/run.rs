@@ -91,7 +91,8 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let start = Instant::now();
     let res = plan.run_points(&points, &opts, &a.points.display().to_string())?;
     let wall = start.elapsed().as_secs_f64();
-    let report = Report::new(&plan.graph, &res, &costs, opts.engine, opts.ratio, opts.run.threads, wall);
+    let mut report = Report::new(&plan.graph, &res, &costs, opts.engine, opts.ratio, opts.run.threads, wall);
+    report.detections = plan.decoder()?.decode(&res.head)?;
     print!("{}", report.table());
     finish(&plan, &res, &report, a.report.as_deref(), a.dump_spikes.as_deref())
 }
