@@ -200,3 +200,18 @@ pub fn load_split(layout: &Layout, split: &str, roi: &Roi) -> Result<Vec<FrameRe
     }
     Ok(out)
 }
+
+/// The calibration file of the sequence a label file belongs to, if the label
+/// sits in K-Radar's layout (`{seq}/info_label/{name}` next to
+/// `{seq}/info_calib/calib_radar_lidar.txt`) and that file exists.
+pub fn sibling_calib(label_path: &Path) -> Option<PathBuf> {
+    let dir = label_path.parent()?;
+    if dir.file_name()? != "info_label" {
+        return None;
+    }
+    let p = dir
+        .parent()?
+        .join("info_calib")
+        .join("calib_radar_lidar.txt");
+    p.is_file().then_some(p)
+}

@@ -34,7 +34,10 @@ fn check_new_header_example(path: &Path) {
     assert_eq!(f.header.rdr_idx, "00064");
     assert_eq!(f.header.other_idx, vec!["00031", "00091", "00031", "00089"]);
     assert!(!f.header.old_style);
-    assert!(close(f.header.timestamp.unwrap(), 1643184735.987141257));
+    assert_eq!(
+        f.header.timestamp,
+        Some("1643184735.987141257".parse::<f64>().unwrap())
+    );
     assert_eq!(f.objects.len(), 10);
     let o = &f.objects[0];
     assert_eq!(o.class, Some(ObjClass::Sedan));

@@ -399,3 +399,47 @@ fn written_data_set_reads_back_and_resumes() {
     walk(dir.path(), &mut names);
     assert!(names.iter().all(|n| !n.starts_with(".tmp")), "{names:?}");
 }
+
+#[test]
+fn bev_picture_is_written_atomically_with_the_expected_size() {
+    use spikingrtnh::viz::{bev_size, parse_detections, write_bev_png, BevOptions};
+    let dir = tempfile::tempdir().unwrap();
+    let f = generate_frame(&cfg(3, Weather::Clear), 0);
+    let dets = parse_detections(
+        r#"{"detections":[{"class":"Sedan","x":20.0,"y":1.0,"z":0.0,"l":4.2,"w":2.1,"h":2.0,"yaw":0.3,"score":0.8},
+            {"class":"Bus or Truck","x":40.0,"y":-5.0,"z":1.0,"l":9.5,"w":3.2,"h":3.7,"yaw":0.0,"score":0.2}]}"#,
+        Path::new("d.json"),
+    )
+    .unwrap();
+    assert_eq!(dets.len(), 2);
+    assert_eq!(dets[1].bbox.class, spikingrtnh::boxes::ObjClass::BusOrTruck);
+    assert!((dets[0].bbox.yaw - 0.3).abs() < 1e-12 && dets[0].score == 0.8);
+    // A bare array is accepted too; unknown classes and bad JSON are errors.
+    let bare =
+        r#"[{"class":"BusOrTruck","x":1,"y":2,"z":0,"l":9,"w":3,"h":3,"yaw":0,"score":0.5}]"#;
+    assert_eq!(
+        parse_detections(bare, Path::new("b.json")).unwrap().len(),
+        1
+    );
+    let unknown = bare.replace("BusOrTruck", "Tram");
+    assert!(matches!(
+        parse_detections(&unknown, Path::new("u.json")),
+        Err(Error::Format { .. })
+    ));
+    assert!(parse_detections("{\"detections\": 3}", Path::new("x.json")).is_err());
+
+    let out = dir.path().join("pics/bev.png");
+    let opts = BevOptions::default();
+    write_bev_png(&out, &f.points, &f.boxes, &dets, &opts).unwrap();
+    let png = std::fs::read(&out).unwrap();
+    assert_eq!(&png[..8], b"\x89PNG\r\n\x1a\n");
+    let w = u32::from_be_bytes(png[16..20].try_into().unwrap());
+    let h = u32::from_be_bytes(png[20..24].try_into().unwrap());
+    assert_eq!((w, h), bev_size(&opts));
+    let names: Vec<_> = std::fs::read_dir(dir.path().join("pics"))
+        .unwrap()
+        .flatten()
+        .map(|e| e.file_name())
+        .collect();
+    assert_eq!(names.len(), 1, "{names:?}");
+}
