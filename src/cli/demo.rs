@@ -1,10 +1,11 @@
-//! `spikingrtnh demo`: needs nothing. A seeded synthetic frame and seeded,
-//! calibrated weights for the embedded wide model, run through the event
-//! engine, and the per-layer table.
+//! `spikingrtnh demo`: needs nothing. A seeded synthetic radar frame (the
+//! `data::synth` simulator), seeded calibrated weights for the embedded wide
+//! model, one run through the event engine, and the per-layer table.
 
 use std::time::Instant;
 
 use spikingrtnh::data::points::Points;
+use spikingrtnh::data::synth::{generate_frame, SynthConfig};
 use spikingrtnh::input;
 use spikingrtnh::model::{init, topology::Topology};
 use spikingrtnh::pipeline::Plan;
@@ -23,6 +24,10 @@ pub struct Args {
     /// Seed of the frame and of the weights.
     #[arg(long, default_value_t = 7)]
     pub seed: u64,
+    /// Kept share of the radar cube (0.01 = K-Radar's 1%, the paper's data;
+    /// 0.03 gives about 10k occupied voxels).
+    #[arg(long, default_value_t = 0.01)]
+    pub density: f64,
     /// Use the tiny model instead of the wide one.
     #[arg(long)]
     pub tiny: bool,
@@ -33,16 +38,25 @@ pub struct Args {
     pub report: Option<std::path::PathBuf>,
 }
 
-/// A seeded synthetic frame for a model (about 10k occupied voxels on the
-/// wide grid).
-pub fn synthetic_frame(topo: &Topology, seed: u64) -> Points {
-    input::simple::blob_points(&topo.geometry, 11_000, 8, seed)
+/// A seeded synthetic radar frame (clear weather) at `density`.
+pub fn synthetic_frame(seed: u64, density: f64) -> anyhow::Result<(Points, usize)> {
+    let cfg = SynthConfig {
+        density,
+        ..SynthConfig::with_seed(seed)
+    };
+    cfg.validate()?;
+    let f = generate_frame(&cfg, 0);
+    Ok((f.points, f.boxes.len()))
 }
 
 pub fn run(a: Args) -> anyhow::Result<()> {
-    let (text, name) = if a.tiny { (TINY, "models/spikingrtnh-tiny.toml") } else { (WIDE, "models/spikingrtnh-wide.toml") };
+    let (text, name) = if a.tiny {
+        (TINY, "models/spikingrtnh-tiny.toml")
+    } else {
+        (WIDE, "models/spikingrtnh-wide.toml")
+    };
     let topo = Topology::from_toml(text, &format!("{name} (embedded)"))?;
-    let points = synthetic_frame(&topo, a.seed);
+    let (points, objects) = synthetic_frame(a.seed, a.density)?;
     let threads = a.frame.threads();
     let t0 = Instant::now();
     let calib = input::step_inputs(&topo.geometry, &points, 1, None, "demo frame")?.remove(0);
@@ -50,8 +64,10 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     init::calibrate(&topo, &mut map, &calib, threads)?;
     let plan = Plan::from_tensors(topo, &map)?;
     println!(
-        "demo: seeded frame ({} points) and seeded weights (seed {}), calibrated in {:.2} s",
+        "demo: synthetic radar frame ({} points at density {}, {} objects) and seeded weights (seed {}), calibrated in {:.2} s",
         points.len(),
+        a.density,
+        objects,
         a.seed,
         t0.elapsed().as_secs_f64()
     );
@@ -60,7 +76,15 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let start = Instant::now();
     let res = plan.run_points(&points, &opts, "demo frame")?;
     let wall = start.elapsed().as_secs_f64();
-    let mut report = Report::new(&plan.graph, &res, &costs, opts.engine, opts.ratio, threads, wall);
+    let mut report = Report::new(
+        &plan.graph,
+        &res,
+        &costs,
+        opts.engine,
+        opts.ratio,
+        threads,
+        wall,
+    );
     report.detections = plan.decoder()?.decode(&res.head)?;
     print!("{}", report.table());
     super::run::finish(&plan, &res, &report, a.report.as_deref(), None)

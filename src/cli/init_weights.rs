@@ -18,7 +18,10 @@ pub struct Args {
     /// Output checkpoint (safetensors).
     #[arg(long)]
     pub out: PathBuf,
-    /// Calibration frame (.npy); default: a seeded synthetic frame.
+    /// Density of the default calibration frame.
+    #[arg(long, default_value_t = 0.01)]
+    pub density: f64,
+    /// Calibration frame (.npy); default: a seeded synthetic radar frame.
     #[arg(long)]
     pub points: Option<PathBuf>,
     #[arg(long)]
@@ -32,9 +35,10 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
     let points = match &a.points {
         Some(p) => read_points(p)?,
-        None => crate::cli::demo::synthetic_frame(&topo, a.seed),
+        None => crate::cli::demo::synthetic_frame(a.seed, a.density)?.0,
     };
-    let frame = input::step_inputs(&topo.geometry, &points, 1, None, "calibration frame")?.remove(0);
+    let frame =
+        input::step_inputs(&topo.geometry, &points, 1, None, "calibration frame")?.remove(0);
     let mut map = init::random_tensors(&topo, a.seed);
     init::calibrate(&topo, &mut map, &frame, threads)?;
     weights::save(&a.out, &topo, &map)?;

@@ -108,7 +108,7 @@ fn run_with(
             let counts = &mut ledger.layers[p].per_step[t];
             match pop.kind {
                 PopKind::Lif(_) => {
-                    let spikes = fire_lif(pop, bias, st, cur, counts);
+                    let spikes = fire_lif(pop, bias, st, cur, threads, counts);
                     sched.push(t, p, Payload::Spikes(spikes));
                 }
                 PopKind::Readout => integrate_readout(pop, st, cur, counts),
@@ -133,7 +133,8 @@ fn run_with(
 /// A calibration hook: called before each LIF population fires with the
 /// statistics of its accumulated input; it may return a per-channel scale
 /// for that input and a replacement bias.
-pub type CalibrationHook<'a> = &'a mut dyn FnMut(usize, &[ChannelStats]) -> Option<(Vec<f32>, Vec<f32>)>;
+pub type CalibrationHook<'a> =
+    &'a mut dyn FnMut(usize, &[ChannelStats]) -> Option<(Vec<f32>, Vec<f32>)>;
 
 /// Runs one frame event by event.
 pub fn run(graph: &SynapticGraph, inputs: &[VoxelFrame], opts: RunOptions) -> Result<RunResult> {
@@ -141,7 +142,12 @@ pub fn run(graph: &SynapticGraph, inputs: &[VoxelFrame], opts: RunOptions) -> Re
 }
 
 /// Runs one step with a calibration hook (see `model::init`).
-pub fn run_calibration(graph: &SynapticGraph, input: &VoxelFrame, threads: usize, hook: CalibrationHook<'_>) -> Result<RunResult> {
+pub fn run_calibration(
+    graph: &SynapticGraph,
+    input: &VoxelFrame,
+    threads: usize,
+    hook: CalibrationHook<'_>,
+) -> Result<RunResult> {
     let opts = RunOptions {
         threads,
         record_spikes: false,
@@ -269,7 +275,13 @@ struct Chunk<'a> {
 /// chunks that workers take from a queue; each chunk owns its slice of the
 /// accumulators, and within a chunk events are applied in batch order, so
 /// every accumulator sums its inputs in the same order on any thread count.
-fn deliver(p: &Projection, events: Events<'_>, dst: &mut PopState, cur: u32, threads: usize) -> OpCounts {
+fn deliver(
+    p: &Projection,
+    events: Events<'_>,
+    dst: &mut PopState,
+    cur: u32,
+    threads: usize,
+) -> OpCounts {
     let mut counts = OpCounts::default();
     let n_events = match events {
         Events::Spikes(s) => s.len(),
@@ -280,7 +292,11 @@ fn deliver(p: &Projection, events: Events<'_>, dst: &mut PopState, cur: u32, thr
         return counts;
     }
     let rows = p.dst_grid.z * p.dst_grid.y;
-    let nchunks = if threads <= 1 { 1 } else { rows.min(threads * 4) };
+    let nchunks = if threads <= 1 {
+        1
+    } else {
+        rows.min(threads * 16)
+    };
     let row_sites = p.dst_grid.x;
     let c = p.c_out;
     let mut chunks = Vec::with_capacity(nchunks);
@@ -294,13 +310,24 @@ fn deliver(p: &Projection, events: Events<'_>, dst: &mut PopState, cur: u32, thr
             let (s, rest_s) = std::mem::take(&mut stamp).split_at_mut((r1 - r0) * row_sites);
             acc = rest_a;
             stamp = rest_s;
-            chunks.push(Chunk { r0, r1, acc: a, stamp: s });
+            chunks.push(Chunk {
+                r0,
+                r1,
+                acc: a,
+                stamp: s,
+            });
         }
     }
     let kern = super::kernel::select();
     let work = |ch: Chunk<'_>| -> (usize, Vec<u32>, u64) {
         let Chunk { r0, r1, acc, stamp } = ch;
-        let mut tgt = Target { r0, r1, acc, stamp, cur };
+        let mut tgt = Target {
+            r0,
+            r1,
+            acc,
+            stamp,
+            cur,
+        };
         let mut dirty = Vec::new();
         let mut n = 0u64;
         let mut chans: Vec<u32> = Vec::new();
@@ -349,7 +376,9 @@ fn deliver(p: &Projection, events: Events<'_>, dst: &mut PopState, cur: u32, thr
                 sc.spawn(|| {
                     while let Some(ch) = queue.pop() {
                         let r = work(ch);
-                        out.lock().expect("no worker panics while holding the lock").push(r);
+                        out.lock()
+                            .expect("no worker panics while holding the lock")
+                            .push(r);
                     }
                 });
             }
@@ -402,7 +431,13 @@ fn scatter_site(
                 let s = row_site + ox as usize;
                 let ls = s - base;
                 let k = p.k_index(kz, ky, kx);
-                kern(&mut ch.acc[ls * c..ls * c + c], &p.weight[k * block..(k + 1) * block], c, chans, vals);
+                kern(
+                    &mut ch.acc[ls * c..ls * c + c],
+                    &p.weight[k * block..(k + 1) * block],
+                    c,
+                    chans,
+                    vals,
+                );
                 if ch.stamp[ls] != cur {
                     ch.stamp[ls] = cur;
                     dirty.push(s as u32);
@@ -415,13 +450,25 @@ fn scatter_site(
 }
 
 /// Integrates and fires a LIF population; returns its spikes, sorted.
-fn fire_lif(pop: &Population, bias: &[f32], st: &mut PopState, cur: u32, counts: &mut OpCounts) -> Vec<u64> {
+fn fire_lif(
+    pop: &Population,
+    bias: &[f32],
+    st: &mut PopState,
+    cur: u32,
+    threads: usize,
+    counts: &mut OpCounts,
+) -> Vec<u64> {
     let c = pop.channels;
     let sites = pop.grid.sites();
     let lif = st.lif.as_mut().expect("LIF state");
     let params = lif.params;
     st.dirty.sort_unstable();
-    let newly: Vec<u32> = st.dirty.iter().copied().filter(|&s| !lif.tracked[s as usize]).collect();
+    let newly: Vec<u32> = st
+        .dirty
+        .iter()
+        .copied()
+        .filter(|&s| !lif.tracked[s as usize])
+        .collect();
     if !newly.is_empty() {
         for &s in &newly {
             let s = s as usize;
@@ -430,22 +477,75 @@ fn fire_lif(pop: &Population, bias: &[f32], st: &mut PopState, cur: u32, counts:
         }
         lif.tracked_list = merge_sorted(&lif.tracked_list, &newly);
     }
-    let mut spikes = Vec::new();
-    let mut with_input = 0u64;
-    for &s in &lif.tracked_list {
-        let s = s as usize;
-        let u = &mut lif.u[s * c..s * c + c];
-        let a = &mut st.acc[s * c..s * c + c];
-        for ch in 0..c {
-            let x = a[ch] + bias[ch];
-            if params.step(&mut u[ch], x) {
-                spikes.push(pack(s, ch));
+    // Tracked sites are updated in parallel over contiguous site ranges;
+    // each range's spikes come out sorted, so their concatenation is too.
+    let list = &lif.tracked_list;
+    let nchunks = if threads <= 1 || list.len() < 4096 {
+        1
+    } else {
+        threads * 2
+    };
+    let mut parts = Vec::with_capacity(nchunks);
+    {
+        let mut u_rest: &mut [f32] = &mut lif.u;
+        let mut a_rest: &mut [f32] = &mut st.acc;
+        let mut done = 0usize;
+        for i in 0..nchunks {
+            let lo = list.len() * i / nchunks;
+            let hi = list.len() * (i + 1) / nchunks;
+            let site_end = if i + 1 == nchunks {
+                sites
+            } else {
+                list[hi] as usize
+            };
+            let (u, ur) = std::mem::take(&mut u_rest).split_at_mut((site_end - done) * c);
+            let (a, ar) = std::mem::take(&mut a_rest).split_at_mut((site_end - done) * c);
+            u_rest = ur;
+            a_rest = ar;
+            parts.push((done, &list[lo..hi], u, a));
+            done = site_end;
+        }
+    }
+    let stamp = &st.stamp;
+    let update = |(base, list, u, a): (usize, &[u32], &mut [f32], &mut [f32])| -> (Vec<u64>, u64) {
+        let mut spikes = Vec::new();
+        let mut with_input = 0u64;
+        for &s in list {
+            let s = s as usize;
+            let l = s - base;
+            let u = &mut u[l * c..l * c + c];
+            let a = &mut a[l * c..l * c + c];
+            for ch in 0..c {
+                let x = a[ch] + bias[ch];
+                if params.step(&mut u[ch], x) {
+                    spikes.push(pack(s, ch));
+                }
+            }
+            if stamp[s] == cur {
+                a.fill(0.0);
+                with_input += 1;
             }
         }
-        if st.stamp[s] == cur {
-            a.fill(0.0);
-            with_input += 1;
-        }
+        (spikes, with_input)
+    };
+    let results: Vec<(Vec<u64>, u64)> = if nchunks == 1 {
+        parts.into_iter().map(update).collect()
+    } else {
+        std::thread::scope(|sc| {
+            let hs: Vec<_> = parts
+                .into_iter()
+                .map(|pt| sc.spawn(|| update(pt)))
+                .collect();
+            hs.into_iter()
+                .map(|h| h.join().expect("LIF worker"))
+                .collect()
+        })
+    };
+    let mut spikes = Vec::with_capacity(results.iter().map(|r| r.0.len()).sum());
+    let mut with_input = 0u64;
+    for (sp, w) in results {
+        spikes.extend(sp);
+        with_input += w;
     }
     let tracked = lif.tracked_list.len() as u64;
     let cc = c as u64;
@@ -462,7 +562,8 @@ fn fire_lif(pop: &Population, bias: &[f32], st: &mut PopState, cur: u32, counts:
     if !bg_fired.is_empty() && (tracked as usize) < sites {
         // Every untracked neuron of these channels fires: merge their spikes
         // into site order.
-        let mut out = Vec::with_capacity(spikes.len() + (sites - tracked as usize) * bg_fired.len());
+        let mut out =
+            Vec::with_capacity(spikes.len() + (sites - tracked as usize) * bg_fired.len());
         let mut k = 0;
         for s in 0..sites {
             if lif.tracked[s] {
