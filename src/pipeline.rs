@@ -68,11 +68,21 @@ impl Plan {
     pub fn decoder(&self) -> Result<HeadDecoder> {
         let (ny, nx) = self.topology.head_grid()?;
         let r = self.topology.geometry.roi;
-        HeadDecoder::new(&self.topology.head, ny, nx, [r[0][0], r[1][0], r[2][0], r[0][1], r[1][1], r[2][1]])
+        HeadDecoder::new(
+            &self.topology.head,
+            ny,
+            nx,
+            [r[0][0], r[1][0], r[2][0], r[0][1], r[1][1], r[2][1]],
+        )
     }
 
     /// The voxel inputs of the T steps of a frame.
-    pub fn inputs(&self, points: &Points, opts: &FrameOptions, at: &str) -> Result<Vec<VoxelFrame>> {
+    pub fn inputs(
+        &self,
+        points: &Points,
+        opts: &FrameOptions,
+        at: &str,
+    ) -> Result<Vec<VoxelFrame>> {
         input::step_inputs(&self.topology.geometry, points, opts.steps, opts.ratio, at)
     }
 

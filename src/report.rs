@@ -108,7 +108,8 @@ impl Report {
                     updates_without_input: c.get(OpKind::UpdatesWithoutInput),
                     idle_neurons: c.get(OpKind::IdleNeurons),
                     bias_adds: c.get(OpKind::BiasAdds),
-                    firing_rate: c.get(OpKind::SpikesOut) as f64 / (l.neurons as f64 * steps as f64),
+                    firing_rate: c.get(OpKind::SpikesOut) as f64
+                        / (l.neurons as f64 * steps as f64),
                     energy_j: costs.joules(&c),
                     per_step: l.per_step.clone(),
                 }
@@ -141,7 +142,9 @@ impl Report {
                 counts: total,
                 neuron_updates: total.neuron_updates(),
                 energy_j: costs.joules(&total),
-                energy_j_per_step: (0..steps).map(|t| costs.joules(&res.ledger.step_total(t))).collect(),
+                energy_j_per_step: (0..steps)
+                    .map(|t| costs.joules(&res.ledger.step_total(t)))
+                    .collect(),
             },
             ann: AnnFigures {
                 dense_mac: est.ann_dense_mac,
@@ -168,7 +171,15 @@ impl Report {
         let _ = writeln!(
             s,
             "{:<16} {:>11} {:>13} {:>13} {:>7} {:>16} {:>14} {:>13} {:>12}",
-            "layer", "neurons", "events in", "spikes out", "rate", "synaptic AC", "MAC", "updates", "energy mJ"
+            "layer",
+            "neurons",
+            "events in",
+            "spikes out",
+            "rate",
+            "synaptic AC",
+            "MAC",
+            "updates",
+            "energy mJ"
         );
         for l in &self.layers {
             let _ = writeln!(
@@ -219,7 +230,11 @@ impl Report {
             "ANN (ReLU), one dense pass: {} MAC = {:.6} J/frame; thop convention {} ops = {:.6} J ({:.4} J x10)",
             e.ann_dense_mac, e.ann_energy_j, e.thop_ann_ops, e.thop_ann_energy_j, e.thop_ann_paper_table_energy_j
         );
-        let _ = writeln!(s, "detections (score > head threshold, after NMS): {}", self.detections.len());
+        let _ = writeln!(
+            s,
+            "detections (score > head threshold, after NMS): {}",
+            self.detections.len()
+        );
         for d in self.detections.iter().take(10) {
             let b = &d.bbox;
             let _ = writeln!(

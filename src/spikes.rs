@@ -58,7 +58,8 @@ pub fn dump(dir: &Path, graph: &SynapticGraph, rec: &SpikeRecord) -> Result<()> 
                     .writer(&mut bytes)
                     .begin_nd()
                     .map_err(|e| Error::io(&path, e))?;
-                w.extend(data.iter().copied()).map_err(|e| Error::io(&path, e))?;
+                w.extend(data.iter().copied())
+                    .map_err(|e| Error::io(&path, e))?;
                 w.finish().map_err(|e| Error::io(&path, e))?;
             }
             crate::io::write_atomic(&path, &bytes)?;
@@ -69,11 +70,16 @@ pub fn dump(dir: &Path, graph: &SynapticGraph, rec: &SpikeRecord) -> Result<()> 
                 grid: pop.grid.dims(),
                 channels: pop.channels,
                 spikes: spikes.len(),
-                columns: if two_d { vec!["y", "x", "channel"] } else { vec!["z", "y", "x", "channel"] },
+                columns: if two_d {
+                    vec!["y", "x", "channel"]
+                } else {
+                    vec!["z", "y", "x", "channel"]
+                },
             });
         }
     }
-    let json = serde_json::to_vec_pretty(&index).map_err(|e| Error::format(dir.join("index.json"), e.to_string()))?;
+    let json = serde_json::to_vec_pretty(&index)
+        .map_err(|e| Error::format(dir.join("index.json"), e.to_string()))?;
     crate::io::write_atomic(&dir.join("index.json"), &json)
 }
 
@@ -83,14 +89,23 @@ pub fn read_dump(path: &Path, grid: crate::ops::Grid) -> Result<Vec<u64>> {
     let npy = npyz::NpyFile::new(&bytes[..]).map_err(|e| Error::format(path, e.to_string()))?;
     let shape = npy.shape().to_vec();
     if shape.len() != 2 || !(shape[1] == 3 || shape[1] == 4) {
-        return Err(Error::format(path, format!("expected N x 3 or N x 4, got {shape:?}")));
+        return Err(Error::format(
+            path,
+            format!("expected N x 3 or N x 4, got {shape:?}"),
+        ));
     }
     let cols = shape[1] as usize;
-    let data: Vec<i32> = npy.into_vec().map_err(|e| Error::format(path, e.to_string()))?;
+    let data: Vec<i32> = npy
+        .into_vec()
+        .map_err(|e| Error::format(path, e.to_string()))?;
     Ok(data
         .chunks_exact(cols)
         .map(|r| {
-            let (z, y, x, c) = if cols == 4 { (r[0], r[1], r[2], r[3]) } else { (0, r[0], r[1], r[2]) };
+            let (z, y, x, c) = if cols == 4 {
+                (r[0], r[1], r[2], r[3])
+            } else {
+                (0, r[0], r[1], r[2])
+            };
             crate::engine::pack(grid.site(z as usize, y as usize, x as usize), c as usize)
         })
         .collect())

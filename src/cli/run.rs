@@ -91,10 +91,24 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let start = Instant::now();
     let res = plan.run_points(&points, &opts, &a.points.display().to_string())?;
     let wall = start.elapsed().as_secs_f64();
-    let mut report = Report::new(&plan.graph, &res, &costs, opts.engine, opts.ratio, opts.run.threads, wall);
+    let mut report = Report::new(
+        &plan.graph,
+        &res,
+        &costs,
+        opts.engine,
+        opts.ratio,
+        opts.run.threads,
+        wall,
+    );
     report.detections = plan.decoder()?.decode(&res.head)?;
     print!("{}", report.table());
-    finish(&plan, &res, &report, a.report.as_deref(), a.dump_spikes.as_deref())
+    finish(
+        &plan,
+        &res,
+        &report,
+        a.report.as_deref(),
+        a.dump_spikes.as_deref(),
+    )
 }
 
 /// Writes the JSON report and the spike dump when asked.
@@ -107,7 +121,8 @@ pub fn finish(
 ) -> anyhow::Result<()> {
     if let Some(p) = report_path {
         let json = serde_json::to_vec_pretty(report)?;
-        spikingrtnh::io::write_atomic(p, &json).with_context(|| format!("writing report {}", p.display()))?;
+        spikingrtnh::io::write_atomic(p, &json)
+            .with_context(|| format!("writing report {}", p.display()))?;
         println!("report written to {}", p.display());
     }
     if let (Some(dir), Some(rec)) = (dump, &res.spikes) {

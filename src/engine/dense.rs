@@ -37,7 +37,13 @@ pub fn run(graph: &SynapticGraph, inputs: &[VoxelFrame], opts: RunOptions) -> Re
     let mut sums: Vec<Vec<f32>> = graph
         .pops
         .iter()
-        .map(|p| if p.kind == PopKind::Readout { vec![0.0; p.neurons()] } else { Vec::new() })
+        .map(|p| {
+            if p.kind == PopKind::Readout {
+                vec![0.0; p.neurons()]
+            } else {
+                Vec::new()
+            }
+        })
         .collect();
     let threads = opts.threads.max(1);
     for (t, inp) in inputs.iter().enumerate() {
@@ -65,7 +71,10 @@ pub fn run(graph: &SynapticGraph, inputs: &[VoxelFrame], opts: RunOptions) -> Re
                 let live: Vec<bool> = if proj.src == 0 {
                     occupied.clone()
                 } else {
-                    src_out.chunks_exact(proj.c_in).map(|r| r.iter().any(|&v| v != 0.0)).collect()
+                    src_out
+                        .chunks_exact(proj.c_in)
+                        .map(|r| r.iter().any(|&v| v != 0.0))
+                        .collect()
                 };
                 let spikes_in = if proj.src == 0 {
                     (inp.len() * inp.channels) as u64
@@ -73,7 +82,8 @@ pub fn run(graph: &SynapticGraph, inputs: &[VoxelFrame], opts: RunOptions) -> Re
                     src_out.iter().filter(|&&v| v != 0.0).count() as u64
                 };
                 counts.add(OpKind::SpikesIn, spikes_in);
-                let (eq_ops, _dense_ops) = gather(proj, src_out, &live, &mut acc, &mut has_input, threads);
+                let (eq_ops, _dense_ops) =
+                    gather(proj, src_out, &live, &mut acc, &mut has_input, threads);
                 let kind = if proj.src == 0 || graph.pops[proj.src].kind == PopKind::Relu {
                     OpKind::Mac
                 } else {
@@ -181,10 +191,20 @@ fn gather(
                         let k = p.k_index(kz, ky, kx);
                         let vals = &src[ss * p.c_in..(ss + 1) * p.c_in];
                         // Every weight times its input, zero or not: a dense pass.
-                        kern(out, &p.weight[k * block..(k + 1) * block], c, &all, Some(vals));
+                        kern(
+                            out,
+                            &p.weight[k * block..(k + 1) * block],
+                            c,
+                            &all,
+                            Some(vals),
+                        );
                         dense += block as u64;
                         let nz = if p.src == 0 {
-                            if live[ss] { p.c_in as u64 } else { 0 }
+                            if live[ss] {
+                                p.c_in as u64
+                            } else {
+                                0
+                            }
                         } else {
                             vals.iter().filter(|&&v| v != 0.0).count() as u64
                         };
@@ -199,10 +219,16 @@ fn gather(
         (eq, dense)
     };
     if nchunks == 1 {
-        parts.into_iter().map(work).fold((0, 0), |x, y| (x.0 + y.0, x.1 + y.1))
+        parts
+            .into_iter()
+            .map(work)
+            .fold((0, 0), |x, y| (x.0 + y.0, x.1 + y.1))
     } else {
         std::thread::scope(|sc| {
-            let handles: Vec<_> = parts.into_iter().map(|part| sc.spawn(move || work(part))).collect();
+            let handles: Vec<_> = parts
+                .into_iter()
+                .map(|part| sc.spawn(move || work(part)))
+                .collect();
             handles
                 .into_iter()
                 .map(|h| h.join().expect("dense worker"))

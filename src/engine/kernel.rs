@@ -13,13 +13,22 @@ pub type AccumulateFn = fn(&mut [f32], &[f32], usize, &[u32], Option<&[f32]>);
 
 /// Adds the rows to lanes `[lo, lo + B)` keeping them in registers.
 #[inline(always)]
-fn block<const B: usize>(acc: &mut [f32], w: &[f32], c: usize, lo: usize, chans: &[u32], vals: Option<&[f32]>) {
+fn block<const B: usize>(
+    acc: &mut [f32],
+    w: &[f32],
+    c: usize,
+    lo: usize,
+    chans: &[u32],
+    vals: Option<&[f32]>,
+) {
     let mut r = [0f32; B];
     r.copy_from_slice(&acc[lo..lo + B]);
     match vals {
         None => {
             for &ch in chans {
-                let row: &[f32; B] = w[ch as usize * c + lo..ch as usize * c + lo + B].try_into().expect("B lanes");
+                let row: &[f32; B] = w[ch as usize * c + lo..ch as usize * c + lo + B]
+                    .try_into()
+                    .expect("B lanes");
                 for l in 0..B {
                     r[l] += row[l];
                 }
@@ -28,7 +37,9 @@ fn block<const B: usize>(acc: &mut [f32], w: &[f32], c: usize, lo: usize, chans:
         Some(v) => {
             for (i, &ch) in chans.iter().enumerate() {
                 let f = v[i];
-                let row: &[f32; B] = w[ch as usize * c + lo..ch as usize * c + lo + B].try_into().expect("B lanes");
+                let row: &[f32; B] = w[ch as usize * c + lo..ch as usize * c + lo + B]
+                    .try_into()
+                    .expect("B lanes");
                 for l in 0..B {
                     r[l] += f * row[l];
                 }

@@ -88,7 +88,12 @@ pub struct ChannelStats {
 }
 
 /// Runs one frame with the chosen engine.
-pub fn run(graph: &SynapticGraph, inputs: &[VoxelFrame], kind: EngineKind, opts: RunOptions) -> Result<RunResult> {
+pub fn run(
+    graph: &SynapticGraph,
+    inputs: &[VoxelFrame],
+    kind: EngineKind,
+    opts: RunOptions,
+) -> Result<RunResult> {
     check_inputs(graph, inputs)?;
     match kind {
         EngineKind::Event => event::run(graph, inputs, opts),

@@ -59,7 +59,10 @@ impl<T> Scheduler<T> {
             return None;
         }
         let (seq, Reverse(k)) = self.queue.pop()?;
-        let payload = self.payloads.remove(&seq).expect("every queued key has a payload");
+        let payload = self
+            .payloads
+            .remove(&seq)
+            .expect("every queued key has a payload");
         Some((k, payload))
     }
 

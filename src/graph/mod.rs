@@ -98,17 +98,31 @@ impl Projection {
 
     /// Largest number of synapses out of one presynaptic neuron.
     pub fn max_fan_out(&self) -> u64 {
-        self.fwd.iter().map(|t| t.max_links() as u64).product::<u64>() * self.c_out as u64
+        self.fwd
+            .iter()
+            .map(|t| t.max_links() as u64)
+            .product::<u64>()
+            * self.c_out as u64
     }
 
     /// Largest number of synapses into one postsynaptic neuron.
     pub fn max_fan_in(&self) -> u64 {
-        self.inv.iter().map(|t| t.max_links() as u64).product::<u64>() * self.c_in as u64
+        self.inv
+            .iter()
+            .map(|t| t.max_links() as u64)
+            .product::<u64>()
+            * self.c_in as u64
     }
 
     /// Bytes of weights and tables.
     pub fn bytes(&self) -> usize {
-        self.weight.len() * 4 + self.fwd.iter().chain(&self.inv).map(AxisTable::bytes).sum::<usize>()
+        self.weight.len() * 4
+            + self
+                .fwd
+                .iter()
+                .chain(&self.inv)
+                .map(AxisTable::bytes)
+                .sum::<usize>()
     }
 }
 
@@ -141,7 +155,10 @@ impl SynapticGraph {
                     Some(Activation::Relu) => PopKind::Relu,
                 }
             };
-            let bias = net.layers[i].as_ref().map(|b| b.bias.clone()).unwrap_or_default();
+            let bias = net.layers[i]
+                .as_ref()
+                .map(|b| b.bias.clone())
+                .unwrap_or_default();
             pop_of_node[i] = Some(pops.len());
             pops.push(Population {
                 name: n.name.clone(),
@@ -162,20 +179,21 @@ impl SynapticGraph {
             let dst = pop_of_node[i].expect("weighted layers are populations");
             let src_node = n.inputs[0];
             // A concat feeds the consumer through one projection per input.
-            let sources: Vec<(usize, usize, usize)> = if t.nodes[src_node].op == OpName::Concat && src_node > 0 {
-                let mut off = 0;
-                t.nodes[src_node]
-                    .inputs
-                    .iter()
-                    .map(|&s| {
-                        let c = t.nodes[s].out_channels;
-                        off += c;
-                        (s, off - c, c)
-                    })
-                    .collect()
-            } else {
-                vec![(src_node, 0, n.in_channels)]
-            };
+            let sources: Vec<(usize, usize, usize)> =
+                if t.nodes[src_node].op == OpName::Concat && src_node > 0 {
+                    let mut off = 0;
+                    t.nodes[src_node]
+                        .inputs
+                        .iter()
+                        .map(|&s| {
+                            let c = t.nodes[s].out_channels;
+                            off += c;
+                            (s, off - c, c)
+                        })
+                        .collect()
+                } else {
+                    vec![(src_node, 0, n.in_channels)]
+                };
             for (s, off, c_in) in sources {
                 let src = pop_of_node[s].ok_or_else(|| Error::Model {
                     at: format!("{}: layer `{}`", t.source, n.name),
@@ -183,8 +201,9 @@ impl SynapticGraph {
                 })?;
                 let sg = pops[src].grid;
                 let dg = pops[dst].grid;
-                let tables: Vec<(AxisTable, AxisTable)> =
-                    (0..3).map(|a| kernel.axis_tables(a, sg.dims()[a], dg.dims()[a])).collect();
+                let tables: Vec<(AxisTable, AxisTable)> = (0..3)
+                    .map(|a| kernel.axis_tables(a, sg.dims()[a], dg.dims()[a]))
+                    .collect();
                 let [(fz, iz), (fy, iy), (fx, ix)]: [(AxisTable, AxisTable); 3] =
                     tables.try_into().expect("three axes");
                 // Slice this source's input channels out of the consumer's weights.
@@ -240,7 +259,9 @@ impl SynapticGraph {
 
     /// Populations whose output is a readout map, in order.
     pub fn readouts(&self) -> Vec<usize> {
-        (0..self.pops.len()).filter(|&i| self.pops[i].kind == PopKind::Readout).collect()
+        (0..self.pops.len())
+            .filter(|&i| self.pops[i].kind == PopKind::Readout)
+            .collect()
     }
 
     /// Bytes of weights and tables.
@@ -255,9 +276,18 @@ impl SynapticGraph {
 pub fn describe(g: &SynapticGraph, t: &crate::model::topology::Topology) -> String {
     use std::fmt::Write;
     let mut s = String::new();
-    let _ = writeln!(s, "model {} ({} parameters incl. BatchNorm statistics)", g.name, t.parameter_count());
+    let _ = writeln!(
+        s,
+        "model {} ({} parameters incl. BatchNorm statistics)",
+        g.name,
+        t.parameter_count()
+    );
     let _ = writeln!(s, "\npopulations");
-    let _ = writeln!(s, "{:<16} {:<10} {:>12} {:>5} {:>12}", "name", "kind", "grid", "ch", "neurons");
+    let _ = writeln!(
+        s,
+        "{:<16} {:<10} {:>12} {:>5} {:>12}",
+        "name", "kind", "grid", "ch", "neurons"
+    );
     let mut neurons = 0;
     for p in &g.pops {
         let kind = match p.kind {
@@ -266,10 +296,26 @@ pub fn describe(g: &SynapticGraph, t: &crate::model::topology::Topology) -> Stri
             PopKind::Relu => "relu",
             PopKind::Readout => "readout",
         };
-        neurons += if p.kind == PopKind::Input { 0 } else { p.neurons() };
-        let _ = writeln!(s, "{:<16} {:<10} {:>12} {:>5} {:>12}", p.name, kind, p.grid.to_string(), p.channels, p.neurons());
+        neurons += if p.kind == PopKind::Input {
+            0
+        } else {
+            p.neurons()
+        };
+        let _ = writeln!(
+            s,
+            "{:<16} {:<10} {:>12} {:>5} {:>12}",
+            p.name,
+            kind,
+            p.grid.to_string(),
+            p.channels,
+            p.neurons()
+        );
     }
-    let _ = writeln!(s, "{:<16} {:<10} {:>12} {:>5} {:>12}", "total", "", "", "", neurons);
+    let _ = writeln!(
+        s,
+        "{:<16} {:<10} {:>12} {:>5} {:>12}",
+        "total", "", "", "", neurons
+    );
     let _ = writeln!(s, "\nprojections");
     let _ = writeln!(
         s,

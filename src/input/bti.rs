@@ -28,7 +28,12 @@ pub fn quantile_linear(sorted: &[f32], q: f64) -> f32 {
 }
 
 /// The indices (into `points`, input order kept) each step sees.
-pub fn bti_subsets(points: &Points, kept: &[usize], steps: usize, ratio: Option<f64>) -> Vec<Vec<usize>> {
+pub fn bti_subsets(
+    points: &Points,
+    kept: &[usize],
+    steps: usize,
+    ratio: Option<f64>,
+) -> Vec<Vec<usize>> {
     let Some(r) = ratio else {
         return vec![kept.to_vec(); steps];
     };
@@ -40,7 +45,10 @@ pub fn bti_subsets(points: &Points, kept: &[usize], steps: usize, ratio: Option<
                 return kept.to_vec();
             }
             let th = quantile_linear(&pw, 1.0 - r.powi(t as i32 - 1));
-            kept.iter().copied().filter(|&i| points.row(i)[3] > th).collect()
+            kept.iter()
+                .copied()
+                .filter(|&i| points.row(i)[3] > th)
+                .collect()
         })
         .collect()
 }

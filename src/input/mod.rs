@@ -37,7 +37,10 @@ pub fn step_inputs(
     if points.cols < geom.input_dim {
         return Err(Error::Input {
             at: at.to_string(),
-            msg: format!("points have {} columns; the model needs {}", points.cols, geom.input_dim),
+            msg: format!(
+                "points have {} columns; the model needs {}",
+                points.cols, geom.input_dim
+            ),
         });
     }
     if let Some(i) = points.data.iter().position(|v| !v.is_finite()) {
@@ -48,5 +51,8 @@ pub fn step_inputs(
     }
     let kept = roi_indices(geom, points);
     let subsets = bti_subsets(points, &kept, steps, ratio);
-    Ok(subsets.iter().map(|idx| voxelize(geom, points, idx)).collect())
+    Ok(subsets
+        .iter()
+        .map(|idx| voxelize(geom, points, idx))
+        .collect())
 }

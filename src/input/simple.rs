@@ -26,7 +26,12 @@ pub fn blob_points(geom: &Geometry, n: usize, objects: usize, seed: u64) -> Poin
     let mut data = Vec::with_capacity(n * 4);
     for i in 0..n {
         if i % 10 < 7 {
-            data.extend([span(rx, &mut rng), span(ry, &mut rng), span(rz, &mut rng), rng.gen_range(0.5..2.0)]);
+            data.extend([
+                span(rx, &mut rng),
+                span(ry, &mut rng),
+                span(rz, &mut rng),
+                rng.gen_range(0.5..2.0),
+            ]);
         } else {
             let c = centres[rng.gen_range(0..centres.len())];
             let p = [
@@ -38,7 +43,12 @@ pub fn blob_points(geom: &Geometry, n: usize, objects: usize, seed: u64) -> Poin
             if inside(p[0], rx) && inside(p[1], ry) && inside(p[2], rz) {
                 data.extend([p[0], p[1], p[2], rng.gen_range(2.0..20.0)]);
             } else {
-                data.extend([span(rx, &mut rng), span(ry, &mut rng), span(rz, &mut rng), rng.gen_range(0.5..2.0)]);
+                data.extend([
+                    span(rx, &mut rng),
+                    span(ry, &mut rng),
+                    span(rz, &mut rng),
+                    rng.gen_range(0.5..2.0),
+                ]);
             }
         }
     }

@@ -46,7 +46,11 @@ pub fn roi_indices(geom: &Geometry, points: &Points) -> Vec<usize> {
 pub fn voxelize(geom: &Geometry, points: &Points, idx: &[usize]) -> VoxelFrame {
     let g = geom.grid;
     let vs = geom.voxel_size as f32;
-    let mins = [geom.roi[0][0] as f32, geom.roi[1][0] as f32, geom.roi[2][0] as f32];
+    let mins = [
+        geom.roi[0][0] as f32,
+        geom.roi[1][0] as f32,
+        geom.roi[2][0] as f32,
+    ];
     let c = geom.input_dim;
     let mut taken: hashbrown::HashMap<u32, usize> = hashbrown::HashMap::with_capacity(idx.len());
     for &i in idx {
@@ -56,7 +60,13 @@ pub fn voxelize(geom: &Geometry, points: &Points, idx: &[usize]) -> VoxelFrame {
         let iz = ((p[2] - mins[2]) / vs).floor();
         // Rounding can put a point just inside the ROI's far edge one voxel
         // past the grid; spconv drops such points, and so do we.
-        if ix < 0.0 || iy < 0.0 || iz < 0.0 || ix >= g.x as f32 || iy >= g.y as f32 || iz >= g.z as f32 {
+        if ix < 0.0
+            || iy < 0.0
+            || iz < 0.0
+            || ix >= g.x as f32
+            || iy >= g.y as f32
+            || iz >= g.z as f32
+        {
             continue;
         }
         let site = g.site(iz as usize, iy as usize, ix as usize) as u32;

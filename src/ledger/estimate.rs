@@ -76,7 +76,8 @@ pub fn estimate(graph: &SynapticGraph, ledger: &Ledger, costs: &CostTable) -> Es
             } else {
                 let src = &graph.pops[pr.src];
                 for t in 0..steps {
-                    let rate = ledger.layers[pr.src].per_step[t].get(OpKind::SpikesOut) as f64 / src.neurons() as f64;
+                    let rate = ledger.layers[pr.src].per_step[t].get(OpKind::SpikesOut) as f64
+                        / src.neurons() as f64;
                     est_ac += rate * ops as f64;
                 }
             }

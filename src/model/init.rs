@@ -39,7 +39,8 @@ pub fn random_tensors(t: &Topology, seed: u64) -> TensorMap {
         let (Some(k), Some(w)) = (l.kernel, &l.weight) else {
             continue;
         };
-        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ (li as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15));
+        let mut rng =
+            ChaCha8Rng::seed_from_u64(seed ^ (li as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15));
         let fan_in = (l.in_channels * k.volume()) as f32;
         let a = 1.0 / fan_in.sqrt();
         let exp = expected_tensors(t);
@@ -61,8 +62,14 @@ pub fn random_tensors(t: &Topology, seed: u64) -> TensorMap {
             let c = l.out_channels;
             map.insert(format!("{bn}.weight"), Tensor::new(vec![c], vec![1.0; c]));
             map.insert(format!("{bn}.bias"), Tensor::new(vec![c], vec![0.0; c]));
-            map.insert(format!("{bn}.running_mean"), Tensor::new(vec![c], vec![0.0; c]));
-            map.insert(format!("{bn}.running_var"), Tensor::new(vec![c], vec![1.0; c]));
+            map.insert(
+                format!("{bn}.running_mean"),
+                Tensor::new(vec![c], vec![0.0; c]),
+            );
+            map.insert(
+                format!("{bn}.running_var"),
+                Tensor::new(vec![c], vec![1.0; c]),
+            );
         }
     }
     map
@@ -71,7 +78,12 @@ pub fn random_tensors(t: &Topology, seed: u64) -> TensorMap {
 /// Sets every BatchNorm's statistics from a calibration frame (see the
 /// module docs), in one run: each layer is normalised, as it fires, with the
 /// statistics of its own input. `frame` is the voxel input of one step.
-pub fn calibrate(t: &Topology, map: &mut TensorMap, frame: &VoxelFrame, threads: usize) -> Result<()> {
+pub fn calibrate(
+    t: &Topology,
+    map: &mut TensorMap,
+    frame: &VoxelFrame,
+    threads: usize,
+) -> Result<()> {
     let snn = t.clone().with_activation(crate::neuron::Activation::Lif);
     // Identity BatchNorm (var + eps = 1), so the hook sees raw conv sums.
     let eps = snn.bn_eps;
@@ -80,8 +92,14 @@ pub fn calibrate(t: &Topology, map: &mut TensorMap, frame: &VoxelFrame, threads:
             let c = l.out_channels;
             map.insert(format!("{bn}.weight"), Tensor::new(vec![c], vec![1.0; c]));
             map.insert(format!("{bn}.bias"), Tensor::new(vec![c], vec![0.0; c]));
-            map.insert(format!("{bn}.running_mean"), Tensor::new(vec![c], vec![0.0; c]));
-            map.insert(format!("{bn}.running_var"), Tensor::new(vec![c], vec![(1.0 - eps) as f32; c]));
+            map.insert(
+                format!("{bn}.running_mean"),
+                Tensor::new(vec![c], vec![0.0; c]),
+            );
+            map.insert(
+                format!("{bn}.running_var"),
+                Tensor::new(vec![c], vec![(1.0 - eps) as f32; c]),
+            );
         }
     }
     let net = Network::new(snn.clone(), map)?;
@@ -93,17 +111,32 @@ pub fn calibrate(t: &Topology, map: &mut TensorMap, frame: &VoxelFrame, threads:
         layer.bn.as_ref()?;
         let var: Vec<f32> = stats
             .iter()
-            .map(|s| if s.count > 0 && s.mean_square > 1e-12 { s.mean_square as f32 } else { 1.0 })
+            .map(|s| {
+                if s.count > 0 && s.mean_square > 1e-12 {
+                    s.mean_square as f32
+                } else {
+                    1.0
+                }
+            })
             .collect();
-        let scale = var.iter().map(|v| (GAMMA as f64 / (*v as f64 + eps).sqrt()) as f32).collect();
+        let scale = var
+            .iter()
+            .map(|v| (GAMMA as f64 / (*v as f64 + eps).sqrt()) as f32)
+            .collect();
         found.push((p, var));
         Some((scale, vec![BETA; stats.len()]))
     };
     engine::event::run_calibration(&graph, frame, threads, &mut hook)?;
     for (p, var) in found {
         let name = &graph.pops[p].name;
-        let l = snn.nodes.iter().find(|n| &n.name == name).expect("population of a layer");
-        let (Some(bn), Some(w)) = (&l.bn, &l.weight) else { continue };
+        let l = snn
+            .nodes
+            .iter()
+            .find(|n| &n.name == name)
+            .expect("population of a layer");
+        let (Some(bn), Some(w)) = (&l.bn, &l.weight) else {
+            continue;
+        };
         let c = l.out_channels;
         let bias = map[&format!("{w}.bias")].data.clone();
         map.insert(format!("{bn}.weight"), Tensor::new(vec![c], vec![GAMMA; c]));

@@ -28,10 +28,12 @@ pub struct Network {
 }
 
 fn get<'a>(map: &'a TensorMap, name: &str) -> Result<&'a [f32]> {
-    map.get(name).map(|t| t.data.as_slice()).ok_or_else(|| Error::Tensor {
-        name: name.to_string(),
-        msg: "missing".into(),
-    })
+    map.get(name)
+        .map(|t| t.data.as_slice())
+        .ok_or_else(|| Error::Tensor {
+            name: name.to_string(),
+            msg: "missing".into(),
+        })
 }
 
 impl Network {
@@ -54,13 +56,27 @@ impl Network {
                 });
             }
             let mut weight = match l.op {
-                OpName::Conv3d | OpName::ToBev => {
-                    ops::to_delivery_layout(wt, ci, co, k.size, ops::conv3d::torch_index(ci, k.size))
-                }
-                OpName::ConvTranspose2d => {
-                    ops::to_delivery_layout(wt, ci, co, k.size, ops::conv_transpose2d::torch_index(co, k.size))
-                }
-                OpName::Conv2d => ops::to_delivery_layout(wt, ci, co, k.size, ops::conv2d::torch_index(ci, k.size)),
+                OpName::Conv3d | OpName::ToBev => ops::to_delivery_layout(
+                    wt,
+                    ci,
+                    co,
+                    k.size,
+                    ops::conv3d::torch_index(ci, k.size),
+                ),
+                OpName::ConvTranspose2d => ops::to_delivery_layout(
+                    wt,
+                    ci,
+                    co,
+                    k.size,
+                    ops::conv_transpose2d::torch_index(co, k.size),
+                ),
+                OpName::Conv2d => ops::to_delivery_layout(
+                    wt,
+                    ci,
+                    co,
+                    k.size,
+                    ops::conv2d::torch_index(ci, k.size),
+                ),
                 OpName::Concat => unreachable!("concat has no kernel"),
             };
             let b = get(map, &format!("{w}.bias"))?;

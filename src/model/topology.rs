@@ -301,9 +301,15 @@ fn build(f: ModelFile, source: &str) -> Result<Topology> {
             (Some(i), None) => vec![i.clone()],
             (None, Some(v)) if l.op == OpName::Concat && !v.is_empty() => v.clone(),
             (None, Some(_)) => {
-                return Err(err(source, &l.name, "`inputs` (a list) is only for concat; use `input`"))
+                return Err(err(
+                    source,
+                    &l.name,
+                    "`inputs` (a list) is only for concat; use `input`",
+                ))
             }
-            (Some(_), Some(_)) => return Err(err(source, &l.name, "give `input` or `inputs`, not both")),
+            (Some(_), Some(_)) => {
+                return Err(err(source, &l.name, "give `input` or `inputs`, not both"))
+            }
             (None, None) => return Err(err(source, &l.name, "missing `input`")),
         };
         let mut inputs = Vec::new();
@@ -312,7 +318,9 @@ fn build(f: ModelFile, source: &str) -> Result<Topology> {
                 err(
                     source,
                     &l.name,
-                    format!("input `{nm}` is not an earlier layer (layers must be listed in order)"),
+                    format!(
+                        "input `{nm}` is not an earlier layer (layers must be listed in order)"
+                    ),
                 )
             })?;
             inputs.push(i);
@@ -332,13 +340,21 @@ fn build(f: ModelFile, source: &str) -> Result<Topology> {
                     ));
                 }
                 if nodes[i].op == OpName::Concat {
-                    return Err(err(source, &l.name, "concat of a concat (or of the voxel input) is not supported"));
+                    return Err(err(
+                        source,
+                        &l.name,
+                        "concat of a concat (or of the voxel input) is not supported",
+                    ));
                 }
             }
             let chans: Vec<usize> = inputs.iter().map(|&i| nodes[i].out_channels).collect();
             let (_, total) = ops::concat::offsets(&chans);
             if l.out_channels.is_some_and(|c| c != total) {
-                return Err(err(source, &l.name, format!("out_channels must be the sum of the inputs' ({total})")));
+                return Err(err(
+                    source,
+                    &l.name,
+                    format!("out_channels must be the sum of the inputs' ({total})"),
+                ));
             }
             for (key, present) in [
                 ("kernel", l.kernel.is_some()),
@@ -376,11 +392,18 @@ fn build(f: ModelFile, source: &str) -> Result<Topology> {
             return Err(err(
                 source,
                 &l.name,
-                format!("a 2D op needs a 2D input (Z = 1), but `{}` is {}", first.name, in_grid),
+                format!(
+                    "a 2D op needs a 2D input (Z = 1), but `{}` is {}",
+                    first.name, in_grid
+                ),
             ));
         }
         if l.op == OpName::ToBev && l.kernel.is_some() {
-            return Err(err(source, &l.name, "to_bev takes no `kernel`: it is (Z, 1, 1) of its input"));
+            return Err(err(
+                source,
+                &l.name,
+                "to_bev takes no `kernel`: it is (Z, 1, 1) of its input",
+            ));
         }
         if l.op != OpName::ToBev && k == 0 {
             return Err(err(source, &l.name, "needs a positive `kernel`"));
@@ -396,7 +419,10 @@ fn build(f: ModelFile, source: &str) -> Result<Topology> {
             err(
                 source,
                 &l.name,
-                format!("kernel {:?} stride {} padding {} cannot apply to a {} input", kernel.size, l.stride, l.padding, in_grid),
+                format!(
+                    "kernel {:?} stride {} padding {} cannot apply to a {} input",
+                    kernel.size, l.stride, l.padding, in_grid
+                ),
             )
         })?;
         let weight = l
@@ -408,7 +434,11 @@ fn build(f: ModelFile, source: &str) -> Result<Topology> {
             LayerActivation::None => None,
         };
         if activation.is_none() && l.bn.is_some() {
-            return Err(err(source, &l.name, "a readout layer (activation = \"none\") takes no `bn`"));
+            return Err(err(
+                source,
+                &l.name,
+                "a readout layer (activation = \"none\") takes no `bn`",
+            ));
         }
         nodes.push(Layer {
             name: l.name.clone(),
@@ -429,7 +459,11 @@ fn build(f: ModelFile, source: &str) -> Result<Topology> {
     for (i, node) in nodes.iter().enumerate().skip(1) {
         for &src in &node.inputs {
             if nodes[src].is_readout() {
-                return Err(err(source, &node.name, format!("input `{}` is a readout layer", nodes[src].name)));
+                return Err(err(
+                    source,
+                    &node.name,
+                    format!("input `{}` is a readout layer", nodes[src].name),
+                ));
             }
         }
         if node.op == OpName::Concat && !nodes.iter().any(|m| m.inputs.contains(&i)) {
@@ -475,13 +509,18 @@ fn validate_head(t: &Topology) -> Result<()> {
         if !l.is_readout() {
             return Err(Error::Model {
                 at: at.clone(),
-                msg: format!("{role} layer `{name}` must be a readout layer (activation = \"none\")"),
+                msg: format!(
+                    "{role} layer `{name}` must be a readout layer (activation = \"none\")"
+                ),
             });
         }
         if l.out_channels != channels {
             return Err(Error::Model {
                 at: at.clone(),
-                msg: format!("{role} layer `{name}` has {} channels; {} anchors per cell need {channels}", l.out_channels, per_cell),
+                msg: format!(
+                    "{role} layer `{name}` has {} channels; {} anchors per cell need {channels}",
+                    l.out_channels, per_cell
+                ),
             });
         }
         if *grid.get_or_insert(l.out_grid) != l.out_grid || l.out_grid.z != 1 {

@@ -53,9 +53,15 @@ pub fn expected_tensors(t: &Topology) -> Vec<Expected> {
             continue;
         };
         let shape = match l.op {
-            OpName::Conv3d | OpName::ToBev => ops::conv3d::torch_weight_shape(l.in_channels, l.out_channels, k.size),
-            OpName::ConvTranspose2d => ops::conv_transpose2d::torch_weight_shape(l.in_channels, l.out_channels, k.size),
-            OpName::Conv2d => ops::conv2d::torch_weight_shape(l.in_channels, l.out_channels, k.size),
+            OpName::Conv3d | OpName::ToBev => {
+                ops::conv3d::torch_weight_shape(l.in_channels, l.out_channels, k.size)
+            }
+            OpName::ConvTranspose2d => {
+                ops::conv_transpose2d::torch_weight_shape(l.in_channels, l.out_channels, k.size)
+            }
+            OpName::Conv2d => {
+                ops::conv2d::torch_weight_shape(l.in_channels, l.out_channels, k.size)
+            }
             OpName::Concat => unreachable!("concat has no kernel"),
         };
         let req = |name: String, shape: Vec<usize>| Expected {
@@ -91,7 +97,11 @@ pub fn load(path: &Path, t: &Topology) -> Result<TensorMap> {
         let Some(exp) = expected.iter().find(|e| e.name == name) else {
             return Err(Error::Tensor {
                 name,
-                msg: format!("in {} is not used by model {} (unexpected tensor)", path.display(), t.name),
+                msg: format!(
+                    "in {} is not used by model {} (unexpected tensor)",
+                    path.display(),
+                    t.name
+                ),
             });
         };
         if exp.optional {
@@ -101,17 +111,30 @@ pub fn load(path: &Path, t: &Topology) -> Result<TensorMap> {
         if shape != exp.shape {
             return Err(Error::Tensor {
                 name,
-                msg: format!("in {} has shape {:?}; model {} expects {:?}", path.display(), shape, t.name, exp.shape),
+                msg: format!(
+                    "in {} has shape {:?}; model {} expects {:?}",
+                    path.display(),
+                    shape,
+                    t.name,
+                    exp.shape
+                ),
             });
         }
         let data = to_f32(view.dtype(), view.data()).ok_or_else(|| Error::Tensor {
             name: name.clone(),
-            msg: format!("in {} has dtype {:?}; expected f32, f16, bf16 or f64", path.display(), view.dtype()),
+            msg: format!(
+                "in {} has dtype {:?}; expected f32, f16, bf16 or f64",
+                path.display(),
+                view.dtype()
+            ),
         })?;
         if let Some(i) = data.iter().position(|v| !v.is_finite()) {
             return Err(Error::Tensor {
                 name,
-                msg: format!("in {} holds a non-finite value at flat index {i}", path.display()),
+                msg: format!(
+                    "in {} holds a non-finite value at flat index {i}",
+                    path.display()
+                ),
             });
         }
         map.insert(name, Tensor::new(shape, data));
@@ -120,7 +143,12 @@ pub fn load(path: &Path, t: &Topology) -> Result<TensorMap> {
         if !e.optional && !map.contains_key(&e.name) {
             return Err(Error::Tensor {
                 name: e.name.clone(),
-                msg: format!("missing from {}; model {} expects shape {:?}", path.display(), t.name, e.shape),
+                msg: format!(
+                    "missing from {}; model {} expects shape {:?}",
+                    path.display(),
+                    t.name,
+                    e.shape
+                ),
             });
         }
     }
@@ -129,7 +157,10 @@ pub fn load(path: &Path, t: &Topology) -> Result<TensorMap> {
 
 fn to_f32(dtype: Dtype, raw: &[u8]) -> Option<Vec<f32>> {
     Some(match dtype {
-        Dtype::F32 => raw.chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect(),
+        Dtype::F32 => raw
+            .chunks_exact(4)
+            .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+            .collect(),
         Dtype::F64 => raw
             .chunks_exact(8)
             .map(|b| f64::from_le_bytes(b.try_into().expect("chunk of 8")) as f32)
@@ -160,13 +191,16 @@ pub fn save(path: &Path, t: &Topology, map: &TensorMap) -> Result<()> {
     let views: Vec<(String, safetensors::tensor::TensorView<'_>)> = owned
         .iter()
         .map(|(n, s, d, b)| {
-            let v = safetensors::tensor::TensorView::new(*d, s.clone(), b).map_err(|e| Error::Tensor {
-                name: n.clone(),
-                msg: format!("cannot serialise: {e}"),
+            let v = safetensors::tensor::TensorView::new(*d, s.clone(), b).map_err(|e| {
+                Error::Tensor {
+                    name: n.clone(),
+                    msg: format!("cannot serialise: {e}"),
+                }
             })?;
             Ok((n.clone(), v))
         })
         .collect::<Result<_>>()?;
-    let bytes = safetensors::serialize(views, None).map_err(|e| Error::format(path, format!("cannot serialise: {e}")))?;
+    let bytes = safetensors::serialize(views, None)
+        .map_err(|e| Error::format(path, format!("cannot serialise: {e}")))?;
     crate::io::write_atomic(path, &bytes)
 }

@@ -23,6 +23,9 @@ pub fn torch_weight_shape(c_in: usize, c_out: usize, k: [usize; 3]) -> Vec<usize
 }
 
 /// Flat offset of weight `(co, ci, 0, ky, kx)` in the PyTorch tensor.
-pub fn torch_index(c_out: usize, k: [usize; 3]) -> impl Fn(usize, usize, usize, usize, usize) -> usize {
+pub fn torch_index(
+    c_out: usize,
+    k: [usize; 3],
+) -> impl Fn(usize, usize, usize, usize, usize) -> usize {
     move |co, ci, _z, y, x| ((ci * c_out + co) * k[1] + y) * k[2] + x
 }
