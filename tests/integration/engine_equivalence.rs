@@ -1,0 +1,585 @@
+//! Differential tests: the event engine against the dense reference on
+//! random small topologies, random weights (with bias-driven firing) and
+//! random frames. Both engines promise the same spikes, bit-identical head
+//! outputs and the same synaptic counts, on any thread count.
+
+use proptest::prelude::*;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use spikingrtnh::data::points::Points;
+use spikingrtnh::engine::{self, EngineKind, RunOptions, RunResult};
+use spikingrtnh::graph::SynapticGraph;
+use spikingrtnh::input::{self, VoxelFrame};
+use spikingrtnh::ledger::OpKind;
+use spikingrtnh::model::init;
+use spikingrtnh::model::network::Network;
+use spikingrtnh::model::topology::Topology;
+use spikingrtnh::model::weights::TensorMap;
+
+/// One random case: a topology, its weights and a frame.
+#[derive(Debug, Clone)]
+struct Case {
+    /// Input grid Z, Y, X (voxel size 1 m).
+    grid: [usize; 3],
+    input_dim: usize,
+    /// (channels, kernel, stride, padding) of the two conv3d layers.
+    c0: (usize, usize, usize, usize),
+    c1: (usize, usize, usize, usize),
+    bev_ch: usize,
+    /// (channels, kernel, stride, padding) of the transposed conv.
+    ct: (usize, usize, usize, usize),
+    /// (channels, kernel) of the conv2d beside it (stride 1, same grid).
+    c2d: (usize, usize),
+    /// 0: concat [ct, c2d]; 1: [c2d, ct]; 2: [bev, ct] when the grids match.
+    concat: u8,
+    rotations: usize,
+    head_kernel: usize,
+    reset_subtract: bool,
+    init_uniform: bool,
+    init_high: f32,
+    init_seed: u64,
+    decay: f32,
+    threshold: f32,
+    steps: usize,
+    ratio: Option<f64>,
+    weight_seed: u64,
+    points: usize,
+    point_seed: u64,
+}
+
+fn conv_out(n: usize, k: usize, s: usize, p: usize) -> usize {
+    (n + 2 * p - k) / s + 1
+}
+
+/// Clamps a conv so that it applies to an axis of length `n` (n + 2p >= k).
+fn fit_conv(n: usize, k: usize, p: usize) -> usize {
+    k.min(n + 2 * p).max(1)
+}
+
+/// Grids the generator expects, and the fixed-up layer parameters.
+struct Plan {
+    toml: String,
+}
+
+fn build_toml(c: &Case) -> Plan {
+    let [z, y, x] = c.grid;
+    let (ch0, k0, s0, p0) = c.c0;
+    // A conv3d kernel is cubic: fit it to the smallest axis.
+    let k0 = fit_conv(z.min(y).min(x), k0, p0);
+    let g0 = [
+        conv_out(z, k0, s0, p0),
+        conv_out(y, k0, s0, p0),
+        conv_out(x, k0, s0, p0),
+    ];
+    let (ch1, k1, s1, p1) = c.c1;
+    let k1 = fit_conv(g0[0].min(g0[1]).min(g0[2]), k1, p1);
+    let g1 = [
+        conv_out(g0[0], k1, s1, p1),
+        conv_out(g0[1], k1, s1, p1),
+        conv_out(g0[2], k1, s1, p1),
+    ];
+    let (cht, kt, st, mut pt) = c.ct;
+    // Transposed: out = (n - 1) s + k - 2p must be positive on both axes.
+    let tout = |n: usize, p: usize| ((n - 1) * st + kt) as i64 - 2 * p as i64;
+    if tout(g1[1], pt) <= 0 || tout(g1[2], pt) <= 0 {
+        pt = 0;
+    }
+    let gt = [tout(g1[1], pt) as usize, tout(g1[2], pt) as usize];
+    let (chc, kc) = c.c2d;
+    let kc = if kc >= 2 { 3 } else { 1 };
+    let pc = (kc - 1) / 2;
+    let same = gt == [g1[1], g1[2]];
+    let concat = match c.concat {
+        0 => r#"["ct", "c2d"]"#,
+        1 => r#"["c2d", "ct"]"#,
+        _ if same => r#"["bev", "ct"]"#,
+        _ => r#"["ct", "c2d"]"#,
+    };
+    let per_cell = c.rotations;
+    let hk = c.head_kernel;
+    let hp = (hk - 1) / 2;
+    let rotations = if c.rotations == 1 {
+        "[0.0]"
+    } else {
+        "[0.0, 1.57]"
+    };
+    let reset = if c.reset_subtract { "subtract" } else { "zero" };
+    let init = if c.init_uniform { "uniform" } else { "zero" };
+    let toml = format!(
+        r#"name = "random-case"
+bn_eps = 1e-5
+
+[geometry]
+roi_x = [0.0, {x}.0]
+roi_y = [0.0, {y}.0]
+roi_z = [0.0, {z}.0]
+voxel_size = 1.0
+input_dim = {input_dim}
+
+[neuron]
+activation = "lif"
+decay = {decay:?}
+threshold = {threshold:?}
+reset = "{reset}"
+init = "{init}"
+init_high = {init_high:?}
+init_seed = {init_seed}
+
+[[layer]]
+name = "c0"
+op = "conv3d"
+input = "voxels"
+out_channels = {ch0}
+kernel = {k0}
+stride = {s0}
+padding = {p0}
+weight = "w.c0"
+bn = "bn.c0"
+
+[[layer]]
+name = "c1"
+op = "conv3d"
+input = "c0"
+out_channels = {ch1}
+kernel = {k1}
+stride = {s1}
+padding = {p1}
+weight = "w.c1"
+bn = "bn.c1"
+
+[[layer]]
+name = "bev"
+op = "to_bev"
+input = "c1"
+out_channels = {bev_ch}
+weight = "w.bev"
+bn = "bn.bev"
+
+[[layer]]
+name = "ct"
+op = "conv_transpose2d"
+input = "bev"
+out_channels = {cht}
+kernel = {kt}
+stride = {st}
+padding = {pt}
+weight = "w.ct"
+bn = "bn.ct"
+
+[[layer]]
+name = "c2d"
+op = "conv2d"
+input = "ct"
+out_channels = {chc}
+kernel = {kc}
+padding = {pc}
+weight = "w.c2d"
+bn = "bn.c2d"
+
+[[layer]]
+name = "cat"
+op = "concat"
+inputs = {concat}
+
+[[layer]]
+name = "cls"
+op = "conv2d"
+input = "cat"
+out_channels = {cls}
+kernel = {hk}
+padding = {hp}
+weight = "w.cls"
+activation = "none"
+
+[[layer]]
+name = "box"
+op = "conv2d"
+input = "cat"
+out_channels = {bx}
+kernel = {hk}
+padding = {hp}
+weight = "w.box"
+activation = "none"
+
+[[layer]]
+name = "dir"
+op = "conv2d"
+input = "cat"
+out_channels = {dr}
+kernel = {hk}
+padding = {hp}
+weight = "w.dir"
+activation = "none"
+
+[head]
+cls = "cls"
+box = "box"
+dir = "dir"
+
+[[head.class]]
+name = "Sedan"
+size = [4.2, 2.1, 2.0]
+rotations = {rotations}
+bottom_height = -1.08
+matched_threshold = 0.5
+unmatched_threshold = 0.2
+"#,
+        input_dim = c.input_dim,
+        decay = c.decay,
+        threshold = c.threshold,
+        init_high = c.init_high,
+        init_seed = c.init_seed,
+        bev_ch = c.bev_ch,
+        cls = per_cell,
+        bx = per_cell * 7,
+        dr = per_cell * 2,
+    );
+    Plan { toml }
+}
+
+/// Random tensors, then BatchNorm statistics perturbed so that some channels
+/// have a large positive folded bias: never-stimulated neurons then fire on
+/// the shared background trajectory.
+fn tensors(t: &Topology, seed: u64) -> TensorMap {
+    let mut map = init::random_tensors(t, seed);
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0xabcd);
+    for l in &t.nodes[1..] {
+        let Some(bn) = &l.bn else { continue };
+        let c = l.out_channels;
+        for (part, lo, hi) in [
+            ("weight", 0.5f32, 2.0f32),
+            ("bias", -0.6, 0.9),
+            ("running_mean", -0.2, 0.2),
+            ("running_var", 0.05, 1.0),
+        ] {
+            let v = &mut map
+                .get_mut(&format!("{bn}.{part}"))
+                .expect("bn tensor")
+                .data;
+            for x in v.iter_mut().take(c) {
+                *x = rng.gen_range(lo..hi);
+            }
+        }
+    }
+    // Readout biases (no BN): random too, so the head sums are not trivial.
+    for name in ["w.box.bias", "w.dir.bias"] {
+        for x in &mut map.get_mut(name).expect("readout bias").data {
+            *x = rng.gen_range(-1.0f32..1.0);
+        }
+    }
+    map
+}
+
+fn frame(c: &Case, geom: &spikingrtnh::model::topology::Geometry) -> Points {
+    let mut rng = ChaCha8Rng::seed_from_u64(c.point_seed);
+    let [z, y, x] = c.grid;
+    let mut data = Vec::new();
+    for _ in 0..c.points {
+        data.push(rng.gen_range(0.01..x as f32 - 0.01));
+        data.push(rng.gen_range(0.01..y as f32 - 0.01));
+        data.push(rng.gen_range(0.01..z as f32 - 0.01));
+        data.push(rng.gen_range(0.0..3.0f32));
+        if geom.input_dim == 5 {
+            data.push(rng.gen_range(-2.0..2.0f32));
+        }
+    }
+    Points {
+        cols: geom.input_dim,
+        data,
+    }
+}
+
+struct Built {
+    graph: SynapticGraph,
+    inputs: Vec<VoxelFrame>,
+}
+
+fn build(c: &Case) -> Built {
+    let plan = build_toml(c);
+    let topo = Topology::from_toml(&plan.toml, "random-case.toml")
+        .unwrap_or_else(|e| panic!("generated model does not parse: {e}\n{}", plan.toml));
+    let map = tensors(&topo, c.weight_seed);
+    let pts = frame(c, &topo.geometry);
+    let inputs = input::step_inputs(&topo.geometry, &pts, c.steps, c.ratio, "random frame")
+        .expect("valid frame");
+    let net = Network::new(topo, &map).expect("weights bind");
+    let graph = SynapticGraph::compile(&net).expect("graph compiles");
+    Built { graph, inputs }
+}
+
+fn run(b: &Built, kind: EngineKind, threads: usize) -> RunResult {
+    engine::run(
+        &b.graph,
+        &b.inputs,
+        kind,
+        RunOptions {
+            threads,
+            record_spikes: true,
+        },
+    )
+    .expect("run")
+}
+
+fn head_bits(r: &RunResult) -> Vec<(String, Vec<u32>)> {
+    r.head
+        .maps
+        .iter()
+        .map(|m| (m.name.clone(), m.data.iter().map(|v| v.to_bits()).collect()))
+        .collect()
+}
+
+const SHARED: [OpKind; 5] = [
+    OpKind::SpikesIn,
+    OpKind::SpikesOut,
+    OpKind::SynapticAc,
+    OpKind::Mac,
+    OpKind::UpdatesWithInput,
+];
+
+/// Event vs dense: spikes, head bits, shared ledger entries and the update
+/// identity, per layer and per step.
+fn check_event_vs_dense(ev: &RunResult, de: &RunResult) -> Result<(), TestCaseError> {
+    prop_assert_eq!(
+        ev.spikes.as_ref(),
+        de.spikes.as_ref(),
+        "spike records differ"
+    );
+    prop_assert_eq!(head_bits(ev), head_bits(de), "head outputs differ in bits");
+    prop_assert_eq!(&ev.voxels_per_step, &de.voxels_per_step);
+    prop_assert_eq!(ev.ledger.layers.len(), de.ledger.layers.len());
+    for (le, ld) in ev.ledger.layers.iter().zip(&de.ledger.layers) {
+        prop_assert_eq!(&le.name, &ld.name);
+        for (t, (ce, cd)) in le.per_step.iter().zip(&ld.per_step).enumerate() {
+            for k in SHARED {
+                prop_assert_eq!(
+                    ce.get(k),
+                    cd.get(k),
+                    "layer {} step {} {:?}",
+                    le.name,
+                    t + 1,
+                    k
+                );
+            }
+            if le.name != "voxels" {
+                let e = ce.get(OpKind::UpdatesWithInput)
+                    + ce.get(OpKind::UpdatesWithoutInput)
+                    + ce.get(OpKind::IdleNeurons);
+                prop_assert_eq!(
+                    e,
+                    cd.neuron_updates(),
+                    "layer {} step {} update identity",
+                    le.name,
+                    t + 1
+                );
+                prop_assert_eq!(
+                    cd.neuron_updates(),
+                    ld.neurons,
+                    "dense updates every neuron"
+                );
+            }
+        }
+    }
+    Ok(())
+}
+
+fn check_same(a: &RunResult, b: &RunResult, what: &str) -> Result<(), TestCaseError> {
+    prop_assert_eq!(
+        a.spikes.as_ref(),
+        b.spikes.as_ref(),
+        "{}: spikes differ",
+        what
+    );
+    prop_assert_eq!(head_bits(a), head_bits(b), "{}: head bits differ", what);
+    prop_assert_eq!(&a.ledger, &b.ledger, "{}: ledgers differ", what);
+    Ok(())
+}
+
+fn run_case(c: &Case) -> Result<(), TestCaseError> {
+    let b = build(c);
+    let dense = run(&b, EngineKind::Dense, 1);
+    let ev1 = run(&b, EngineKind::Event, 1);
+    check_event_vs_dense(&ev1, &dense)?;
+    for threads in [2, 3] {
+        let ev = run(&b, EngineKind::Event, threads);
+        check_same(&ev1, &ev, &format!("event threads 1 vs {threads}"))?;
+    }
+    check_same(&ev1, &run(&b, EngineKind::Event, 1), "event run twice")?;
+    check_same(
+        &dense,
+        &run(&b, EngineKind::Dense, 2),
+        "dense threads 1 vs 2",
+    )?;
+    // Recording spikes must not change what is computed.
+    let quiet = engine::run(
+        &b.graph,
+        &b.inputs,
+        EngineKind::Event,
+        RunOptions::default(),
+    )
+    .expect("run");
+    prop_assert!(quiet.spikes.is_none());
+    prop_assert_eq!(head_bits(&quiet), head_bits(&ev1));
+    prop_assert_eq!(&quiet.ledger, &ev1.ledger);
+    Ok(())
+}
+
+fn conv_params(max_ch: usize) -> impl Strategy<Value = (usize, usize, usize, usize)> {
+    (1..=max_ch, 1usize..=3, 1usize..=2, 0usize..=1)
+}
+
+prop_compose! {
+    fn case()(
+        grid in (1usize..4, 2usize..10, 2usize..10),
+        input_dim in prop_oneof![3 => Just(4usize), 1 => Just(5usize)],
+        c0 in conv_params(6),
+        c1 in conv_params(6),
+        bev_ch in 1usize..=6,
+        ct in conv_params(6),
+        c2d in (1usize..=6, 1usize..=3),
+        concat in 0u8..3,
+        rotations in 1usize..=2,
+        head_kernel in prop_oneof![Just(1usize), Just(3usize)],
+        reset_subtract in any::<bool>(),
+        init_uniform in any::<bool>(),
+        init_high in prop_oneof![Just(0.5f32), Just(0.9f32)],
+        init_seed in 0u64..1000,
+        lif in prop_oneof![Just((0.25f32, 0.5f32)), Just((0.5f32, 0.3f32))],
+        steps in 1usize..=3,
+        ratio in prop_oneof![Just(None), Just(Some(0.8f64)), Just(Some(0.5f64))],
+        weight_seed in any::<u64>(),
+        points in 0usize..60,
+        point_seed in any::<u64>(),
+    ) -> Case {
+        Case {
+            grid: [grid.0, grid.1, grid.2],
+            input_dim,
+            c0,
+            c1,
+            bev_ch,
+            ct,
+            c2d,
+            concat,
+            rotations,
+            head_kernel,
+            reset_subtract,
+            init_uniform,
+            init_high,
+            init_seed,
+            decay: lif.0,
+            threshold: lif.1,
+            steps,
+            ratio,
+            weight_seed,
+            points,
+            point_seed,
+        }
+    }
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 48, ..ProptestConfig::default() })]
+
+    #[test]
+    fn event_engine_equals_dense_reference(c in case()) {
+        run_case(&c)?;
+    }
+}
+
+/// A fixed case with a bias-only channel that fires from step 1: the shared
+/// background trajectory must emit real spikes with real fan-out.
+fn background_case(reset_subtract: bool, init_uniform: bool) -> Case {
+    Case {
+        grid: [2, 9, 9],
+        input_dim: 4,
+        c0: (3, 3, 1, 1),
+        c1: (4, 3, 2, 1),
+        bev_ch: 3,
+        ct: (3, 3, 2, 1),
+        c2d: (2, 3),
+        concat: 1,
+        rotations: 2,
+        head_kernel: 1,
+        reset_subtract,
+        init_uniform,
+        init_high: 0.5,
+        init_seed: 7,
+        decay: 0.25,
+        threshold: 0.5,
+        steps: 3,
+        ratio: Some(0.8),
+        weight_seed: 11,
+        points: 2,
+        point_seed: 5,
+    }
+}
+
+#[test]
+fn background_trajectory_fires_and_matches_dense() {
+    for reset in [false, true] {
+        for uniform in [false, true] {
+            let c = background_case(reset, uniform);
+            let plan = build_toml(&c);
+            let topo = Topology::from_toml(&plan.toml, "bg.toml").unwrap();
+            let mut map = tensors(&topo, c.weight_seed);
+            // Channel 0 of c0: folded bias = beta = 0.7 (mean = conv bias, gamma
+            // / sqrt(var + eps) = 1): never-stimulated neurons fire at step 1.
+            let b0 = map["w.c0.bias"].data[0];
+            map.get_mut("bn.c0.running_mean").unwrap().data[0] = b0;
+            map.get_mut("bn.c0.running_var").unwrap().data[0] = 1.0 - 1e-5;
+            map.get_mut("bn.c0.weight").unwrap().data[0] = 1.0;
+            map.get_mut("bn.c0.bias").unwrap().data[0] = 0.7;
+            let pts = frame(&c, &topo.geometry);
+            let inputs = input::step_inputs(&topo.geometry, &pts, c.steps, c.ratio, "bg").unwrap();
+            let net = Network::new(topo, &map).unwrap();
+            let graph = SynapticGraph::compile(&net).unwrap();
+            let b = Built { graph, inputs };
+            let ev = run(&b, EngineKind::Event, 2);
+            let de = run(&b, EngineKind::Dense, 1);
+            check_event_vs_dense(&ev, &de).unwrap();
+            // Every never-stimulated site of c0 fires on channel 0 at step 1
+            // (folded bias 0.7 > 0.5 whatever u0 in [0, 0.5) is).
+            let p = b.graph.pop("c0").unwrap();
+            let pop = &b.graph.pops[p];
+            let counts = ev.ledger.layers[p].per_step[0];
+            let stimulated = counts.get(OpKind::UpdatesWithInput) / pop.channels as u64;
+            let unstimulated = pop.grid.sites() as u64 - stimulated;
+            assert!(
+                unstimulated > 0,
+                "the case must leave some c0 sites without input"
+            );
+            if !uniform {
+                assert_eq!(
+                    counts.get(OpKind::IdleNeurons),
+                    unstimulated * pop.channels as u64
+                );
+            }
+            let rec = ev.spikes.as_ref().unwrap();
+            let ch0 = rec.per_pop[p][0]
+                .iter()
+                .filter(|&&s| engine::unpack(s).1 == 0)
+                .count() as u64;
+            assert!(ch0 >= unstimulated, "reset {reset} uniform {uniform}: {ch0} channel-0 spikes < {unstimulated} idle sites");
+            // The background spikes reach c1: it receives more than the stimulated sites emit.
+            let c1 = b.graph.pop("c1").unwrap();
+            assert!(ev.ledger.layers[c1].per_step[0].get(OpKind::SpikesIn) >= ch0);
+        }
+    }
+}
+
+/// Regression guard for the thread split: a grid with more rows than
+/// 4 x threads, so several chunks per worker and partial z-ranges.
+#[test]
+fn many_rows_thread_split_is_exact() {
+    let mut c = background_case(false, false);
+    c.grid = [3, 9, 9];
+    c.c0 = (2, 3, 1, 1);
+    c.c1 = (3, 1, 1, 1);
+    c.points = 50;
+    let b = build(&c);
+    let ev1 = run(&b, EngineKind::Event, 1);
+    let de = run(&b, EngineKind::Dense, 3);
+    check_event_vs_dense(&ev1, &de).unwrap();
+    for th in [2, 3, 5] {
+        check_same(&ev1, &run(&b, EngineKind::Event, th), "threads").unwrap();
+    }
+}
