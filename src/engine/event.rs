@@ -208,7 +208,7 @@ fn new_state(index: usize, p: &Population) -> Result<PopState> {
         PopKind::Lif(params) => {
             let mut lif = LifState {
                 params,
-                u: vec![0.0; n],
+                u: super::memory::zeroed(n),
                 tracked: vec![false; sites],
                 tracked_list: Vec::new(),
                 background: vec![0.0; p.channels],
@@ -222,10 +222,10 @@ fn new_state(index: usize, p: &Population) -> Result<PopState> {
             }
             st.lif = Some(lif);
         }
-        PopKind::Readout => st.readout_sum = Some(vec![0.0; n]),
+        PopKind::Readout => st.readout_sum = Some(super::memory::zeroed(n)),
     }
-    st.acc = vec![0.0; n];
-    st.stamp = vec![0; sites];
+    st.acc = super::memory::zeroed(n);
+    st.stamp = super::memory::zeroed(sites);
     Ok(st)
 }
 

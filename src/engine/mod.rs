@@ -13,6 +13,7 @@
 pub mod dense;
 pub mod event;
 pub mod kernel;
+pub mod memory;
 pub mod scheduler;
 
 use serde::Serialize;
