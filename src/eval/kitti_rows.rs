@@ -17,7 +17,7 @@ use std::path::Path;
 use crate::boxes::{Box3d, ObjClass};
 use crate::detect::Detection;
 use crate::error::{Error, Result};
-use crate::eval::atomic::write_atomic;
+use crate::io::write_atomic;
 
 /// The row of a frame with no object.
 pub const DUMMY_ROW: &str = "dummy -1 -1 0 0 0 0 0 0 0 0 0 0 0 0 0";

@@ -2,7 +2,6 @@
 //! readers, the simulator run over a split, and reports.
 
 pub mod ap;
-pub mod atomic;
 pub mod kitti_rows;
 pub mod report;
 pub mod runner;

@@ -11,7 +11,7 @@ use serde::Serialize;
 
 use crate::error::{Error, Result};
 use crate::eval::ap::ApTable;
-use crate::eval::atomic::write_atomic;
+use crate::io::write_atomic;
 
 /// Energy and op totals of a simulated split (mode B).
 #[derive(Debug, Clone, PartialEq, Serialize)]
