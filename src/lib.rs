@@ -46,6 +46,7 @@ pub mod output;
 pub mod pipeline;
 pub mod report;
 pub mod spikes;
+pub mod train;
 pub mod viz;
 
 pub use error::{Error, Result};

@@ -31,6 +31,8 @@ enum Command {
     Show(cli::show::Args),
     /// Run a split and score it by the K-Radar protocol.
     Eval(cli::eval::Args),
+    /// Train SpikingRTNH (or with --ann its ANN) at T = 1 with surrogate gradients.
+    Train(cli::train::Args),
 }
 
 fn main() -> anyhow::Result<()> {
@@ -43,5 +45,6 @@ fn main() -> anyhow::Result<()> {
         Command::Synth(a) => cli::synth::run(a),
         Command::Show(a) => cli::show::run(a),
         Command::Eval(a) => cli::eval::run(a),
+        Command::Train(a) => cli::train::run(a),
     }
 }

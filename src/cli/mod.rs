@@ -8,3 +8,4 @@ pub mod init_weights;
 pub mod run;
 pub mod show;
 pub mod synth;
+pub mod train;

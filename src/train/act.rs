@@ -1,0 +1,99 @@
+//! Activations at T = 1 and their training derivatives.
+//!
+//! Shape contract: element-wise on the BatchNorm output `x` (the membrane
+//! input). LIF at T = 1 with u0 = 0 is `u = x`, `s = (u > threshold)`; the
+//! reset does not matter for a single step. The backward pass replaces the
+//! step's derivative by a surrogate:
+//!
+//! * `ClampTanh` (authors' code): derivative of
+//!   `(tanh(temp * (clamp(u / v_th, 0, 1) - 0.5)) + tanh(temp / 2)) / (2 tanh(temp / 2))`
+//!   with `v_th = 1.0` (so it peaks at u = 0.5, the forward threshold) and is
+//!   zero outside `0 <= u <= 1` (torch's clamp passes the gradient on the
+//!   closed interval).
+//! * `Tanh` (paper): derivative of `0.5 tanh(beta (u - v_th)) + 0.5`, with
+//!   `v_th` the model's forward threshold.
+//!
+//! ReLU: `max(x, 0)`, derivative 1 for `x > 0`.
+
+use crate::neuron::Activation;
+
+/// The surrogate derivative of the spike function.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Surrogate {
+    /// The authors' code: temp 5, v_th 1.0.
+    ClampTanh { temp: f32, v_th: f32 },
+    /// The paper: beta 5, centred on the forward threshold.
+    Tanh { beta: f32 },
+}
+
+impl Default for Surrogate {
+    fn default() -> Self {
+        Surrogate::ClampTanh {
+            temp: 5.0,
+            v_th: 1.0,
+        }
+    }
+}
+
+impl Surrogate {
+    /// The smooth function whose derivative is used (for tests and docs).
+    pub fn value(&self, u: f64, threshold: f64) -> f64 {
+        match *self {
+            Surrogate::ClampTanh { temp, v_th } => {
+                let t = temp as f64;
+                let x = (u / v_th as f64).clamp(0.0, 1.0);
+                ((t * (x - 0.5)).tanh() + (t / 2.0).tanh()) / (2.0 * (t / 2.0).tanh())
+            }
+            Surrogate::Tanh { beta } => 0.5 * (beta as f64 * (u - threshold)).tanh() + 0.5,
+        }
+    }
+
+    /// `d value / d u`.
+    #[inline]
+    pub fn grad(&self, u: f32, threshold: f32) -> f32 {
+        match *self {
+            Surrogate::ClampTanh { temp, v_th } => {
+                let x = u / v_th;
+                if !(0.0..=1.0).contains(&x) {
+                    return 0.0;
+                }
+                let th = (temp * (x - 0.5)).tanh();
+                temp * (1.0 - th * th) / (2.0 * (temp / 2.0).tanh() * v_th)
+            }
+            Surrogate::Tanh { beta } => {
+                let th = (beta * (u - threshold)).tanh();
+                0.5 * beta * (1.0 - th * th)
+            }
+        }
+    }
+}
+
+/// One element's forward value.
+#[inline]
+pub fn forward(act: Activation, x: f32, threshold: f32) -> f32 {
+    match act {
+        Activation::Lif => {
+            if x > threshold {
+                1.0
+            } else {
+                0.0
+            }
+        }
+        Activation::Relu => x.max(0.0),
+    }
+}
+
+/// One element's training derivative `d out / d x`.
+#[inline]
+pub fn grad(act: Activation, x: f32, threshold: f32, s: &Surrogate) -> f32 {
+    match act {
+        Activation::Lif => s.grad(x, threshold),
+        Activation::Relu => {
+            if x > 0.0 {
+                1.0
+            } else {
+                0.0
+            }
+        }
+    }
+}

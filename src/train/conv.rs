@@ -1,0 +1,206 @@
+//! Forward and backward passes of every weighted op (conv3d of any stride,
+//! the (Z,1,1) toBEV conv, ConvTranspose2d, 1x1 conv2d), all expressed, as
+//! in `ops`, as a (possibly transposed) 3D convolution over a `Grid`.
+//!
+//! Shape contract: feature maps are one sample, channels-last,
+//! `x[site * c + ch]` with `site` in raster order. Weights are in the
+//! delivery layout `[kz][ky][kx][c_in][c_out]` (flat kernel index
+//! `k = (kz * Ky + ky) * Kx + kx`), biases `(c_out)`. `active[site]` marks
+//! input rows holding a non-zero value; rows not marked are skipped, which
+//! is exact (they add nothing), and makes spike and empty-voxel inputs cheap.
+
+use crate::ops::{AxisTable, Grid, Kernel};
+
+/// The connection tables of one op between its input and output grids.
+#[derive(Debug, Clone)]
+pub struct ConvGeom {
+    pub c_in: usize,
+    pub c_out: usize,
+    pub in_grid: Grid,
+    pub out_grid: Grid,
+    pub ksize: [usize; 3],
+    fwd: [AxisTable; 3],
+    inv: [AxisTable; 3],
+}
+
+impl ConvGeom {
+    /// Builds the per-axis link tables (padding excluded).
+    pub fn new(kernel: &Kernel, c_in: usize, c_out: usize, in_grid: Grid, out_grid: Grid) -> Self {
+        let i = in_grid.dims();
+        let o = out_grid.dims();
+        let (f0, i0) = kernel.axis_tables(0, i[0], o[0]);
+        let (f1, i1) = kernel.axis_tables(1, i[1], o[1]);
+        let (f2, i2) = kernel.axis_tables(2, i[2], o[2]);
+        ConvGeom {
+            c_in,
+            c_out,
+            in_grid,
+            out_grid,
+            ksize: kernel.size,
+            fwd: [f0, f1, f2],
+            inv: [i0, i1, i2],
+        }
+    }
+
+    /// Weights in the delivery layout.
+    pub fn weight_len(&self) -> usize {
+        self.ksize.iter().product::<usize>() * self.c_in * self.c_out
+    }
+
+    #[inline]
+    fn k(&self, kz: u32, ky: u32, kx: u32) -> usize {
+        (kz as usize * self.ksize[1] + ky as usize) * self.ksize[2] + kx as usize
+    }
+
+    /// `out = conv(x) + bias` (gathered per output site, inputs in ascending
+    /// site and channel order).
+    pub fn forward(&self, x: &[f32], active: &[bool], w: &[f32], bias: &[f32]) -> Vec<f32> {
+        let (ci, co) = (self.c_in, self.c_out);
+        let mut out = vec![0.0f32; self.out_grid.sites() * co];
+        for (o, acc) in out.chunks_exact_mut(co).enumerate() {
+            acc.copy_from_slice(bias);
+            let [oz, oy, ox] = self.out_grid.coords(o);
+            for &(iz, kz) in self.inv[0].of(oz) {
+                for &(iy, ky) in self.inv[1].of(oy) {
+                    for &(ix, kx) in self.inv[2].of(ox) {
+                        let s = self.in_grid.site(iz as usize, iy as usize, ix as usize);
+                        if !active[s] {
+                            continue;
+                        }
+                        let k = self.k(kz, ky, kx);
+                        let row = &x[s * ci..(s + 1) * ci];
+                        let wk = &w[k * ci * co..(k + 1) * ci * co];
+                        for (c, &v) in row.iter().enumerate() {
+                            if v != 0.0 {
+                                axpy(acc, v, &wk[c * co..(c + 1) * co]);
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        out
+    }
+
+    /// Adds `dL/dw` and `dL/dbias` of one sample to `dw`, `db`, given
+    /// `g = dL/dout`.
+    pub fn backward_weight(
+        &self,
+        x: &[f32],
+        active: &[bool],
+        g: &[f32],
+        dw: &mut [f32],
+        db: &mut [f32],
+    ) {
+        let (ci, co) = (self.c_in, self.c_out);
+        for (o, go) in g.chunks_exact(co).enumerate() {
+            for (d, v) in db.iter_mut().zip(go) {
+                *d += v;
+            }
+            if go.iter().all(|&v| v == 0.0) {
+                continue;
+            }
+            let [oz, oy, ox] = self.out_grid.coords(o);
+            for &(iz, kz) in self.inv[0].of(oz) {
+                for &(iy, ky) in self.inv[1].of(oy) {
+                    for &(ix, kx) in self.inv[2].of(ox) {
+                        let s = self.in_grid.site(iz as usize, iy as usize, ix as usize);
+                        if !active[s] {
+                            continue;
+                        }
+                        let k = self.k(kz, ky, kx);
+                        let row = &x[s * ci..(s + 1) * ci];
+                        let dwk = &mut dw[k * ci * co..(k + 1) * ci * co];
+                        for (c, &v) in row.iter().enumerate() {
+                            if v != 0.0 {
+                                axpy(&mut dwk[c * co..(c + 1) * co], v, go);
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    /// Adds `dL/dx` to `dx` at the input sites marked in `need` (the others
+    /// are left untouched: their gradient is not used downstream).
+    pub fn backward_input(&self, g: &[f32], w: &[f32], need: &[bool], dx: &mut [f32]) {
+        let (ci, co) = (self.c_in, self.c_out);
+        for (s, d) in dx.chunks_exact_mut(ci).enumerate() {
+            if !need[s] {
+                continue;
+            }
+            let [iz, iy, ix] = self.in_grid.coords(s);
+            for &(oz, kz) in self.fwd[0].of(iz) {
+                for &(oy, ky) in self.fwd[1].of(iy) {
+                    for &(ox, kx) in self.fwd[2].of(ix) {
+                        let o = self.out_grid.site(oz as usize, oy as usize, ox as usize);
+                        let go = &g[o * co..(o + 1) * co];
+                        let k = self.k(kz, ky, kx);
+                        let wk = &w[k * ci * co..(k + 1) * ci * co];
+                        for (c, dc) in d.iter_mut().enumerate() {
+                            *dc += dot(&wk[c * co..(c + 1) * co], go);
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+#[inline(always)]
+fn axpy(y: &mut [f32], a: f32, x: &[f32]) {
+    for (y, x) in y.iter_mut().zip(x) {
+        *y += a * x;
+    }
+}
+
+#[inline(always)]
+fn dot(a: &[f32], b: &[f32]) -> f32 {
+    // Eight partial sums let the compiler vectorise without reassociating.
+    let mut acc = [0.0f32; 8];
+    let mut ca = a.chunks_exact(8);
+    let mut cb = b.chunks_exact(8);
+    for (x, y) in (&mut ca).zip(&mut cb) {
+        for i in 0..8 {
+            acc[i] += x[i] * y[i];
+        }
+    }
+    let mut s: f32 = acc.iter().sum();
+    for (x, y) in ca.remainder().iter().zip(cb.remainder()) {
+        s += x * y;
+    }
+    s
+}
+
+/// Rows of `x` (`c` channels) holding a non-zero value.
+pub fn active_rows(x: &[f32], c: usize) -> Vec<bool> {
+    x.chunks_exact(c)
+        .map(|r| r.iter().any(|&v| v != 0.0))
+        .collect()
+}
+
+/// Inverse of `ops::to_delivery_layout`: delivery layout back to PyTorch.
+pub fn from_delivery_layout(
+    delivery: &[f32],
+    c_in: usize,
+    c_out: usize,
+    kernel: [usize; 3],
+    index: impl Fn(usize, usize, usize, usize, usize) -> usize,
+) -> Vec<f32> {
+    let [kz, ky, kx] = kernel;
+    let mut out = vec![0.0f32; delivery.len()];
+    for z in 0..kz {
+        for y in 0..ky {
+            for x in 0..kx {
+                let k = (z * ky + y) * kx + x;
+                for ci in 0..c_in {
+                    for co in 0..c_out {
+                        out[index(co, ci, z, y, x)] = delivery[(k * c_in + ci) * c_out + co];
+                    }
+                }
+            }
+        }
+    }
+    out
+}

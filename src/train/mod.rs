@@ -1,0 +1,32 @@
+//! Training SpikingRTNH (LIF, surrogate gradients) and its ANN counterpart
+//! (ReLU) at T = 1, as the paper does.
+//!
+//! Shape contract: `net::TrainNet` runs a batch of voxel frames through the
+//! model file's layers with unfolded BatchNorm (batch statistics in training
+//! mode, running statistics in eval mode) and produces readout maps in the
+//! `output::HeadOutput` layout; `assign` and `loss` turn them into
+//! AnchorHeadTemplate losses and gradients; `trainer` runs AdamW epochs and
+//! writes checkpoints with `model::weights::save`, which `pipeline::Plan`
+//! loads.
+//!
+//! Files: `conv` (every weighted op, forward and backward), `bn`, `act`
+//! (LIF step and surrogates, ReLU), `net`, `assign`, `loss`, `optim`,
+//! `data` (samples and flip augmentation), `state` (optimiser sidecar),
+//! `par` (deterministic parallel map), `trainer`.
+
+pub mod act;
+pub mod assign;
+pub mod bn;
+pub mod conv;
+pub mod data;
+pub mod loss;
+pub mod net;
+pub mod optim;
+pub mod par;
+pub mod state;
+pub mod trainer;
+
+pub use act::Surrogate;
+pub use net::{Mode, TrainNet};
+pub use optim::Schedule;
+pub use trainer::{TrainConfig, Trainer};

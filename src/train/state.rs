@@ -1,0 +1,102 @@
+//! The optimiser sidecar of a checkpoint, for exact resumption:
+//! `{checkpoint}.adam.safetensors` holds `m.{param}` and `v.{param}` (f32,
+//! the delivery layout of `TrainNet::params`) and metadata `t` (optimiser
+//! steps), `epoch` (epochs finished) and `seed`.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+use safetensors::{Dtype, SafeTensors};
+
+use super::optim::AdamW;
+use crate::error::{Error, Result};
+
+/// Where the sidecar of `checkpoint` lives.
+pub fn sidecar_path(checkpoint: &Path) -> PathBuf {
+    let mut s = checkpoint.as_os_str().to_owned();
+    s.push(".adam.safetensors");
+    PathBuf::from(s)
+}
+
+/// Progress stored beside the optimiser moments.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Progress {
+    pub epoch: usize,
+    pub seed: u64,
+}
+
+/// Writes the sidecar atomically.
+pub fn save(path: &Path, names: &[String], opt: &AdamW, progress: Progress) -> Result<()> {
+    let mut owned: Vec<(String, Vec<usize>, Vec<u8>)> = Vec::new();
+    for (i, n) in names.iter().enumerate() {
+        for (tag, t) in [("m", &opt.m[i]), ("v", &opt.v[i])] {
+            let bytes: Vec<u8> = t.iter().flat_map(|v| v.to_le_bytes()).collect();
+            owned.push((format!("{tag}.{n}"), vec![t.len()], bytes));
+        }
+    }
+    let views = owned
+        .iter()
+        .map(|(n, s, b)| {
+            safetensors::tensor::TensorView::new(Dtype::F32, s.clone(), b)
+                .map(|v| (n.clone(), v))
+                .map_err(|e| Error::format(path, format!("cannot serialise {n}: {e}")))
+        })
+        .collect::<Result<Vec<_>>>()?;
+    let meta: HashMap<String, String> = [
+        ("t".to_string(), opt.t.to_string()),
+        ("epoch".to_string(), progress.epoch.to_string()),
+        ("seed".to_string(), progress.seed.to_string()),
+    ]
+    .into_iter()
+    .collect();
+    let bytes = safetensors::serialize(views, Some(meta))
+        .map_err(|e| Error::format(path, format!("cannot serialise: {e}")))?;
+    crate::io::write_atomic(path, &bytes)
+}
+
+/// Reads a sidecar into `opt` (shapes must match the parameters).
+pub fn load(path: &Path, names: &[String], opt: &mut AdamW) -> Result<Progress> {
+    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    let (_, header) = SafeTensors::read_metadata(&bytes)
+        .map_err(|e| Error::format(path, format!("not a safetensors file: {e}")))?;
+    let st = SafeTensors::deserialize(&bytes)
+        .map_err(|e| Error::format(path, format!("not a safetensors file: {e}")))?;
+    let meta = header.metadata().clone().unwrap_or_default();
+    let num = |k: &str| -> Result<u64> {
+        meta.get(k)
+            .and_then(|v| v.parse().ok())
+            .ok_or_else(|| Error::format(path, format!("metadata `{k}` missing or not a number")))
+    };
+    opt.t = num("t")?;
+    let progress = Progress {
+        epoch: num("epoch")? as usize,
+        seed: num("seed")?,
+    };
+    for (i, n) in names.iter().enumerate() {
+        for tag in ["m", "v"] {
+            let name = format!("{tag}.{n}");
+            let view = st.tensor(&name).map_err(|_| Error::Tensor {
+                name: name.clone(),
+                msg: format!("missing from {}", path.display()),
+            })?;
+            let want = opt.m[i].len();
+            if view.dtype() != Dtype::F32 || view.data().len() != want * 4 {
+                return Err(Error::Tensor {
+                    name,
+                    msg: format!("in {} must be f32 with {want} values", path.display()),
+                });
+            }
+            let vals: Vec<f32> = view
+                .data()
+                .chunks_exact(4)
+                .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+                .collect();
+            if tag == "m" {
+                opt.m[i] = vals;
+            } else {
+                opt.v[i] = vals;
+            }
+        }
+    }
+    Ok(progress)
+}
