@@ -222,9 +222,14 @@ fn quantile_matches_torch_linear_interpolation() {
     assert_eq!(quantile_linear(&v, 1.0), 3.0);
     assert_eq!(quantile_linear(&v, 0.75), 2.0, "pos 3 exactly");
     assert_eq!(
-        quantile_linear(&[1.0, 1.0, 1.0, 5.0], 0.5),
+        quantile_linear(&[1.0, 1.0, 5.0, 5.0], 0.5),
         3.0,
         "pos 1.5 between 1 and 5"
+    );
+    assert_eq!(
+        quantile_linear(&[1.0, 1.0, 1.0, 5.0], 0.5),
+        1.0,
+        "pos 1.5 inside a tie"
     );
     assert_eq!(quantile_linear(&[7.0], 0.3), 7.0);
     assert!(quantile_linear(&[], 0.5).is_nan());
