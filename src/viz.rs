@@ -252,8 +252,10 @@ pub fn bev_size(opts: &BevOptions) -> (u32, u32) {
     ((pw + ML + MR) as u32, (ph + MT + MB) as u32)
 }
 
-/// Draws the picture into a PNG at `path` (which should end in `.png`).
-fn render_to(
+/// Draws the picture on `root` (sized by [`bev_size`]); `path` names the
+/// destination in errors.
+fn draw_bev(
+    root: &Area,
     path: &Path,
     points: &Points,
     gt: &[Box3d],
@@ -273,7 +275,6 @@ fn render_to(
             MT + ((roi.x[1] - x) * s).round() as i32,
         )
     };
-    let root = BitMapBackend::new(path, (w, h)).into_drawing_area();
     let e = |x| draw_err(path, x);
     root.fill(&BG).map_err(e)?;
 
@@ -377,7 +378,7 @@ fn render_to(
         ))
         .map_err(e)?;
         draw_text(
-            &root,
+            root,
             &format!("{:.2}", d.score.clamp(0.0, 9.99)),
             bx,
             by - 7,
@@ -406,15 +407,7 @@ fn render_to(
     while x <= roi.x[1] {
         let (_, py) = to_px(x, roi.y[1]);
         let t = format!("{}", x as i64);
-        draw_text(
-            &root,
-            &t,
-            ML - 3 - text_width(&t, 1),
-            py - 2,
-            1,
-            &TEXT,
-            path,
-        )?;
+        draw_text(root, &t, ML - 3 - text_width(&t, 1), py - 2, 1, &TEXT, path)?;
         root.draw(&PathElement::new(
             vec![(ML - 2, py), (ML, py)],
             TEXT.stroke_width(1),
@@ -427,7 +420,7 @@ fn render_to(
         let (px, _) = to_px(roi.x[0], y);
         let t = format!("{}", y as i64);
         draw_text(
-            &root,
+            root,
             &t,
             px - text_width(&t, 1) / 2,
             MT + ph + 5,
@@ -448,8 +441,8 @@ fn render_to(
         .map_err(e)?;
     }
     // Labelled in log10 of the normalised power.
-    draw_text(&root, &format!("{hi:.1}"), bx - 4, by0 - 13, 2, &TEXT, path)?;
-    draw_text(&root, &format!("{lo:.1}"), bx - 4, by1 + 4, 2, &TEXT, path)?;
+    draw_text(root, &format!("{hi:.1}"), bx - 4, by0 - 13, 2, &TEXT, path)?;
+    draw_text(root, &format!("{lo:.1}"), bx - 4, by1 + 4, 2, &TEXT, path)?;
     root.present().map_err(e)?;
     Ok(())
 }
@@ -462,19 +455,32 @@ pub fn write_bev_png(
     dets: &[Detection],
     opts: &BevOptions,
 ) -> Result<()> {
-    crate::data::atomic::ensure_parent(out)?;
-    let dir = match out.parent() {
-        Some(d) if !d.as_os_str().is_empty() => d.to_path_buf(),
-        _ => std::path::PathBuf::from("."),
+    let png = render_png(out, points, gt, dets, opts)?;
+    crate::io::write_atomic(out, &png)
+}
+
+/// Renders the picture as PNG bytes (`at` names the destination in errors).
+pub fn render_png(
+    at: &Path,
+    points: &Points,
+    gt: &[Box3d],
+    dets: &[Detection],
+    opts: &BevOptions,
+) -> Result<Vec<u8>> {
+    use image::ImageEncoder;
+    let opts = BevOptions {
+        scale: opts.scale.max(2),
+        ..*opts
     };
-    // plotters picks the encoder from the extension, so the temporary file is `.png`.
-    let tmp = tempfile::Builder::new()
-        .prefix(".tmp-")
-        .suffix(".png")
-        .tempfile_in(&dir)
-        .map_err(|e| Error::io(&dir, e))?;
-    render_to(tmp.path(), points, gt, dets, opts)?;
-    crate::data::atomic::set_readable(tmp.path())?;
-    tmp.persist(out).map_err(|e| Error::io(out, e.error))?;
-    Ok(())
+    let (w, h) = bev_size(&opts);
+    let mut rgb = vec![0u8; w as usize * h as usize * 3];
+    {
+        let root = BitMapBackend::with_buffer(&mut rgb, (w, h)).into_drawing_area();
+        draw_bev(&root, at, points, gt, dets, &opts)?;
+    }
+    let mut png = Vec::new();
+    image::codecs::png::PngEncoder::new(&mut png)
+        .write_image(&rgb, w, h, image::ColorType::Rgb8)
+        .map_err(|e| draw_err(at, e))?;
+    Ok(png)
 }

@@ -8,7 +8,6 @@
 use std::path::Path;
 
 use crate::boxes::Box3d;
-use crate::data::atomic::write_bytes_atomic;
 use crate::error::{Error, Result};
 
 /// K-Radar's fixed LiDAR-to-radar height offset (`z_offset`), metres.
@@ -106,5 +105,5 @@ pub fn write_calib(path: &Path, calib: &Calib) -> Result<()> {
         "* frame difference, dx, dy (radar = lidar + (dx, dy), z + {Z_OFFSET})\n0, {}, {}\n",
         calib.dx, calib.dy
     );
-    write_bytes_atomic(path, text.as_bytes())
+    crate::io::write_atomic(path, text.as_bytes())
 }

@@ -21,7 +21,6 @@ use std::fmt::Write as _;
 use std::path::Path;
 
 use crate::boxes::{Box3d, ObjClass};
-use crate::data::atomic::write_bytes_atomic;
 use crate::error::{Error, Result};
 
 /// The four object-line layouts of K-Radar label files.
@@ -427,5 +426,5 @@ pub fn format_labels_v2_0(header: &LabelHeader, boxes: &[Box3d]) -> String {
 
 /// Writes boxes (LiDAR frame) as a v2.0 label file, atomically.
 pub fn write_labels_v2_0(path: &Path, header: &LabelHeader, boxes: &[Box3d]) -> Result<()> {
-    write_bytes_atomic(path, format_labels_v2_0(header, boxes).as_bytes())
+    crate::io::write_atomic(path, format_labels_v2_0(header, boxes).as_bytes())
 }

@@ -15,7 +15,6 @@
 use std::path::{Path, PathBuf};
 
 use crate::boxes::Box3d;
-use crate::data::atomic::write_bytes_atomic;
 use crate::data::calib::{read_calib, Calib};
 use crate::data::labels::{read_labels, LabelHeader};
 use crate::data::roi::Roi;
@@ -142,7 +141,7 @@ pub fn write_split(path: &Path, entries: &[SplitEntry]) -> Result<()> {
         s.push_str(&e.name);
         s.push('\n');
     }
-    write_bytes_atomic(path, s.as_bytes())
+    crate::io::write_atomic(path, s.as_bytes())
 }
 
 /// Reads one frame's label and calibration and applies the evaluation filter.

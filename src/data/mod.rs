@@ -4,7 +4,6 @@
 //! [`calib`] (`calib_radar_lidar.txt`), [`layout`] (directories and split
 //! files), [`roi`] (ROI and evaluation filter).
 
-pub mod atomic;
 pub mod calib;
 pub mod labels;
 pub mod layout;

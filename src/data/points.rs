@@ -10,7 +10,6 @@ use std::path::Path;
 
 use npyz::{DType, NpyFile, Order, TypeChar, WriterBuilder};
 
-use crate::data::atomic::write_atomic;
 use crate::error::{Error, Result};
 
 /// A point cloud: `cols` (4 or 5) values per point, row-major.
@@ -168,7 +167,7 @@ pub fn read_points(path: &Path) -> Result<Points> {
 pub fn write_points(path: &Path, points: &Points) -> Result<()> {
     points.validate(path)?;
     let shape = [points.len() as u64, points.cols as u64];
-    write_atomic(path, |w| {
+    crate::io::write_atomic_with(path, |w| {
         let mut writer = npyz::WriteOptions::<f32>::new()
             .default_dtype()
             .shape(&shape)
