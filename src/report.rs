@@ -213,9 +213,11 @@ impl Report {
         let e = &self.estimate;
         let _ = writeln!(
             s,
-            "exact:    {} MAC + {} AC = {:.6} J/frame (MAC {} pJ, AC {} pJ)",
+            "exact:    {} MAC + {} AC, {} neuron updates, {} idle neurons = {:.6} J/frame (cost table: MAC {} pJ, AC {} pJ, ...)",
             c.get(OpKind::Mac),
             c.get(OpKind::SynapticAc),
+            self.totals.neuron_updates,
+            c.get(OpKind::IdleNeurons),
             self.totals.energy_j,
             self.cost_table.mac_pj,
             self.cost_table.ac_pj
