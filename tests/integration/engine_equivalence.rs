@@ -477,7 +477,11 @@ prop_compose! {
 }
 
 proptest! {
-    #![proptest_config(ProptestConfig { cases: 48, ..ProptestConfig::default() })]
+    // 48 cases by default; PROPTEST_CASES=n for a longer hunt.
+    #![proptest_config(ProptestConfig {
+        cases: std::env::var("PROPTEST_CASES").ok().and_then(|v| v.parse().ok()).unwrap_or(48),
+        ..ProptestConfig::default()
+    })]
 
     #[test]
     fn event_engine_equals_dense_reference(c in case()) {
@@ -581,5 +585,53 @@ fn many_rows_thread_split_is_exact() {
     check_event_vs_dense(&ev1, &de).unwrap();
     for th in [2, 3, 5] {
         check_same(&ev1, &run(&b, EngineKind::Event, th), "threads").unwrap();
+    }
+}
+
+const TINY: &str = include_str!("../../models/spikingrtnh-tiny.toml");
+
+/// The real (tiny) model with calibrated weights: large enough (38,400 sites)
+/// for the event engine's parallel LIF update and many delivery chunks.
+#[test]
+fn tiny_model_event_equals_dense_on_any_thread_count() {
+    let base = Topology::from_toml(TINY, "spikingrtnh-tiny.toml").unwrap();
+    let calib = input::simple::blob_points(&base.geometry, 3000, 3, 1);
+    let cal = input::step_inputs(&base.geometry, &calib, 1, None, "calib")
+        .unwrap()
+        .remove(0);
+    let mut map = init::random_tensors(&base, 8);
+    init::calibrate(&base, &mut map, &cal, 2).unwrap();
+    // Some bias-driven channels (folded bias = beta when mean = conv bias).
+    for (n, t) in map.iter_mut() {
+        if n.ends_with(".bn1.bias") {
+            t.data[0] = 0.7;
+        }
+    }
+    let pts = input::simple::blob_points(&base.geometry, 2500, 4, 2);
+    for (reset, init) in [("zero", "uniform"), ("subtract", "zero")] {
+        let text = TINY
+            .replace("reset = \"zero\"", &format!("reset = \"{reset}\""))
+            .replace("init = \"zero\"", &format!("init = \"{init}\""));
+        let topo = Topology::from_toml(&text, "tiny-variant.toml").unwrap();
+        assert_eq!(format!("{:?}", topo.lif.reset).to_lowercase(), reset);
+        let inputs = input::step_inputs(&topo.geometry, &pts, 2, Some(0.8), "frame").unwrap();
+        let graph = SynapticGraph::compile(&Network::new(topo, &map).unwrap()).unwrap();
+        let b = Built { graph, inputs };
+        let de = run(&b, EngineKind::Dense, 2);
+        let ev = run(&b, EngineKind::Event, 1);
+        check_event_vs_dense(&ev, &de).unwrap();
+        let spikes = ev.ledger.total().get(OpKind::SpikesOut);
+        assert!(
+            spikes > 10_000,
+            "{reset}/{init}: too few spikes ({spikes}) to test anything"
+        );
+        for th in [2, 3] {
+            check_same(
+                &ev,
+                &run(&b, EngineKind::Event, th),
+                &format!("{reset}/{init} threads {th}"),
+            )
+            .unwrap();
+        }
     }
 }
