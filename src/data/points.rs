@@ -114,6 +114,20 @@ pub fn read_points(path: &Path) -> Result<Points> {
             ))
         }
     };
+    // The shape is checked against the file size first: the reader allocates
+    // for the whole shape up front, and a corrupt header must not exhaust memory.
+    let file_len = std::fs::metadata(path)
+        .map_err(|e| Error::io(path, e))?
+        .len();
+    let need = (n as u64)
+        .checked_mul(cols as u64)
+        .and_then(|v| v.checked_mul(width));
+    if need.map_or(true, |b| b > file_len) {
+        return Err(Error::format(
+            path,
+            format!("truncated data: shape {shape:?} needs more bytes than the file's {file_len}"),
+        ));
+    }
     let read_err = |e: std::io::Error| {
         if e.kind() == std::io::ErrorKind::UnexpectedEof {
             Error::format(

@@ -118,6 +118,13 @@ fn bad_points_files_are_errors() {
     )
     .unwrap();
     expect_format(&path, "truncated");
+    // A header promising far more rows than any memory holds.
+    std::fs::write(
+        &path,
+        npy_bytes("<f4", false, "(1000000000000, 4)", &f32_bytes(&[1.0; 8])),
+    )
+    .unwrap();
+    expect_format(&path, "truncated");
     // NaN in row 1.
     let mut v = vec![1.0f32; 8];
     v[6] = f32::NAN;
