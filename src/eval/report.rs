@@ -24,6 +24,8 @@ pub struct EnergySummary {
     pub joules_total: f64,
     /// `joules_total / frames`.
     pub joules_per_frame: f64,
+    /// Mean per frame of the conventional estimate (rate x dense ops).
+    pub estimate_per_frame: crate::eval::runner::FrameEstimate,
 }
 
 /// Everything `spikingrtnh eval` reports.
@@ -80,6 +82,12 @@ pub fn format_energy(e: &EnergySummary) -> String {
         s,
         "energy: {:.6e} J total over {} frames, {:.6e} J/frame",
         e.joules_total, e.frames, e.joules_per_frame
+    );
+    let est = &e.estimate_per_frame;
+    let _ = writeln!(
+        s,
+        "estimate (first layer dense MAC, rate x dense AC), mean per frame: {:.4e} MAC + {:.4e} AC = {:.6e} J ({:.4e} J as the paper's tables print, x10)",
+        est.mac, est.ac, est.joules, est.paper_table_joules
     );
     for (k, v) in &e.ops_total {
         let per = if e.frames > 0 {

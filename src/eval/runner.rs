@@ -54,6 +54,18 @@ pub struct FrameResult {
     pub ops: BTreeMap<String, u64>,
     /// Joules of those ops under the cost table.
     pub joules: f64,
+    /// The conventional estimate of the same run (rate x dense ops).
+    pub estimate: FrameEstimate,
+}
+
+/// The conventional (paper / SpikingJelly-style) figures of one frame.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct FrameEstimate {
+    pub mac: f64,
+    pub ac: f64,
+    pub joules: f64,
+    /// 10x `joules`, as the paper's tables print.
+    pub paper_table_joules: f64,
 }
 
 impl FrameResult {
@@ -144,6 +156,15 @@ impl SplitRunner<'_> {
             eval_score_threshold: self.decoder.spec().eval_score_threshold,
             ops,
             joules: self.costs.joules(&total),
+            estimate: {
+                let e = crate::ledger::estimate::estimate(&self.plan.graph, &run.ledger, &self.costs);
+                FrameEstimate {
+                    mac: e.mac,
+                    ac: e.ac,
+                    joules: e.energy_j,
+                    paper_table_joules: e.paper_table_energy_j,
+                }
+            },
         };
         write_predictions(&rows, &r.eval_detections())?;
         write_json(&self.json_path(&f.seq, &f.name), &r)?;
@@ -213,7 +234,12 @@ impl SplitRunner<'_> {
 pub fn energy_summary(results: &[FrameResult]) -> EnergySummary {
     let mut ops_total: BTreeMap<String, u64> = BTreeMap::new();
     let mut joules_total = 0.0;
+    let mut est = FrameEstimate::default();
     for r in results {
+        est.mac += r.estimate.mac;
+        est.ac += r.estimate.ac;
+        est.joules += r.estimate.joules;
+        est.paper_table_joules += r.estimate.paper_table_joules;
         for (k, v) in &r.ops {
             *ops_total.entry(k.clone()).or_default() += v;
         }
@@ -228,6 +254,15 @@ pub fn energy_summary(results: &[FrameResult]) -> EnergySummary {
             joules_total / frames as f64
         } else {
             0.0
+        },
+        estimate_per_frame: {
+            let n = frames.max(1) as f64;
+            FrameEstimate {
+                mac: est.mac / n,
+                ac: est.ac / n,
+                joules: est.joules / n,
+                paper_table_joules: est.paper_table_joules / n,
+            }
         },
     }
 }
