@@ -26,7 +26,11 @@ fn advise_huge<T>(v: &[T]) {
         // SAFETY: the range lies inside the vector's allocation; MADV_HUGEPAGE
         // only changes how the kernel backs untouched pages, never contents.
         unsafe {
-            libc::madvise(aligned as *mut libc::c_void, end - aligned, libc::MADV_HUGEPAGE);
+            libc::madvise(
+                aligned as *mut libc::c_void,
+                end - aligned,
+                libc::MADV_HUGEPAGE,
+            );
         }
     }
 }
