@@ -239,6 +239,26 @@ fn ledger_equals_recount_from_dumped_spikes() {
     let e = CostTable::default().joules(&tot);
     let want = 4.6e-12 * mac + 0.9e-12 * ac;
     assert!((e - want).abs() <= 1e-12 * want, "energy {e} vs {want}");
+    // The report prints the same energy and per-layer counts.
+    let rep = spikingrtnh::report::Report::new(
+        &graph,
+        &res,
+        &CostTable::default(),
+        EngineKind::Event,
+        Some(0.8),
+        2,
+        0.0,
+    );
+    assert!((rep.totals.energy_j - want).abs() <= 1e-12 * want);
+    assert_eq!(rep.totals.counts, tot);
+    assert_eq!(
+        rep.layers.iter().map(|l| l.mac).sum::<u64>(),
+        tot.get(OpKind::Mac)
+    );
+    assert_eq!(
+        rep.layers.iter().map(|l| l.synaptic_ac).sum::<u64>(),
+        tot.get(OpKind::SynapticAc)
+    );
     for t in 0..steps {
         let st = res.ledger.step_total(t);
         let w = 4.6e-12 * st.get(OpKind::Mac) as f64 + 0.9e-12 * st.get(OpKind::SynapticAc) as f64;
