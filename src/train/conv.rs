@@ -55,6 +55,22 @@ impl ConvGeom {
     /// `out = conv(x) + bias` (gathered per output site, inputs in ascending
     /// site and channel order).
     pub fn forward(&self, x: &[f32], active: &[bool], w: &[f32], bias: &[f32]) -> Vec<f32> {
+        #[cfg(target_arch = "x86_64")]
+        if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+            // SAFETY: the CPU supports the enabled features.
+            return unsafe { self.forward_avx2(x, active, w, bias) };
+        }
+        self.forward_body(x, active, w, bias)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn forward_avx2(&self, x: &[f32], active: &[bool], w: &[f32], bias: &[f32]) -> Vec<f32> {
+        self.forward_body(x, active, w, bias)
+    }
+
+    #[inline(always)]
+    fn forward_body(&self, x: &[f32], active: &[bool], w: &[f32], bias: &[f32]) -> Vec<f32> {
         let (ci, co) = (self.c_in, self.c_out);
         let mut out = vec![0.0f32; self.out_grid.sites() * co];
         for (o, acc) in out.chunks_exact_mut(co).enumerate() {
@@ -122,9 +138,41 @@ impl ConvGeom {
         }
     }
 
+    /// The weights transposed to `[k][c_out][c_in]`, the layout
+    /// `backward_input` reads.
+    pub fn transpose_weight(&self, w: &[f32]) -> Vec<f32> {
+        let (ci, co) = (self.c_in, self.c_out);
+        let mut t = vec![0.0f32; w.len()];
+        for k in 0..w.len() / (ci * co) {
+            for c in 0..ci {
+                for o in 0..co {
+                    t[(k * co + o) * ci + c] = w[(k * ci + c) * co + o];
+                }
+            }
+        }
+        t
+    }
+
     /// Adds `dL/dx` to `dx` at the input sites marked in `need` (the others
-    /// are left untouched: their gradient is not used downstream).
-    pub fn backward_input(&self, g: &[f32], w: &[f32], need: &[bool], dx: &mut [f32]) {
+    /// are left untouched: their gradient is not used downstream). `wt` is
+    /// `transpose_weight(w)`.
+    pub fn backward_input(&self, g: &[f32], wt: &[f32], need: &[bool], dx: &mut [f32]) {
+        #[cfg(target_arch = "x86_64")]
+        if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+            // SAFETY: the CPU supports the enabled features.
+            return unsafe { self.backward_input_avx2(g, wt, need, dx) };
+        }
+        self.backward_input_body(g, wt, need, dx)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn backward_input_avx2(&self, g: &[f32], wt: &[f32], need: &[bool], dx: &mut [f32]) {
+        self.backward_input_body(g, wt, need, dx)
+    }
+
+    #[inline(always)]
+    fn backward_input_body(&self, g: &[f32], wt: &[f32], need: &[bool], dx: &mut [f32]) {
         let (ci, co) = (self.c_in, self.c_out);
         for (s, d) in dx.chunks_exact_mut(ci).enumerate() {
             if !need[s] {
@@ -137,9 +185,11 @@ impl ConvGeom {
                         let o = self.out_grid.site(oz as usize, oy as usize, ox as usize);
                         let go = &g[o * co..(o + 1) * co];
                         let k = self.k(kz, ky, kx);
-                        let wk = &w[k * ci * co..(k + 1) * ci * co];
-                        for (c, dc) in d.iter_mut().enumerate() {
-                            *dc += dot(&wk[c * co..(c + 1) * co], go);
+                        let wk = &wt[k * ci * co..(k + 1) * ci * co];
+                        for (oc, &gv) in go.iter().enumerate() {
+                            if gv != 0.0 {
+                                axpy(d, gv, &wk[oc * ci..(oc + 1) * ci]);
+                            }
                         }
                     }
                 }
@@ -153,24 +203,6 @@ fn axpy(y: &mut [f32], a: f32, x: &[f32]) {
     for (y, x) in y.iter_mut().zip(x) {
         *y += a * x;
     }
-}
-
-#[inline(always)]
-fn dot(a: &[f32], b: &[f32]) -> f32 {
-    // Eight partial sums let the compiler vectorise without reassociating.
-    let mut acc = [0.0f32; 8];
-    let mut ca = a.chunks_exact(8);
-    let mut cb = b.chunks_exact(8);
-    for (x, y) in (&mut ca).zip(&mut cb) {
-        for i in 0..8 {
-            acc[i] += x[i] * y[i];
-        }
-    }
-    let mut s: f32 = acc.iter().sum();
-    for (x, y) in ca.remainder().iter().zip(cb.remainder()) {
-        s += x * y;
-    }
-    s
 }
 
 /// Rows of `x` (`c` channels) holding a non-zero value.

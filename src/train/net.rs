@@ -347,6 +347,26 @@ impl TrainNet {
                     }
                 }
             }
+            if std::env::var_os("SRT_TRAIN_DEBUG").is_some() {
+                let act: usize = cache
+                    .active
+                    .iter()
+                    .map(|a| a.iter().filter(|&&b| b).count())
+                    .sum();
+                let tot: usize = cache.active.iter().map(|a| a.len()).sum();
+                let nz: usize = cache
+                    .out
+                    .iter()
+                    .map(|o| o.iter().filter(|&&v| v != 0.0).count())
+                    .sum();
+                let all: usize = cache.out.iter().map(|o| o.len()).sum();
+                eprintln!(
+                    "{} active sites {:.3} nonzero {:.3}",
+                    l.name,
+                    act as f64 / tot as f64,
+                    nz as f64 / all as f64
+                );
+            }
             nodes.push(cache);
         }
         Ok(Forward { mode, batch, nodes })
@@ -391,8 +411,9 @@ impl TrainNet {
             dout[li] = Some(g);
         }
         let mut grads = self.zero_grads();
-        let thr = self.threshold();
-        let sur = self.surrogate;
+        // Activation derivatives, computed once per node (needed both for the
+        // node's own backward and to mask its producer's input gradient).
+        let mut derivs: Vec<Option<Vec<Vec<f32>>>> = vec![None; n];
         for li in (1..n).rev() {
             let Some(g) = dout[li].take() else { continue };
             let l = &self.topology.nodes[li];
@@ -422,16 +443,15 @@ impl TrainNet {
             let c = l.out_channels;
             // Through the activation (surrogate for LIF).
             let gx: Vec<Vec<f32>> = match l.activation {
-                Some(a) => g
-                    .iter()
-                    .zip(&cache.x)
-                    .map(|(gb, xb)| {
-                        gb.iter()
-                            .zip(xb)
-                            .map(|(&d, &v)| d * act::grad(a, v, thr, &sur))
-                            .collect()
-                    })
-                    .collect(),
+                Some(_) => {
+                    let dv = derivs[li]
+                        .take()
+                        .unwrap_or_else(|| self.derivative(fwd, li));
+                    g.iter()
+                        .zip(&dv)
+                        .map(|(gb, db)| gb.iter().zip(db).map(|(&d, &v)| d * v).collect())
+                        .collect()
+                }
                 None => g,
             };
             // Through BatchNorm.
@@ -450,10 +470,32 @@ impl TrainNet {
             let j = l.inputs[0];
             let src = &fwd.nodes[j];
             let need_input = j != 0;
-            let need: Option<Vec<Vec<bool>>> = need_input.then(|| self.needs_grad(fwd, j));
+            let need: Option<Vec<Vec<bool>>> = need_input.then(|| {
+                let lj = &self.topology.nodes[j];
+                if lj.activation.is_some() {
+                    let dv = derivs[j].get_or_insert_with(|| self.derivative(fwd, j));
+                    let m: Vec<Vec<bool>> = dv
+                        .iter()
+                        .map(|db| active_rows(db, lj.out_channels))
+                        .collect();
+                    if std::env::var_os("SRT_TRAIN_DEBUG").is_some() {
+                        let a: usize = m.iter().map(|v| v.iter().filter(|&&b| b).count()).sum();
+                        let t: usize = m.iter().map(|v| v.len()).sum();
+                        eprintln!("need {} {:.3}", lj.name, a as f64 / t as f64);
+                    }
+                    m
+                } else {
+                    vec![vec![true; lj.out_grid.sites()]; batch]
+                }
+            });
             let w = &self.params[slot.weight];
             let geom = &slot.geom;
             let wlen = w.len();
+            let wt = if need_input {
+                geom.transpose_weight(w)
+            } else {
+                Vec::new()
+            };
             let per: Vec<(Vec<f32>, Vec<f32>, Option<Vec<f32>>)> =
                 par_map(self.threads, batch, |b| {
                     let mut dw = vec![0.0f32; wlen];
@@ -461,7 +503,7 @@ impl TrainNet {
                     geom.backward_weight(&src.out[b], &src.active[b], &gpre[b], &mut dw, &mut db);
                     let dx = need.as_ref().map(|nd| {
                         let mut dx = vec![0.0f32; src.out[b].len()];
-                        geom.backward_input(&gpre[b], w, &nd[b], &mut dx);
+                        geom.backward_input(&gpre[b], &wt, &nd[b], &mut dx);
                         dx
                     });
                     (dw, db, dx)
@@ -481,28 +523,20 @@ impl TrainNet {
         Ok(grads)
     }
 
-    /// Per sample, the sites of node `j` whose output gradient can reach a
-    /// parameter: where the activation's derivative is non-zero for some
-    /// channel (everywhere for nodes without an activation).
-    fn needs_grad(&self, fwd: &Forward, j: usize) -> Vec<Vec<bool>> {
-        let l = &self.topology.nodes[j];
-        let c = l.out_channels;
-        let sites = l.out_grid.sites();
-        match l.activation {
-            Some(a) => fwd.nodes[j]
-                .x
+    /// Per sample, `d out / d x` of node `j`'s activation (the surrogate
+    /// for LIF); where it is zero the node's output gradient reaches nothing.
+    fn derivative(&self, fwd: &Forward, j: usize) -> Vec<Vec<f32>> {
+        let a = self.topology.nodes[j]
+            .activation
+            .unwrap_or(Activation::Relu);
+        let thr = self.threshold();
+        let sur = self.surrogate;
+        par_map(self.threads, fwd.batch, |b| {
+            fwd.nodes[j].x[b]
                 .iter()
-                .map(|xb| {
-                    xb.chunks_exact(c)
-                        .map(|r| {
-                            r.iter()
-                                .any(|&v| act::grad(a, v, self.threshold(), &self.surrogate) != 0.0)
-                        })
-                        .collect()
-                })
-                .collect(),
-            None => vec![vec![true; sites]; fwd.batch],
-        }
+                .map(|&v| act::grad(a, v, thr, &sur))
+                .collect()
+        })
     }
 }
 

@@ -9,3 +9,4 @@ mod labels;
 mod ledger;
 mod model_files;
 mod radar_data;
+mod training;
