@@ -9,7 +9,6 @@ use spikingrtnh::data::synth::{generate_frame, SynthConfig};
 use spikingrtnh::input;
 use spikingrtnh::model::{init, topology::Topology};
 use spikingrtnh::pipeline::Plan;
-use spikingrtnh::report::Report;
 
 use super::run::FrameArgs;
 
@@ -72,20 +71,6 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         t0.elapsed().as_secs_f64()
     );
     let opts = a.frame.options(false);
-    let costs = a.frame.costs()?;
-    let start = Instant::now();
-    let res = plan.run_points(&points, &opts, "demo frame")?;
-    let wall = start.elapsed().as_secs_f64();
-    let mut report = Report::new(
-        &plan.graph,
-        &res,
-        &costs,
-        opts.engine,
-        opts.ratio,
-        threads,
-        wall,
-    );
-    report.detections = plan.decoder()?.decode(&res.head)?;
-    print!("{}", report.table());
+    let (res, report) = super::run::run_and_report(&plan, &points, &a.frame, &opts, "demo frame")?;
     super::run::finish(&plan, &res, &report, a.report.as_deref(), None)
 }

@@ -87,9 +87,33 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let plan = Plan::load(&a.model, &a.weights, a.ann)?;
     let points = read_points(&a.points)?;
     let opts = a.frame.options(a.dump_spikes.is_some());
-    let costs = a.frame.costs()?;
+    let (res, report) = run_and_report(
+        &plan,
+        &points,
+        &a.frame,
+        &opts,
+        &a.points.display().to_string(),
+    )?;
+    finish(
+        &plan,
+        &res,
+        &report,
+        a.report.as_deref(),
+        a.dump_spikes.as_deref(),
+    )
+}
+
+/// Runs one frame, decodes its detections and prints the table.
+pub fn run_and_report(
+    plan: &Plan,
+    points: &spikingrtnh::data::points::Points,
+    frame: &FrameArgs,
+    opts: &spikingrtnh::pipeline::FrameOptions,
+    at: &str,
+) -> anyhow::Result<(spikingrtnh::engine::RunResult, Report)> {
+    let costs = frame.costs()?;
     let start = Instant::now();
-    let res = plan.run_points(&points, &opts, &a.points.display().to_string())?;
+    let res = plan.run_points(points, opts, at)?;
     let wall = start.elapsed().as_secs_f64();
     let mut report = Report::new(
         &plan.graph,
@@ -102,13 +126,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     );
     report.detections = plan.decoder()?.decode(&res.head)?;
     print!("{}", report.table());
-    finish(
-        &plan,
-        &res,
-        &report,
-        a.report.as_deref(),
-        a.dump_spikes.as_deref(),
-    )
+    Ok((res, report))
 }
 
 /// Writes the JSON report and the spike dump when asked.

@@ -60,15 +60,13 @@ pub fn random_tensors(t: &Topology, seed: u64) -> TensorMap {
         map.insert(format!("{w}.bias"), Tensor::new(vec![l.out_channels], bias));
         if let Some(bn) = &l.bn {
             let c = l.out_channels;
-            map.insert(format!("{bn}.weight"), Tensor::new(vec![c], vec![1.0; c]));
-            map.insert(format!("{bn}.bias"), Tensor::new(vec![c], vec![0.0; c]));
-            map.insert(
-                format!("{bn}.running_mean"),
-                Tensor::new(vec![c], vec![0.0; c]),
-            );
-            map.insert(
-                format!("{bn}.running_var"),
-                Tensor::new(vec![c], vec![1.0; c]),
+            set_bn(
+                &mut map,
+                bn,
+                vec![1.0; c],
+                vec![0.0; c],
+                vec![0.0; c],
+                vec![1.0; c],
             );
         }
     }
@@ -90,15 +88,13 @@ pub fn calibrate(
     for l in snn.nodes.iter().skip(1) {
         if let Some(bn) = &l.bn {
             let c = l.out_channels;
-            map.insert(format!("{bn}.weight"), Tensor::new(vec![c], vec![1.0; c]));
-            map.insert(format!("{bn}.bias"), Tensor::new(vec![c], vec![0.0; c]));
-            map.insert(
-                format!("{bn}.running_mean"),
-                Tensor::new(vec![c], vec![0.0; c]),
-            );
-            map.insert(
-                format!("{bn}.running_var"),
-                Tensor::new(vec![c], vec![(1.0 - eps) as f32; c]),
+            set_bn(
+                map,
+                bn,
+                vec![1.0; c],
+                vec![0.0; c],
+                vec![0.0; c],
+                vec![(1.0 - eps) as f32; c],
             );
         }
     }
@@ -139,10 +135,26 @@ pub fn calibrate(
         };
         let c = l.out_channels;
         let bias = map[&format!("{w}.bias")].data.clone();
-        map.insert(format!("{bn}.weight"), Tensor::new(vec![c], vec![GAMMA; c]));
-        map.insert(format!("{bn}.bias"), Tensor::new(vec![c], vec![BETA; c]));
-        map.insert(format!("{bn}.running_mean"), Tensor::new(vec![c], bias));
-        map.insert(format!("{bn}.running_var"), Tensor::new(vec![c], var));
+        set_bn(map, bn, vec![GAMMA; c], vec![BETA; c], bias, var);
     }
     Ok(())
+}
+
+/// Writes the four BatchNorm tensors of `bn`.
+fn set_bn(
+    map: &mut TensorMap,
+    bn: &str,
+    gamma: Vec<f32>,
+    beta: Vec<f32>,
+    mean: Vec<f32>,
+    var: Vec<f32>,
+) {
+    for (part, v) in [
+        ("weight", gamma),
+        ("bias", beta),
+        ("running_mean", mean),
+        ("running_var", var),
+    ] {
+        map.insert(format!("{bn}.{part}"), Tensor::new(vec![v.len()], v));
+    }
 }
