@@ -30,7 +30,8 @@ struct Case {
     ct: (usize, usize, usize, usize),
     /// (channels, kernel) of the conv2d beside it (stride 1, same grid).
     c2d: (usize, usize),
-    /// 0: concat [ct, c2d]; 1: [c2d, ct]; 2: [bev, ct] when the grids match.
+    /// 0: concat [ct, c2d]; 1: [c2d, ct]; 2: [bev, ct] when the grids match;
+    /// 3: [ct, ct] (one source feeding two slices).
     concat: u8,
     rotations: usize,
     head_kernel: usize,
@@ -92,6 +93,7 @@ fn build_toml(c: &Case) -> Plan {
     let concat = match c.concat {
         0 => r#"["ct", "c2d"]"#,
         1 => r#"["c2d", "ct"]"#,
+        3 => r#"["ct", "ct"]"#,
         _ if same => r#"["bev", "ct"]"#,
         _ => r#"["ct", "c2d"]"#,
     };
@@ -423,8 +425,14 @@ fn run_case(c: &Case) -> Result<(), TestCaseError> {
     Ok(())
 }
 
+/// Mostly 1-6 channels; sometimes 15-20 so the 16-lane kernel blocks run.
 fn conv_params(max_ch: usize) -> impl Strategy<Value = (usize, usize, usize, usize)> {
-    (1..=max_ch, 1usize..=3, 1usize..=2, 0usize..=1)
+    (
+        prop_oneof![3 => 1..=max_ch, 1 => 15usize..=20],
+        1usize..=3,
+        1usize..=2,
+        0usize..=1,
+    )
 }
 
 prop_compose! {
@@ -436,7 +444,7 @@ prop_compose! {
         bev_ch in 1usize..=6,
         ct in conv_params(6),
         c2d in (1usize..=6, 1usize..=3),
-        concat in 0u8..3,
+        concat in 0u8..4,
         rotations in 1usize..=2,
         head_kernel in prop_oneof![Just(1usize), Just(3usize)],
         reset_subtract in any::<bool>(),
