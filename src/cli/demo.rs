@@ -70,7 +70,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         a.seed,
         t0.elapsed().as_secs_f64()
     );
-    let opts = a.frame.options(false);
+    let opts = a.frame.options(false, false);
     let (res, report) = super::run::run_and_report(&plan, &points, &a.frame, &opts, "demo frame")?;
     super::run::finish(&plan, &res, &report, a.report.as_deref(), None)
 }

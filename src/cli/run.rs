@@ -20,9 +20,10 @@ pub struct FrameArgs {
     /// BTI density ratio r: step t keeps the top r^(t-1) of the points by power.
     #[arg(long)]
     pub ratio: Option<f64>,
-    /// Engine: the event-driven simulator or the dense reference.
-    #[arg(long, value_enum, default_value_t = EngineKind::Event)]
-    pub engine: EngineKind,
+    /// Engine: the event-driven simulator or the dense reference (default:
+    /// event; dense for the ANN, which only the dense engine runs).
+    #[arg(long, value_enum)]
+    pub engine: Option<EngineKind>,
     /// Worker threads (results do not depend on it); default: all cores.
     #[arg(long)]
     pub threads: Option<usize>,
@@ -38,11 +39,16 @@ impl FrameArgs {
             .max(1)
     }
 
-    pub fn options(&self, record_spikes: bool) -> FrameOptions {
+    /// The engine to use for a spiking (`ann = false`) or ReLU network.
+    pub fn engine(&self, ann: bool) -> EngineKind {
+        self.engine.unwrap_or(if ann { EngineKind::Dense } else { EngineKind::Event })
+    }
+
+    pub fn options(&self, record_spikes: bool, ann: bool) -> FrameOptions {
         FrameOptions {
             steps: self.steps,
             ratio: self.ratio,
-            engine: self.engine,
+            engine: self.engine(ann),
             run: RunOptions {
                 threads: self.threads(),
                 record_spikes,
@@ -70,7 +76,7 @@ pub struct Args {
     /// Radar points (.npy, N x 4 or N x 5).
     #[arg(long)]
     pub points: PathBuf,
-    /// Run the ANN (ReLU) variant of the model (needs --engine dense).
+    /// Run the ANN (ReLU) variant of the model (on the dense engine).
     #[arg(long)]
     pub ann: bool,
     #[command(flatten)]
@@ -86,7 +92,7 @@ pub struct Args {
 pub fn run(a: Args) -> anyhow::Result<()> {
     let plan = Plan::load(&a.model, &a.weights, a.ann)?;
     let points = read_points(&a.points)?;
-    let opts = a.frame.options(a.dump_spikes.is_some());
+    let opts = a.frame.options(a.dump_spikes.is_some(), a.ann);
     let (res, report) = run_and_report(
         &plan,
         &points,
