@@ -6,13 +6,11 @@ use std::path::PathBuf;
 /// Errors returned by the library. The binary wraps them with `anyhow`.
 #[derive(Debug, thiserror::Error)]
 pub enum Error {
-    /// An operating-system error while reading or writing `path`.
-    #[error("{}: {source}", path.display())]
-    Io {
-        path: PathBuf,
-        #[source]
-        source: std::io::Error,
-    },
+    /// An operating-system error while reading or writing `path`. The OS
+    /// error is part of the message (not a separate `source`), so printing
+    /// the cause chain does not repeat it.
+    #[error("{}: {err}", path.display())]
+    Io { path: PathBuf, err: std::io::Error },
     /// A whole file is malformed (bad header, wrong dtype, wrong shape...).
     #[error("{}: {msg}", path.display())]
     Format { path: PathBuf, msg: String },
@@ -43,11 +41,8 @@ pub type Result<T, E = Error> = std::result::Result<T, E>;
 
 impl Error {
     /// Wraps an I/O error with the path it concerns.
-    pub fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
-        Error::Io {
-            path: path.into(),
-            source,
-        }
+    pub fn io(path: impl Into<PathBuf>, err: std::io::Error) -> Self {
+        Error::Io { path: path.into(), err }
     }
 
     /// A malformed file.
