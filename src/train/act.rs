@@ -57,15 +57,19 @@ impl Surrogate {
                 if !(0.0..=1.0).contains(&x) {
                     return 0.0;
                 }
-                let th = (temp * (x - 0.5)).tanh();
-                temp * (1.0 - th * th) / (2.0 * (temp / 2.0).tanh() * v_th)
+                temp * sech2(temp * (x - 0.5)) / (2.0 * (temp / 2.0).tanh() * v_th)
             }
-            Surrogate::Tanh { beta } => {
-                let th = (beta * (u - threshold)).tanh();
-                0.5 * beta * (1.0 - th * th)
-            }
+            Surrogate::Tanh { beta } => 0.5 * beta * sech2(beta * (u - threshold)),
         }
     }
+}
+
+/// `1 - tanh(y)^2 = 4 e^{2y} / (e^{2y} + 1)^2`, one `exp` instead of a
+/// `tanh` (the surrogate runs on every neuron of every step).
+#[inline]
+fn sech2(y: f32) -> f32 {
+    let e = (2.0 * y.clamp(-20.0, 20.0)).exp();
+    4.0 * e / ((e + 1.0) * (e + 1.0))
 }
 
 /// One element's forward value.

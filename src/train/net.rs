@@ -347,26 +347,6 @@ impl TrainNet {
                     }
                 }
             }
-            if std::env::var_os("SRT_TRAIN_DEBUG").is_some() {
-                let act: usize = cache
-                    .active
-                    .iter()
-                    .map(|a| a.iter().filter(|&&b| b).count())
-                    .sum();
-                let tot: usize = cache.active.iter().map(|a| a.len()).sum();
-                let nz: usize = cache
-                    .out
-                    .iter()
-                    .map(|o| o.iter().filter(|&&v| v != 0.0).count())
-                    .sum();
-                let all: usize = cache.out.iter().map(|o| o.len()).sum();
-                eprintln!(
-                    "{} active sites {:.3} nonzero {:.3}",
-                    l.name,
-                    act as f64 / tot as f64,
-                    nz as f64 / all as f64
-                );
-            }
             nodes.push(cache);
         }
         Ok(Forward { mode, batch, nodes })
@@ -478,11 +458,6 @@ impl TrainNet {
                         .iter()
                         .map(|db| active_rows(db, lj.out_channels))
                         .collect();
-                    if std::env::var_os("SRT_TRAIN_DEBUG").is_some() {
-                        let a: usize = m.iter().map(|v| v.iter().filter(|&&b| b).count()).sum();
-                        let t: usize = m.iter().map(|v| v.len()).sum();
-                        eprintln!("need {} {:.3}", lj.name, a as f64 / t as f64);
-                    }
                     m
                 } else {
                     vec![vec![true; lj.out_grid.sites()]; batch]
