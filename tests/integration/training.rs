@@ -674,3 +674,132 @@ fn optimiser_sidecar_round_trips() {
     assert!((ps[0][0] - (1.0 - 1e-3 * 0.01 - 1e-3)).abs() < 1e-6);
     assert!((ps[0][1] - (2.0 - 2e-3 * 0.01 + 1e-3)).abs() < 1e-6);
 }
+
+#[test]
+fn whole_ann_backward_matches_finite_differences() {
+    // Composition check: head convs, concat, transposed convs, toBEV, BN and
+    // ReLU chained, in training mode. ReLU kinks make single entries noisy,
+    // so a few parameters of each kind are checked with a loose tolerance.
+    let t = test_topology(true);
+    let samples: Vec<Sample> = (0..2).map(|i| synthetic_sample(&t, 400 + i)).collect();
+    let refs: Vec<&Sample> = samples.iter().collect();
+    let mut tr = Trainer::new(t.clone(), &initial_tensors(&t, 4), cfg(1)).unwrap();
+    // A few steps first, so the box and direction heads carry gradient too.
+    for _ in 0..3 {
+        tr.step(&refs, 1e-2).unwrap();
+    }
+    let (_, fwd, targets) = tr.loss(&refs, Mode::Train).unwrap();
+    let idx = |n: &str| tr.net.topology.node(n).unwrap();
+    let (c, bx, d) = (idx("conv_cls"), idx("conv_box"), idx("conv_dir_cls"));
+    let maps: Vec<HeadMaps> = (0..2)
+        .map(|b| HeadMaps {
+            cls: &fwd.nodes[c].out[b],
+            box_: &fwd.nodes[bx].out[b],
+            dir: &fwd.nodes[d].out[b],
+        })
+        .collect();
+    let (_, hg) = head_loss(&maps, &targets, &tr.assigner.anchors, &tr.cfg.loss);
+    let rg = vec![
+        (c, hg.iter().map(|g| g.cls.clone()).collect()),
+        (bx, hg.iter().map(|g| g.box_.clone()).collect()),
+        (d, hg.iter().map(|g| g.dir.clone()).collect()),
+    ];
+    let grads = tr.net.backward(&fwd, rg).unwrap();
+    drop(fwd);
+    let names = tr.net.param_names.clone();
+    let mut checked = 0;
+    for (pi, name) in names.iter().enumerate() {
+        let wanted = [
+            "conv_cls.conv.weight",
+            "conv_box.conv.bias",
+            "bnt1.bn1.weight",
+            "bnBEV_2.bn1.bias",
+            "conv2_1.conv.weight",
+            "bn0_0.bn1.weight",
+        ];
+        if !wanted.iter().any(|w| name.ends_with(w)) {
+            continue;
+        }
+        let n = tr.net.params[pi].len();
+        let mut r = rng(pi as u64);
+        for _ in 0..3 {
+            let i = r.gen_range(0..n);
+            let o = tr.net.params[pi][i];
+            let eps = 1e-2f32 * o.abs().max(0.5);
+            let at = |v: f32, tr: &mut Trainer| {
+                tr.net.params[pi][i] = v;
+                tr.loss(&refs, Mode::Train).unwrap().0.total()
+            };
+            let lp = at(o + eps, &mut tr);
+            let lm = at(o - eps, &mut tr);
+            tr.net.params[pi][i] = o;
+            let num = (lp - lm) / (2.0 * eps as f64);
+            let ana = grads[pi][i] as f64;
+            let scale = num.abs().max(ana.abs()).max(1e-3);
+            assert!(
+                (num - ana).abs() <= 0.1 * scale,
+                "{name}[{i}]: analytic {ana} vs numeric {num}"
+            );
+            checked += 1;
+        }
+    }
+    assert_eq!(checked, 18);
+}
+
+#[test]
+fn resuming_from_an_epoch_checkpoint_repeats_the_run() {
+    use spikingrtnh::data::layout::{load_split, Layout};
+    use spikingrtnh::data::synth::SynthConfig;
+    use spikingrtnh::data::writer::{write_dataset, DatasetOptions};
+    use spikingrtnh::train::data::model_roi;
+    use spikingrtnh::train::trainer;
+
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("data");
+    let opts = DatasetOptions {
+        out: data.clone(),
+        frames: 4,
+        test_fraction: 0.0,
+        threads: 1,
+        frames_per_seq: 50,
+    };
+    write_dataset(&SynthConfig::with_seed(5), &opts, &|| {}).unwrap();
+    let p = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("models/spikingrtnh-tiny.toml");
+    let t = Topology::from_file(&p).unwrap();
+    let frames = load_split(&Layout::synth(&data), "train", &model_roi(&t)).unwrap();
+    assert!(!frames.is_empty());
+    let c = TrainConfig {
+        epochs: 2,
+        batch: 2,
+        threads: 2,
+        seed: 9,
+        ..TrainConfig::default()
+    };
+    let straight = dir.path().join("a.safetensors");
+    let mut tr = Trainer::new(t.clone(), &initial_tensors(&t, 9), c).unwrap();
+    trainer::run(&mut tr, &frames, &straight, 0, &mut |_, _| {}).unwrap();
+    let want = tr.net.to_tensors();
+    // One epoch, then a fresh trainer resumed from the checkpoint and its sidecar.
+    let split = dir.path().join("b.safetensors");
+    let mut tr = Trainer::new(
+        t.clone(),
+        &initial_tensors(&t, 9),
+        TrainConfig { epochs: 1, ..c },
+    )
+    .unwrap();
+    trainer::run(&mut tr, &frames, &split, 0, &mut |_, _| {}).unwrap();
+    let map = weights::load(&split, &t).unwrap();
+    let mut tr = Trainer::new(t.clone(), &map, c).unwrap();
+    let prog = state::load(
+        &state::sidecar_path(&split),
+        &tr.net.param_names.clone(),
+        &mut tr.opt,
+    )
+    .unwrap();
+    assert_eq!(prog.epoch, 1);
+    trainer::run(&mut tr, &frames, &split, prog.epoch, &mut |_, _| {}).unwrap();
+    assert_eq!(tr.net.to_tensors(), want);
+    // The loss log holds one row per step of both epochs.
+    let log = std::fs::read_to_string(trainer::loss_log_path(&split)).unwrap();
+    assert_eq!(log.lines().count(), 1 + 2 * frames.len().div_ceil(2));
+}
