@@ -3,6 +3,7 @@
 //! simulator loads) after every epoch, its optimiser sidecar
 //! `{out}.adam.safetensors` and the loss log `{stem}.loss.csv`.
 
+use std::io::IsTerminal;
 use std::path::PathBuf;
 
 use anyhow::{bail, Context};
@@ -173,6 +174,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let begin = std::time::Instant::now();
     let mut frames_done = 0usize;
     let mut ema: Option<f64> = None;
+    let tty = std::io::stderr().is_terminal();
+    let mut last_line = std::time::Instant::now();
     trainer::run(&mut tr, &frames, &args.out, start, &mut |rep, fps| {
         frames_done += rep.frames;
         let l = rep.loss.total();
@@ -186,6 +189,20 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             fps
         ));
         bar.inc(1);
+        // Without a terminal the bar is hidden: print a line now and then.
+        if !tty && last_line.elapsed().as_secs_f64() >= 30.0 {
+            last_line = std::time::Instant::now();
+            eprintln!(
+                "step {}/{} epoch {} loss {:.4} (avg {:.4}) lr {:.3e} {:.2} frames/s",
+                bar.position(),
+                total,
+                rep.epoch + 1,
+                l,
+                e,
+                rep.lr,
+                frames_done as f64 / begin.elapsed().as_secs_f64().max(1e-9)
+            );
+        }
     })
     .with_context(|| format!("training into {}", args.out.display()))?;
     bar.finish();
