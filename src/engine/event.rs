@@ -59,10 +59,7 @@ fn run_with(
     mut hook: Option<CalibrationHook<'_>>,
 ) -> Result<RunResult> {
     let steps = inputs.len();
-    let mut states = Vec::with_capacity(graph.pops.len());
-    for (i, p) in graph.pops.iter().enumerate() {
-        states.push(new_state(i, p)?);
-    }
+    let (mut states, base) = take_states(graph)?;
     let mut ledger = Ledger::new(graph, steps);
     let mut record = opts.record_spikes.then(|| SpikeRecord {
         per_pop: vec![vec![Vec::new(); steps]; graph.pops.len()],
@@ -71,7 +68,7 @@ fn run_with(
     let mut sched: Scheduler<Payload> = Scheduler::default();
     let npop = graph.pops.len();
     for t in 0..steps {
-        let cur = t as u32 + 1;
+        let cur = base + t as u32 + 1;
         let inp = &inputs[t];
         ledger.layers[0].per_step[t].add(OpKind::SpikesOut, (inp.len() * inp.channels) as u64);
         sched.push(t, 0, Payload::Input(t));
@@ -122,6 +119,7 @@ fn run_with(
         .into_iter()
         .map(|p| (p, states[p].readout_sum.take().expect("readout state")))
         .collect();
+    put_states(graph, states, base + steps as u32);
     Ok(RunResult {
         head: head_output(graph, &sums, steps),
         ledger,
@@ -185,6 +183,75 @@ fn probe_stats(pop: &Population, st: &PopState) -> Vec<ChannelStats> {
             mean_square: if n > 0 { sq[ch] / n as f64 } else { 0.0 },
         })
         .collect()
+}
+
+/// Engine state left by the last run on this thread, for reuse by the next
+/// run of the same graph: allocating and first-touching the ~0.8 GB of a
+/// wide-model state costs more than resetting it. Reuse never changes a
+/// result (the tests run every case twice and compare).
+struct Cached {
+    graph_id: u64,
+    states: Vec<PopState>,
+    /// Dirty stamps of later runs start above every stamp already written.
+    stamp_base: u32,
+}
+
+thread_local! {
+    static CACHE: std::cell::RefCell<Option<Cached>> = const { std::cell::RefCell::new(None) };
+}
+
+/// Fresh or reset state for every population, and the stamp base to use.
+fn take_states(graph: &SynapticGraph) -> Result<(Vec<PopState>, u32)> {
+    let cached = CACHE.with(|c| c.borrow_mut().take());
+    if let Some(mut c) = cached {
+        // Leave room for a run of up to 2^16 steps before the stamps wrap.
+        if c.graph_id == graph.id && c.stamp_base < u32::MAX - (1 << 16) {
+            for (i, (p, st)) in graph.pops.iter().zip(c.states.iter_mut()).enumerate() {
+                reset_state(i, p, st);
+            }
+            return Ok((c.states, c.stamp_base));
+        }
+    }
+    let states = graph
+        .pops
+        .iter()
+        .enumerate()
+        .map(|(i, p)| new_state(i, p))
+        .collect::<Result<Vec<_>>>()?;
+    Ok((states, 0))
+}
+
+fn put_states(graph: &SynapticGraph, states: Vec<PopState>, stamp_base: u32) {
+    CACHE.with(|c| {
+        *c.borrow_mut() = Some(Cached {
+            graph_id: graph.id,
+            states,
+            stamp_base,
+        })
+    });
+}
+
+/// Returns a population's state to its initial condition. Accumulators are
+/// already zero (every dirty site is cleared when its population fires), and
+/// the membranes of untracked sites are never read before being set.
+fn reset_state(index: usize, p: &Population, st: &mut PopState) {
+    if let Some(l) = st.lif.as_mut() {
+        if l.params.init == InitMode::Uniform {
+            for (i, u) in l.u.iter_mut().enumerate() {
+                *u = l.params.initial(index, i);
+            }
+        } else {
+            for &s in &l.tracked_list {
+                l.tracked[s as usize] = false;
+            }
+            l.tracked_list.clear();
+        }
+        l.background.fill(0.0);
+    }
+    if p.kind == PopKind::Readout {
+        st.readout_sum = Some(super::memory::zeroed(p.neurons()));
+    }
+    st.dirty.clear();
 }
 
 fn new_state(index: usize, p: &Population) -> Result<PopState> {

@@ -130,6 +130,8 @@ impl Projection {
 #[derive(Debug, Clone)]
 pub struct SynapticGraph {
     pub name: String,
+    /// Unique per compilation (clones share it): engines key reusable state by it.
+    pub id: u64,
     /// Population 0 is the voxel input; the rest follow the model's layer
     /// order, which is a topological order.
     pub pops: Vec<Population>,
@@ -245,8 +247,10 @@ impl SynapticGraph {
             order.sort_by_key(|&j| projs[j].src);
             p.incoming = order;
         }
+        static NEXT_ID: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(1);
         Ok(SynapticGraph {
             name: t.name.clone(),
+            id: NEXT_ID.fetch_add(1, std::sync::atomic::Ordering::Relaxed),
             pops,
             projs,
         })

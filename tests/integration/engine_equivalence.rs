@@ -643,3 +643,43 @@ fn tiny_model_event_equals_dense_on_any_thread_count() {
         }
     }
 }
+
+/// The event engine reuses its state between runs of one graph on a thread.
+/// A run after other frames (more steps, other voxels, more tracked sites)
+/// must equal a run on a fresh thread, for both initialisations.
+#[test]
+fn state_reused_after_other_frames_gives_fresh_results() {
+    for init in ["zero", "uniform"] {
+        let text = TINY.replace("init = \"zero\"", &format!("init = \"{init}\""));
+        let topo = Topology::from_toml(&text, "tiny-variant.toml").unwrap();
+        let cal_pts = input::simple::blob_points(&topo.geometry, 3000, 3, 1);
+        let cal = input::step_inputs(&topo.geometry, &cal_pts, 1, None, "calib")
+            .unwrap()
+            .remove(0);
+        let mut map = init::random_tensors(&topo, 5);
+        init::calibrate(&topo, &mut map, &cal, 1).unwrap();
+        let graph = SynapticGraph::compile(&Network::new(topo.clone(), &map).unwrap()).unwrap();
+        let frame = |seed: u64, n: usize, steps: usize| {
+            let pts = input::simple::blob_points(&topo.geometry, n, 4, seed);
+            input::step_inputs(&topo.geometry, &pts, steps, Some(0.8), "frame").unwrap()
+        };
+        let big = Built {
+            graph: graph.clone(),
+            inputs: frame(3, 4000, 3),
+        };
+        let small = Built {
+            graph: graph.clone(),
+            inputs: frame(4, 800, 2),
+        };
+        let fresh = std::thread::scope(|s| {
+            s.spawn(|| run(&small, EngineKind::Event, 2))
+                .join()
+                .unwrap()
+        });
+        let _ = run(&big, EngineKind::Event, 2);
+        let reused = run(&small, EngineKind::Event, 2);
+        check_same(&fresh, &reused, &format!("{init}: reused state")).unwrap();
+        let de = run(&small, EngineKind::Dense, 2);
+        check_event_vs_dense(&reused, &de).unwrap();
+    }
+}
