@@ -397,33 +397,47 @@ fn deliver(
         };
         let mut dirty = Vec::new();
         let mut n = 0u64;
-        let mut chans: Vec<u32> = Vec::new();
+        let mut tile = Tile::default();
         if let Some((lo, hi)) = src_site_range(p, r0, r1) {
             match events {
                 Events::Spikes(sp) => {
                     let a = sp.partition_point(|&s| unpack(s).0 < lo);
                     let b = sp.partition_point(|&s| unpack(s).0 < hi);
                     let sp = &sp[a..b];
+                    let row_len = p.src_grid.x;
                     let mut i = 0;
-                    // Spikes of one presynaptic site are applied together.
+                    // One presynaptic row (z, y) at a time: a tile.
                     while i < sp.len() {
-                        let site = unpack(sp[i]).0;
-                        chans.clear();
-                        while i < sp.len() && unpack(sp[i]).0 == site {
-                            chans.push(unpack(sp[i]).1 as u32);
-                            i += 1;
+                        let row = unpack(sp[i]).0 / row_len;
+                        tile.clear();
+                        while i < sp.len() && unpack(sp[i]).0 / row_len == row {
+                            let site = unpack(sp[i]).0;
+                            let start = tile.chans.len();
+                            while i < sp.len() && unpack(sp[i]).0 == site {
+                                tile.chans.push(unpack(sp[i]).1 as u32);
+                                i += 1;
+                            }
+                            tile.sites.push((site % row_len, start, tile.chans.len()));
                         }
-                        n += scatter_site(p, kern, site, &chans, None, &mut tgt, &mut dirty);
+                        n += scatter_tile(p, kern, row, &tile, false, &mut tgt, &mut dirty);
                     }
                 }
                 Events::Voxels(v) => {
                     let a = v.sites.partition_point(|&s| (s as usize) < lo);
                     let b = v.sites.partition_point(|&s| (s as usize) < hi);
-                    chans.extend(0..v.channels as u32);
-                    for i in a..b {
-                        let site = v.sites[i] as usize;
-                        let vals = &v.feats[i * v.channels..(i + 1) * v.channels];
-                        n += scatter_site(p, kern, site, &chans, Some(vals), &mut tgt, &mut dirty);
+                    let row_len = p.src_grid.x;
+                    let mut i = a;
+                    while i < b {
+                        let row = v.sites[i] as usize / row_len;
+                        tile.clear();
+                        while i < b && v.sites[i] as usize / row_len == row {
+                            let start = tile.chans.len();
+                            tile.chans.extend(0..v.channels as u32);
+                            tile.vals.extend_from_slice(&v.feats[i * v.channels..(i + 1) * v.channels]);
+                            tile.sites.push((v.sites[i] as usize % row_len, start, tile.chans.len()));
+                            i += 1;
+                        }
+                        n += scatter_tile(p, kern, row, &tile, true, &mut tgt, &mut dirty);
                     }
                 }
             }
@@ -467,53 +481,86 @@ fn deliver(
     counts
 }
 
-/// Adds the events of one presynaptic site (channels `chans`, with values
-/// for real-valued input) to every in-range postsynaptic site of the chunk;
-/// returns the synaptic ops done (one per weight added).
+/// The events of one presynaptic row: per site (x, channel range), the
+/// channels in ascending order, and their values for real-valued input.
+#[derive(Default)]
+struct Tile {
+    sites: Vec<(usize, usize, usize)>,
+    chans: Vec<u32>,
+    vals: Vec<f32>,
+}
+
+impl Tile {
+    fn clear(&mut self) {
+        self.sites.clear();
+        self.chans.clear();
+        self.vals.clear();
+    }
+}
+
+/// Adds the events of one presynaptic row to every in-range postsynaptic
+/// site of the chunk; returns the synaptic ops done (one per weight added).
+///
+/// Kernel offsets are the outer loop, so one offset's weight block stays in
+/// L1 while the row's sites sweep contiguous accumulators. Order is still
+/// canonical: for one postsynaptic site, the tile reaches it once per x
+/// offset, and `k_order` visits those offsets in ascending presynaptic x;
+/// earlier rows were delivered before this one.
 #[inline(always)]
-fn scatter_site(
+fn scatter_tile(
     p: &Projection,
     kern: super::kernel::AccumulateFn,
-    site: usize,
-    chans: &[u32],
-    vals: Option<&[f32]>,
+    src_row: usize,
+    tile: &Tile,
+    valued: bool,
     ch: &mut Target<'_>,
     dirty: &mut Vec<u32>,
 ) -> u64 {
     let c = p.c_out;
     let cur = ch.cur;
-    let [iz, iy, ix] = p.src_grid.coords(site);
+    let (iz, iy) = (src_row / p.src_grid.y, src_row % p.src_grid.y);
     let (ny, nx) = (p.dst_grid.y, p.dst_grid.x);
+    let [sz, sy, sx] = p.kernel.size;
     let block = p.c_in * c;
     let base = ch.r0 * nx;
     let mut n = 0u64;
-    for &(oz, kz) in p.fwd[0].of(iz) {
-        for &(oy, ky) in p.fwd[1].of(iy) {
+    for &kz in &p.k_order[0] {
+        let oz = p.direct[0][iz * sz + kz as usize];
+        if oz == u32::MAX {
+            continue;
+        }
+        for &ky in &p.k_order[1] {
+            let oy = p.direct[1][iy * sy + ky as usize];
+            if oy == u32::MAX {
+                continue;
+            }
             let row = oz as usize * ny + oy as usize;
             if row < ch.r0 || row >= ch.r1 {
                 continue;
             }
             let row_site = row * nx;
-            for &(ox, kx) in p.fwd[2].of(ix) {
-                let s = row_site + ox as usize;
-                let ls = s - base;
+            for &kx in &p.k_order[2] {
                 let k = p.k_index(kz, ky, kx);
-                kern(
-                    &mut ch.acc[ls * c..ls * c + c],
-                    &p.weight[k * block..(k + 1) * block],
-                    c,
-                    chans,
-                    vals,
-                );
-                if ch.stamp[ls] != cur {
-                    ch.stamp[ls] = cur;
-                    dirty.push(s as u32);
+                let w = &p.weight[k * block..(k + 1) * block];
+                for &(ix, a, b) in &tile.sites {
+                    let ox = p.direct[2][ix * sx + kx as usize];
+                    if ox == u32::MAX {
+                        continue;
+                    }
+                    let s = row_site + ox as usize;
+                    let ls = s - base;
+                    let vals = valued.then(|| &tile.vals[a..b]);
+                    kern(&mut ch.acc[ls * c..ls * c + c], w, c, &tile.chans[a..b], vals);
+                    if ch.stamp[ls] != cur {
+                        ch.stamp[ls] = cur;
+                        dirty.push(s as u32);
+                    }
+                    n += (c * (b - a)) as u64;
                 }
-                n += c as u64;
             }
         }
     }
-    n * chans.len() as u64
+    n
 }
 
 /// Integrates and fires a LIF population; returns its spikes, sorted.

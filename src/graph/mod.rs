@@ -72,6 +72,14 @@ pub struct Projection {
     pub fwd: [AxisTable; 3],
     /// Per axis: postsynaptic coordinate -> (presynaptic, k), ascending.
     pub inv: [AxisTable; 3],
+    /// Per axis: `direct[a][i * K_a + k]` is the postsynaptic coordinate that
+    /// presynaptic coordinate `i` reaches through kernel index `k`, or
+    /// `u32::MAX` (out of range).
+    pub direct: [Vec<u32>; 3],
+    /// Per axis: kernel indices in the order that visits, for one
+    /// postsynaptic coordinate, presynaptic coordinates in ascending order
+    /// (ascending for a convolution, descending for a transposed one).
+    pub k_order: [Vec<u32>; 3],
     /// `[kz][ky][kx][c_in][c_out]`.
     pub weight: Vec<f32>,
 }
@@ -221,9 +229,27 @@ impl SynapticGraph {
                 } else {
                     n.name.clone()
                 };
+                let dims = sg.dims();
+                let direct = [0, 1, 2].map(|a| {
+                    let k = kernel.size[a];
+                    let t = [&fz, &fy, &fx][a];
+                    let mut d = vec![u32::MAX; dims[a] * k];
+                    for i in 0..dims[a] {
+                        for &(o, kk) in t.of(i) {
+                            d[i * k + kk as usize] = o;
+                        }
+                    }
+                    d
+                });
+                let k_order = [0, 1, 2].map(|a| {
+                    let k = kernel.size[a] as u32;
+                    if kernel.transposed { (0..k).rev().collect() } else { (0..k).collect() }
+                });
                 projs.push(Projection {
                     name,
                     op: n.op,
+                    direct,
+                    k_order,
                     src,
                     dst,
                     c_in,
