@@ -120,6 +120,25 @@ impl Trainer {
             find(&topology.head.box_)?,
             find(&topology.head.dir)?,
         ];
+        let per_cell = assigner.anchors.per_cell();
+        let want = [
+            per_cell * assigner.anchors.classes,
+            per_cell * crate::detect::coder::CODE_SIZE,
+            per_cell * topology.head.dir_bins,
+        ];
+        for (&li, w) in readouts.iter().zip(want) {
+            let l = &topology.nodes[li];
+            if l.out_channels != w || (l.out_grid.y, l.out_grid.x) != (ny, nx) || l.out_grid.z != 1
+            {
+                return Err(Error::Model {
+                    at: format!("{}: layer `{}`", topology.source, l.name),
+                    msg: format!(
+                        "a head map needs {w} channels on the {ny} x {nx} BEV grid; it has {} on {}",
+                        l.out_channels, l.out_grid
+                    ),
+                });
+            }
+        }
         if cfg.batch == 0 {
             return Err(Error::Config("--batch must be at least 1".into()));
         }
