@@ -44,6 +44,8 @@ impl Default for LossConfig {
             cls_weight: 1.0,
             loc_weight: 2.0,
             dir_weight: 0.2,
+            // The authors' config value (DIR_OFFSET), kept as written.
+            #[allow(clippy::approx_constant)]
             dir_offset: 0.78539,
             dir_bins: 2,
         }
@@ -172,8 +174,8 @@ pub fn head_loss(
             let z: f64 = logits.iter().map(|&v| (v as f64 - mx).exp()).sum();
             let lse = mx + z.ln();
             parts.dir += wd * (lse - logits[bin] as f64);
-            for b in 0..bins {
-                let sm = (logits[b] as f64 - lse).exp();
+            for (b, &lg) in logits.iter().enumerate() {
+                let sm = (lg as f64 - lse).exp();
                 let tgt = if b == bin { 1.0 } else { 0.0 };
                 g.dir[a * bins + b] = (wd * (sm - tgt)) as f32;
             }

@@ -471,18 +471,17 @@ impl TrainNet {
             } else {
                 Vec::new()
             };
-            let per: Vec<(Vec<f32>, Vec<f32>, Option<Vec<f32>>)> =
-                par_map(self.threads, batch, |b| {
-                    let mut dw = vec![0.0f32; wlen];
-                    let mut db = vec![0.0f32; c];
-                    geom.backward_weight(&src.out[b], &src.active[b], &gpre[b], &mut dw, &mut db);
-                    let dx = need.as_ref().map(|nd| {
-                        let mut dx = vec![0.0f32; src.out[b].len()];
-                        geom.backward_input(&gpre[b], &wt, &nd[b], &mut dx);
-                        dx
-                    });
-                    (dw, db, dx)
+            let per: Vec<SampleGrads> = par_map(self.threads, batch, |b| {
+                let mut dw = vec![0.0f32; wlen];
+                let mut db = vec![0.0f32; c];
+                geom.backward_weight(&src.out[b], &src.active[b], &gpre[b], &mut dw, &mut db);
+                let dx = need.as_ref().map(|nd| {
+                    let mut dx = vec![0.0f32; src.out[b].len()];
+                    geom.backward_input(&gpre[b], &wt, &nd[b], &mut dx);
+                    dx
                 });
+                (dw, db, dx)
+            });
             let mut dxs = Vec::with_capacity(batch);
             for (dw, db, dx) in per {
                 add(&mut grads[slot.weight], &dw);
@@ -514,6 +513,9 @@ impl TrainNet {
         })
     }
 }
+
+/// One sample's (weight, bias, input) gradients of a layer.
+type SampleGrads = (Vec<f32>, Vec<f32>, Option<Vec<f32>>);
 
 fn add(acc: &mut [f32], v: &[f32]) {
     for (a, b) in acc.iter_mut().zip(v) {
