@@ -641,10 +641,11 @@ fn saved_checkpoint_gives_the_simulator_the_training_forward_in_eval_mode() {
         for m in &mine.maps {
             let s = sim.map(&m.name).expect("same readout names");
             assert_eq!(s.data.len(), m.data.len());
-            let scale = m.data.iter().fold(0.0f32, |a, v| a.max(v.abs())).max(1e-6);
+            // Relative per value; values near 0 are compared on 1e-2 (f32
+            // sums of ~100 terms of unit size round at ~1e-6).
             for (a, b) in m.data.iter().zip(&s.data) {
                 assert!(
-                    (a - b).abs() <= 1e-4 * scale.max(a.abs()),
+                    (a - b).abs() <= 1e-4 * a.abs().max(b.abs()).max(1e-2),
                     "ann {ann} {}: {a} vs {b}",
                     m.name
                 );
