@@ -39,7 +39,7 @@ fn bench(c: &mut Criterion) {
     let (tiny, tiny_pts) = plan(
         include_str!("../models/spikingrtnh-tiny.toml"),
         "tiny",
-        3000,
+        0.01,
     );
     let mut g = c.benchmark_group("tiny");
     for (label, steps, ratio) in [("T1", 1, None), ("T3-bti0.8", 3, Some(0.8))] {
@@ -59,7 +59,7 @@ fn bench(c: &mut Criterion) {
     let (wide, wide_pts) = plan(
         include_str!("../models/spikingrtnh-wide.toml"),
         "wide",
-        11_000,
+        0.03,
     );
     let mut g = c.benchmark_group("wide");
     g.sample_size(10)
