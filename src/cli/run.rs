@@ -41,7 +41,11 @@ impl FrameArgs {
 
     /// The engine to use for a spiking (`ann = false`) or ReLU network.
     pub fn engine(&self, ann: bool) -> EngineKind {
-        self.engine.unwrap_or(if ann { EngineKind::Dense } else { EngineKind::Event })
+        self.engine.unwrap_or(if ann {
+            EngineKind::Dense
+        } else {
+            EngineKind::Event
+        })
     }
 
     pub fn options(&self, record_spikes: bool, ann: bool) -> FrameOptions {

@@ -433,8 +433,13 @@ fn deliver(
                         while i < b && v.sites[i] as usize / row_len == row {
                             let start = tile.chans.len();
                             tile.chans.extend(0..v.channels as u32);
-                            tile.vals.extend_from_slice(&v.feats[i * v.channels..(i + 1) * v.channels]);
-                            tile.sites.push((v.sites[i] as usize % row_len, start, tile.chans.len()));
+                            tile.vals
+                                .extend_from_slice(&v.feats[i * v.channels..(i + 1) * v.channels]);
+                            tile.sites.push((
+                                v.sites[i] as usize % row_len,
+                                start,
+                                tile.chans.len(),
+                            ));
                             i += 1;
                         }
                         n += scatter_tile(p, kern, row, &tile, true, &mut tgt, &mut dirty);
@@ -550,7 +555,13 @@ fn scatter_tile(
                     let s = row_site + ox as usize;
                     let ls = s - base;
                     let vals = valued.then(|| &tile.vals[a..b]);
-                    kern(&mut ch.acc[ls * c..ls * c + c], w, c, &tile.chans[a..b], vals);
+                    kern(
+                        &mut ch.acc[ls * c..ls * c + c],
+                        w,
+                        c,
+                        &tile.chans[a..b],
+                        vals,
+                    );
                     if ch.stamp[ls] != cur {
                         ch.stamp[ls] = cur;
                         dirty.push(s as u32);

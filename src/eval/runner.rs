@@ -157,7 +157,8 @@ impl SplitRunner<'_> {
             ops,
             joules: self.costs.joules(&total),
             estimate: {
-                let e = crate::ledger::estimate::estimate(&self.plan.graph, &run.ledger, &self.costs);
+                let e =
+                    crate::ledger::estimate::estimate(&self.plan.graph, &run.ledger, &self.costs);
                 FrameEstimate {
                     mac: e.mac,
                     ac: e.ac,

@@ -243,7 +243,11 @@ impl SynapticGraph {
                 });
                 let k_order = [0, 1, 2].map(|a| {
                     let k = kernel.size[a] as u32;
-                    if kernel.transposed { (0..k).rev().collect() } else { (0..k).collect() }
+                    if kernel.transposed {
+                        (0..k).rev().collect()
+                    } else {
+                        (0..k).collect()
+                    }
                 });
                 projs.push(Projection {
                     name,
