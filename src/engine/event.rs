@@ -27,7 +27,9 @@ use super::{head_output, pack, unpack, ChannelStats, RunOptions, RunResult, Spik
 struct LifState {
     params: LifParams,
     u: Vec<f32>,
-    tracked: Vec<bool>,
+    /// Per site: the stamp of the step it became tracked, 0 if untracked
+    /// (`u32::MAX` for `init = uniform`, tracked from the start).
+    tracked_at: Vec<u32>,
     tracked_list: Vec<u32>,
     background: Vec<f32>,
 }
@@ -242,7 +244,7 @@ fn reset_state(index: usize, p: &Population, st: &mut PopState) {
             }
         } else {
             for &s in &l.tracked_list {
-                l.tracked[s as usize] = false;
+                l.tracked_at[s as usize] = 0;
             }
             l.tracked_list.clear();
         }
@@ -276,7 +278,7 @@ fn new_state(index: usize, p: &Population) -> Result<PopState> {
             let mut lif = LifState {
                 params,
                 u: super::memory::zeroed(n),
-                tracked: vec![false; sites],
+                tracked_at: vec![0; sites],
                 tracked_list: Vec::new(),
                 background: vec![0.0; p.channels],
             };
@@ -284,7 +286,7 @@ fn new_state(index: usize, p: &Population) -> Result<PopState> {
                 for (i, u) in lif.u.iter_mut().enumerate() {
                     *u = params.initial(index, i);
                 }
-                lif.tracked.fill(true);
+                lif.tracked_at.fill(u32::MAX);
                 lif.tracked_list = (0..sites as u32).collect();
             }
             st.lif = Some(lif);
@@ -296,9 +298,12 @@ fn new_state(index: usize, p: &Population) -> Result<PopState> {
     Ok(st)
 }
 
-/// Half-open presynaptic site range that can reach postsynaptic rows
-/// `[r0, r1)` (row = z * Y + y), or `None` when nothing reaches them.
-fn src_site_range(p: &Projection, r0: usize, r1: usize) -> Option<(usize, usize)> {
+/// Half-open presynaptic site ranges, ascending and disjoint, that cover
+/// every presynaptic site able to reach postsynaptic rows `[r0, r1)`
+/// (row = z * Y + y). Within one postsynaptic plane the ranges are cut per
+/// presynaptic plane, so a toBEV chunk (one output plane fed by every input
+/// plane) does not scan the other chunks' rows.
+fn src_site_ranges(p: &Projection, r0: usize, r1: usize) -> Vec<(usize, usize)> {
     let ny = p.dst_grid.y;
     let (oz0, oz1) = (r0 / ny, (r1 - 1) / ny);
     let minmax = |t: &crate::ops::AxisTable, a: usize, b: usize| {
@@ -312,14 +317,19 @@ fn src_site_range(p: &Projection, r0: usize, r1: usize) -> Option<(usize, usize)
         }
         (lo != usize::MAX).then_some((lo, hi))
     };
-    let (zlo, zhi) = minmax(&p.inv[0], oz0, oz1)?;
-    let (ylo, yhi) = if oz0 == oz1 {
-        minmax(&p.inv[1], r0 % ny, (r1 - 1) % ny)?
-    } else {
-        (0, p.src_grid.y - 1)
+    let Some((zlo, zhi)) = minmax(&p.inv[0], oz0, oz1) else {
+        return Vec::new();
     };
     let (sy, sx) = (p.src_grid.y, p.src_grid.x);
-    Some(((zlo * sy + ylo) * sx, (zhi * sy + yhi) * sx + sx))
+    if oz0 != oz1 {
+        return vec![(zlo * sy * sx, (zhi * sy + sy) * sx)];
+    }
+    let Some((ylo, yhi)) = minmax(&p.inv[1], r0 % ny, (r1 - 1) % ny) else {
+        return Vec::new();
+    };
+    (zlo..=zhi)
+        .map(|z| ((z * sy + ylo) * sx, (z * sy + yhi) * sx + sx))
+        .collect()
 }
 
 /// The postsynaptic rows one worker writes during one delivery.
@@ -398,7 +408,7 @@ fn deliver(
         let mut dirty = Vec::new();
         let mut n = 0u64;
         let mut tile = Tile::default();
-        if let Some((lo, hi)) = src_site_range(p, r0, r1) {
+        for (lo, hi) in src_site_ranges(p, r0, r1) {
             match events {
                 Events::Spikes(sp) => {
                     let a = sp.partition_point(|&s| unpack(s).0 < lo);
@@ -592,16 +602,19 @@ fn fire_lif(
         .dirty
         .iter()
         .copied()
-        .filter(|&s| !lif.tracked[s as usize])
+        .filter(|&s| lif.tracked_at[s as usize] == 0)
         .collect();
     if !newly.is_empty() {
+        // Their membranes start from the shared trajectory; the copy happens
+        // in the parallel update below, which also spreads the first touch
+        // of fresh memory over the workers.
         for &s in &newly {
-            let s = s as usize;
-            lif.tracked[s] = true;
-            lif.u[s * c..s * c + c].copy_from_slice(&lif.background);
+            lif.tracked_at[s as usize] = cur;
         }
         lif.tracked_list = merge_sorted(&lif.tracked_list, &newly);
     }
+    let background = &lif.background;
+    let tracked_at = &lif.tracked_at;
     // Tracked sites are updated in parallel over contiguous site ranges;
     // each range's spikes come out sorted, so their concatenation is too.
     let list = &lif.tracked_list;
@@ -640,6 +653,9 @@ fn fire_lif(
             let l = s - base;
             let u = &mut u[l * c..l * c + c];
             let a = &mut a[l * c..l * c + c];
+            if tracked_at[s] == cur {
+                u.copy_from_slice(background);
+            }
             for ch in 0..c {
                 let x = a[ch] + bias[ch];
                 if params.step(&mut u[ch], x) {
@@ -691,7 +707,7 @@ fn fire_lif(
             Vec::with_capacity(spikes.len() + (sites - tracked as usize) * bg_fired.len());
         let mut k = 0;
         for s in 0..sites {
-            if lif.tracked[s] {
+            if lif.tracked_at[s] != 0 {
                 while k < spikes.len() && unpack(spikes[k]).0 == s {
                     out.push(spikes[k]);
                     k += 1;
