@@ -695,8 +695,9 @@ fn fire_lif(
     counts.add(OpKind::IdleNeurons, (sites as u64 - tracked) * cc);
     counts.add(OpKind::BiasAdds, tracked * cc + cc);
     let mut bg_fired = Vec::new();
-    for ch in 0..c {
-        if params.step(&mut lif.background[ch], 0.0 + bias[ch]) {
+    for (ch, (u, b)) in lif.background.iter_mut().zip(bias).enumerate() {
+        // `0.0 + b` is the dense engine's current of a neuron without input.
+        if params.step(u, 0.0 + b) {
             bg_fired.push(ch);
         }
     }
