@@ -91,9 +91,10 @@ pub struct Args {
     /// Mode B: BTI density ratio r (omit to repeat the full input).
     #[arg(long)]
     pub ratio: Option<f64>,
-    /// Mode B: engine.
-    #[arg(long, value_enum, default_value = "event")]
-    pub engine: EngineKind,
+    /// Mode B: engine (default: event; dense for the ANN, which only the
+    /// dense engine runs).
+    #[arg(long, value_enum)]
+    pub engine: Option<EngineKind>,
     /// Mode B: replace every LIF neuron by a ReLU (the ANN).
     #[arg(long)]
     pub ann: bool,
@@ -184,6 +185,9 @@ fn run_model(
         voxel: g.voxel_size,
     };
     let decoder = plan.decoder()?;
+    let engine_kind = args
+        .engine
+        .unwrap_or(if args.ann { EngineKind::Dense } else { EngineKind::Event });
     let frames = load_split(layout, &args.split, &roi)
         .with_context(|| format!("reading split `{}` of {}", args.split, args.data.display()))?;
     let jobs = args
@@ -200,7 +204,7 @@ fn run_model(
         opts: FrameOptions {
             steps: args.steps,
             ratio: args.ratio,
-            engine: args.engine,
+            engine: engine_kind,
             run: RunOptions {
                 // Parallelism is over frames; one engine thread per frame.
                 threads: if jobs > 1 {
@@ -217,7 +221,7 @@ fn run_model(
             weights: weights.display().to_string(),
             steps: args.steps,
             ratio: args.ratio,
-            engine: engine_name(args.engine).to_string(),
+            engine: engine_name(engine_kind).to_string(),
             ann: args.ann,
         },
         out_dir,
