@@ -185,9 +185,11 @@ fn run_model(
         voxel: g.voxel_size,
     };
     let decoder = plan.decoder()?;
-    let engine_kind = args
-        .engine
-        .unwrap_or(if args.ann { EngineKind::Dense } else { EngineKind::Event });
+    let engine_kind = args.engine.unwrap_or(if args.ann {
+        EngineKind::Dense
+    } else {
+        EngineKind::Event
+    });
     let frames = load_split(layout, &args.split, &roi)
         .with_context(|| format!("reading split `{}` of {}", args.split, args.data.display()))?;
     let jobs = args
