@@ -169,6 +169,21 @@ impl Trainer {
         samples: &[&Sample],
         mode: Mode,
     ) -> Result<(LossParts, super::net::Forward, Vec<Targets>)> {
+        let (parts, _, fwd, targets) = self.forward_loss(samples, mode)?;
+        Ok((parts, fwd, targets))
+    }
+
+    /// Forward, target assignment and losses with their head gradients.
+    fn forward_loss(
+        &mut self,
+        samples: &[&Sample],
+        mode: Mode,
+    ) -> Result<(
+        LossParts,
+        Vec<super::loss::HeadGrads>,
+        super::net::Forward,
+        Vec<Targets>,
+    )> {
         let inputs: Vec<_> = samples.iter().map(|s| &s.voxels).collect();
         let fwd = self.net.forward(&inputs, mode)?;
         let targets: Vec<Targets> = par_map(self.cfg.threads, samples.len(), |b| {
@@ -182,26 +197,14 @@ impl Trainer {
                 dir: &fwd.nodes[d].out[b],
             })
             .collect();
-        let (parts, _) = head_loss(&maps, &targets, &self.assigner.anchors, &self.cfg.loss);
-        Ok((parts, fwd, targets))
+        let (parts, grads) = head_loss(&maps, &targets, &self.assigner.anchors, &self.cfg.loss);
+        Ok((parts, grads, fwd, targets))
     }
 
     /// One optimiser step on a batch; returns the batch's losses before it.
     pub fn step(&mut self, samples: &[&Sample], lr: f64) -> Result<LossParts> {
-        let inputs: Vec<_> = samples.iter().map(|s| &s.voxels).collect();
-        let fwd = self.net.forward(&inputs, Mode::Train)?;
-        let targets: Vec<Targets> = par_map(self.cfg.threads, samples.len(), |b| {
-            self.assigner.assign(&samples[b].boxes)
-        });
+        let (parts, grads, fwd, _) = self.forward_loss(samples, Mode::Train)?;
         let [c, bx, d] = self.readouts;
-        let maps: Vec<HeadMaps> = (0..samples.len())
-            .map(|b| HeadMaps {
-                cls: &fwd.nodes[c].out[b],
-                box_: &fwd.nodes[bx].out[b],
-                dir: &fwd.nodes[d].out[b],
-            })
-            .collect();
-        let (parts, grads) = head_loss(&maps, &targets, &self.assigner.anchors, &self.cfg.loss);
         if !parts.total().is_finite() {
             return Err(Error::Config(format!(
                 "the loss became non-finite (cls {}, box {}, dir {}); lower --lr",
