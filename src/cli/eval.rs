@@ -20,7 +20,6 @@ use spikingrtnh::eval::runner::{
 };
 use spikingrtnh::eval::split::{ground_truth, read_split_predictions};
 use spikingrtnh::eval::{evaluate, EvalConfig, IouConvention, Matching, RecallPoints};
-use spikingrtnh::ledger::energy::CostTable;
 use spikingrtnh::pipeline::{FrameOptions, Plan};
 
 #[derive(clap::ValueEnum, Clone, Copy, Debug)]
@@ -185,21 +184,14 @@ fn run_model(
         voxel: g.voxel_size,
     };
     let decoder = plan.decoder()?;
-    let engine_kind = args.engine.unwrap_or(if args.ann {
-        EngineKind::Dense
-    } else {
-        EngineKind::Event
-    });
+    let engine_kind = super::run::pick_engine(args.engine, args.ann);
     let frames = load_split(layout, &args.split, &roi)
         .with_context(|| format!("reading split `{}` of {}", args.split, args.data.display()))?;
     let jobs = args
         .jobs
         .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
         .max(1);
-    let costs = match &args.costs {
-        Some(p) => CostTable::from_file(p)?,
-        None => CostTable::default(),
-    };
+    let costs = super::run::load_costs(args.costs.as_deref())?;
     let runner = SplitRunner {
         plan: &plan,
         decoder: &decoder,

@@ -11,6 +11,24 @@ use spikingrtnh::ledger::energy::CostTable;
 use spikingrtnh::pipeline::{FrameOptions, Plan};
 use spikingrtnh::report::Report;
 
+/// The engine to use: the one asked for, else the event engine for a
+/// spiking network and the dense one for the ANN (which only it runs).
+pub fn pick_engine(asked: Option<EngineKind>, ann: bool) -> EngineKind {
+    asked.unwrap_or(if ann {
+        EngineKind::Dense
+    } else {
+        EngineKind::Event
+    })
+}
+
+/// The cost table at `path`, or the paper's 45 nm model.
+pub fn load_costs(path: Option<&std::path::Path>) -> anyhow::Result<CostTable> {
+    Ok(match path {
+        Some(p) => CostTable::from_file(p)?,
+        None => CostTable::horowitz_45nm(),
+    })
+}
+
 /// Options shared by every command that runs frames.
 #[derive(clap::Args, Debug, Clone)]
 pub struct FrameArgs {
@@ -41,11 +59,7 @@ impl FrameArgs {
 
     /// The engine to use for a spiking (`ann = false`) or ReLU network.
     pub fn engine(&self, ann: bool) -> EngineKind {
-        self.engine.unwrap_or(if ann {
-            EngineKind::Dense
-        } else {
-            EngineKind::Event
-        })
+        pick_engine(self.engine, ann)
     }
 
     pub fn options(&self, record_spikes: bool, ann: bool) -> FrameOptions {
@@ -61,10 +75,7 @@ impl FrameArgs {
     }
 
     pub fn costs(&self) -> anyhow::Result<CostTable> {
-        Ok(match &self.costs {
-            Some(p) => CostTable::from_file(p)?,
-            None => CostTable::horowitz_45nm(),
-        })
+        load_costs(self.costs.as_deref())
     }
 }
 
