@@ -35,6 +35,7 @@ fn bench(c: &mut Criterion) {
     let opts = RunOptions {
         threads,
         record_spikes: false,
+        ..RunOptions::default()
     };
     let (tiny, tiny_pts) = plan(
         include_str!("../models/spikingrtnh-tiny.toml"),

@@ -6,7 +6,7 @@ use std::time::Instant;
 
 use anyhow::Context;
 use spikingrtnh::data::points::read_points;
-use spikingrtnh::engine::{EngineKind, RunOptions};
+use spikingrtnh::engine::{EngineKind, Readout, RunOptions};
 use spikingrtnh::ledger::energy::CostTable;
 use spikingrtnh::pipeline::{FrameOptions, Plan};
 use spikingrtnh::report::Report;
@@ -48,6 +48,26 @@ pub struct FrameArgs {
     /// Energy cost table (TOML, `[energy]` in pJ per op); default: the paper's 45 nm model.
     #[arg(long)]
     pub costs: Option<PathBuf>,
+    /// Head readout: the mean over the T steps (the authors' code) or the last
+    /// step only (the paper's text; the head then does no work before it).
+    #[arg(long, value_enum, default_value_t = ReadoutArg::Mean)]
+    pub readout: ReadoutArg,
+}
+
+/// The `--readout` choices (the library's `Readout` stays free of CLI words).
+#[derive(clap::ValueEnum, Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ReadoutArg {
+    Mean,
+    Last,
+}
+
+impl From<ReadoutArg> for Readout {
+    fn from(a: ReadoutArg) -> Readout {
+        match a {
+            ReadoutArg::Mean => Readout::Mean,
+            ReadoutArg::Last => Readout::Last,
+        }
+    }
 }
 
 impl FrameArgs {
@@ -70,6 +90,7 @@ impl FrameArgs {
             run: RunOptions {
                 threads: self.threads(),
                 record_spikes,
+                readout: self.readout.into(),
             },
         }
     }

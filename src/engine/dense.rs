@@ -61,6 +61,9 @@ pub fn run(graph: &SynapticGraph, inputs: &[VoxelFrame], opts: RunOptions) -> Re
         ledger.layers[0].per_step[t].add(OpKind::SpikesOut, (inp.len() * inp.channels) as u64);
         for p in 1..np {
             let pop = &graph.pops[p];
+            if pop.kind == PopKind::Readout && !opts.readout.evaluates(t, steps) {
+                continue;
+            }
             let c = pop.channels;
             let mut acc = vec![0.0f32; pop.neurons()];
             let mut has_input = vec![false; pop.grid.sites()];
@@ -141,7 +144,7 @@ pub fn run(graph: &SynapticGraph, inputs: &[VoxelFrame], opts: RunOptions) -> Re
         .map(|p| (p, std::mem::take(&mut sums[p])))
         .collect();
     Ok(RunResult {
-        head: head_output(graph, &sums, steps),
+        head: head_output(graph, &sums, opts.readout.steps_read(steps)),
         ledger,
         spikes: record,
         voxels_per_step: inputs.iter().map(VoxelFrame::len).collect(),

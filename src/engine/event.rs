@@ -72,6 +72,7 @@ fn run_with(
     for t in 0..steps {
         let cur = base + t as u32 + 1;
         let inp = &inputs[t];
+        let head_now = opts.readout.evaluates(t, steps);
         ledger.layers[0].per_step[t].add(OpKind::SpikesOut, (inp.len() * inp.channels) as u64);
         sched.push(t, 0, Payload::Input(t));
         for p in 1..=npop {
@@ -83,6 +84,9 @@ fn run_with(
                 };
                 for &j in &graph.pops[src].outgoing {
                     let proj = &graph.projs[j];
+                    if !head_now && graph.pops[proj.dst].kind == PopKind::Readout {
+                        continue;
+                    }
                     let counts = deliver(proj, events, &mut states[proj.dst], cur, threads);
                     ledger.layers[proj.dst].per_step[t] += counts;
                 }
@@ -110,7 +114,8 @@ fn run_with(
                     let spikes = fire_lif(pop, bias, st, cur, threads, counts);
                     sched.push(t, p, Payload::Spikes(spikes));
                 }
-                PopKind::Readout => integrate_readout(pop, st, cur, counts),
+                PopKind::Readout if head_now => integrate_readout(pop, st, cur, counts),
+                PopKind::Readout => {}
                 PopKind::Input | PopKind::Relu => unreachable!("rejected by new_state"),
             }
         }
@@ -123,7 +128,7 @@ fn run_with(
         .collect();
     put_states(graph, states, base + steps as u32);
     Ok(RunResult {
-        head: head_output(graph, &sums, steps),
+        head: head_output(graph, &sums, opts.readout.steps_read(steps)),
         ledger,
         spikes: record,
         voxels_per_step: inputs.iter().map(VoxelFrame::len).collect(),
@@ -150,7 +155,7 @@ pub fn run_calibration(
 ) -> Result<RunResult> {
     let opts = RunOptions {
         threads,
-        record_spikes: false,
+        ..RunOptions::default()
     };
     run_with(graph, std::slice::from_ref(input), opts, Some(hook))
 }

@@ -32,6 +32,39 @@ pub enum EngineKind {
     Dense,
 }
 
+/// How the head's real-valued outputs are read over the T steps.
+///
+/// The authors' code averages the head over all steps; the paper's text says
+/// the detections come from the last step's feature maps. With `Last` the
+/// head is evaluated at the last step only: spikes of earlier steps are not
+/// delivered to readout populations, so their synaptic work is not done and
+/// not counted.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Readout {
+    #[default]
+    Mean,
+    Last,
+}
+
+impl Readout {
+    /// Whether the head is evaluated at step `t` (0-based) of `steps`.
+    pub fn evaluates(self, t: usize, steps: usize) -> bool {
+        match self {
+            Readout::Mean => true,
+            Readout::Last => t + 1 == steps,
+        }
+    }
+
+    /// How many steps' readouts are summed into the head.
+    pub fn steps_read(self, steps: usize) -> usize {
+        match self {
+            Readout::Mean => steps,
+            Readout::Last => 1,
+        }
+    }
+}
+
 /// Options of one run.
 #[derive(Debug, Clone, Copy)]
 pub struct RunOptions {
@@ -39,6 +72,8 @@ pub struct RunOptions {
     pub threads: usize,
     /// Keep every spike (needed for `--dump-spikes` and the tests).
     pub record_spikes: bool,
+    /// Mean of the head over the steps, or the last step only.
+    pub readout: Readout,
 }
 
 impl Default for RunOptions {
@@ -46,6 +81,7 @@ impl Default for RunOptions {
         RunOptions {
             threads: 1,
             record_spikes: false,
+            readout: Readout::Mean,
         }
     }
 }
@@ -121,7 +157,8 @@ fn check_inputs(graph: &SynapticGraph, inputs: &[VoxelFrame]) -> Result<()> {
     Ok(())
 }
 
-/// Collects the readout populations' time-summed values into a head output.
+/// Collects the readout populations' time-summed values into a head output;
+/// `steps` is the number of steps summed.
 fn head_output(graph: &SynapticGraph, sums: &[(usize, Vec<f32>)], steps: usize) -> HeadOutput {
     let mut maps = Vec::new();
     let (mut y, mut x) = (0, 0);

@@ -45,10 +45,13 @@ fn default_nms_post() -> usize {
 fn default_eval_score() -> f64 {
     0.3
 }
-// 0.78539 is the authors' config value (DIR_OFFSET), kept as written.
+/// The direction-bin offset of the authors' configs (`DIR_OFFSET`), kept as
+/// written there rather than as pi / 4.
 #[allow(clippy::approx_constant)]
+pub const AUTHORS_DIR_OFFSET: f64 = 0.78539;
+
 fn default_dir_offset() -> f64 {
-    0.78539
+    AUTHORS_DIR_OFFSET
 }
 fn default_dir_bins() -> usize {
     2

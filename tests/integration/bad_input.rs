@@ -426,6 +426,7 @@ fn empty_frame_runs_with_zero_voxel_events() {
         let opts = RunOptions {
             threads: 2,
             record_spikes: true,
+            ..RunOptions::default()
         };
         let r = engine::run(&graph, &inputs, kind, opts).unwrap();
         assert_eq!(r.voxels_per_step, vec![0, 0]);

@@ -7,7 +7,7 @@ use proptest::prelude::*;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use spikingrtnh::data::points::Points;
-use spikingrtnh::engine::{self, EngineKind, RunOptions, RunResult};
+use spikingrtnh::engine::{self, EngineKind, Readout, RunOptions, RunResult};
 use spikingrtnh::graph::SynapticGraph;
 use spikingrtnh::input::{self, VoxelFrame};
 use spikingrtnh::ledger::OpKind;
@@ -317,6 +317,7 @@ fn run(b: &Built, kind: EngineKind, threads: usize) -> RunResult {
         RunOptions {
             threads,
             record_spikes: true,
+            ..RunOptions::default()
         },
     )
     .expect("run")
@@ -681,5 +682,95 @@ fn state_reused_after_other_frames_gives_fresh_results() {
         check_same(&fresh, &reused, &format!("{init}: reused state")).unwrap();
         let de = run(&small, EngineKind::Dense, 2);
         check_event_vs_dense(&reused, &de).unwrap();
+    }
+}
+
+fn run_readout(b: &Built, kind: EngineKind, readout: Readout) -> RunResult {
+    engine::run(
+        &b.graph,
+        &b.inputs,
+        kind,
+        RunOptions {
+            threads: 2,
+            record_spikes: true,
+            readout,
+        },
+    )
+    .expect("run")
+}
+
+/// `Readout::Last` evaluates the head at the last step only: the upstream
+/// spikes and counts are those of the mean readout, the readout layers do no
+/// work before the last step, both engines agree bit for bit, and the head
+/// equals T * mean_T - (T - 1) * mean_(T-1) up to f32 rounding.
+#[test]
+fn last_step_readout_skips_earlier_head_work_and_matches_dense() {
+    for (reset, uniform) in [(false, false), (true, true)] {
+        let mut c = background_case(reset, uniform);
+        c.points = 12;
+        let b = build(&c);
+        let steps = c.steps;
+        let mean = run_readout(&b, EngineKind::Event, Readout::Mean);
+        let ev = run_readout(&b, EngineKind::Event, Readout::Last);
+        let de = run_readout(&b, EngineKind::Dense, Readout::Last);
+        assert_eq!(ev.spikes, de.spikes);
+        assert_eq!(ev.spikes, mean.spikes, "the readout must not change spikes");
+        assert_eq!(head_bits(&ev), head_bits(&de), "event vs dense head bits");
+        let readouts = b.graph.readouts();
+        for (p, (l_last, l_mean)) in ev.ledger.layers.iter().zip(&mean.ledger.layers).enumerate() {
+            if !readouts.contains(&p) {
+                assert_eq!(l_last, l_mean, "layer {} counts changed", l_last.name);
+                continue;
+            }
+            for t in 0..steps - 1 {
+                assert_eq!(
+                    l_last.per_step[t],
+                    Default::default(),
+                    "readout {} did work at step {}",
+                    l_last.name,
+                    t + 1
+                );
+            }
+            assert_eq!(l_last.per_step[steps - 1], l_mean.per_step[steps - 1]);
+            assert_eq!(
+                l_last.per_step[steps - 1],
+                de.ledger.layers[p].per_step[steps - 1],
+                "dense readout counts at the last step"
+            );
+        }
+        // The mean over the first T - 1 steps: the same frame, one step fewer.
+        let shorter = Built {
+            graph: b.graph.clone(),
+            inputs: b.inputs[..steps - 1].to_vec(),
+        };
+        let mean_short = run_readout(&shorter, EngineKind::Event, Readout::Mean);
+        let mut checked = 0;
+        for ((m_last, m_t), m_s) in ev
+            .head
+            .maps
+            .iter()
+            .zip(&mean.head.maps)
+            .zip(&mean_short.head.maps)
+        {
+            for ((&l, &a), &s) in m_last.data.iter().zip(&m_t.data).zip(&m_s.data) {
+                let want = steps as f32 * a - (steps - 1) as f32 * s;
+                assert!(
+                    (l - want).abs() <= 1e-4 * (1.0 + l.abs()),
+                    "{}: last {l} vs {want}",
+                    m_last.name
+                );
+                checked += 1;
+            }
+        }
+        assert!(checked > 0);
+        // At T = 1 both readouts are the same head, bit for bit.
+        let one = Built {
+            graph: b.graph.clone(),
+            inputs: b.inputs[..1].to_vec(),
+        };
+        assert_eq!(
+            head_bits(&run_readout(&one, EngineKind::Event, Readout::Last)),
+            head_bits(&run_readout(&one, EngineKind::Event, Readout::Mean))
+        );
     }
 }

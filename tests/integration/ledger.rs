@@ -114,6 +114,7 @@ fn tiny_run(
     let opts = RunOptions {
         threads: 2,
         record_spikes: true,
+        ..RunOptions::default()
     };
     let res = engine::run(&graph, &inputs, EngineKind::Event, opts).unwrap();
     (topo, graph, inputs, res)
@@ -426,6 +427,7 @@ fn hand_run(reset: &str, kind: EngineKind) -> (SynapticGraph, RunResult) {
     let opts = RunOptions {
         threads: 1,
         record_spikes: true,
+        ..RunOptions::default()
     };
     let res = engine::run(&graph, &hand_inputs(), kind, opts).unwrap();
     (graph, res)
@@ -552,8 +554,8 @@ fn hand_computed_three_steps_both_resets() {
             let cls = r.head.map("cls").unwrap();
             let bx = r.head.map("box").unwrap();
             let dir = r.head.map("dir").unwrap();
-            for s in 0..3 {
-                let n = fired[s] as f32;
+            for (s, &n) in fired.iter().enumerate() {
+                let n = n as f32;
                 assert!(
                     (cls.data[s] - n / 3.0).abs() < 1e-6,
                     "{at} cls site {s}: {}",

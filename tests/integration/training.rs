@@ -456,11 +456,13 @@ fn head_losses_match_hand_values() {
     let loc_expect = 2.0 * (0.5 * 0.05 * 0.05 / b + (0.3f64.sin() - 0.5 * b));
     assert!((p.loc - loc_expect).abs() < 1e-9, "{}", p.loc);
     assert!((p.dir - 0.2 * ln2).abs() < 1e-9);
-    // Direction bins start at the offset: [0.785, 0.785 + pi) is bin 0.
-    assert_eq!(dir_target(1.0, 0.0, 0.78539, 2), 0);
-    assert_eq!(dir_target(0.3, 0.0, 0.78539, 2), 1);
-    assert_eq!(dir_target(std::f64::consts::PI + 1.0, 0.0, 0.78539, 2), 1);
-    assert_eq!(dir_target(-0.5, 1.57, 0.78539, 2), 0);
+    // Direction bins start at the offset: [0.785, 0.785 + pi) is bin 0. The
+    // authors' configs write the offset as the literal 0.78539, not pi / 4.
+    let offset = spikingrtnh::model::head_spec::AUTHORS_DIR_OFFSET;
+    assert_eq!(dir_target(1.0, 0.0, offset, 2), 0);
+    assert_eq!(dir_target(0.3, 0.0, offset, 2), 1);
+    assert_eq!(dir_target(std::f64::consts::PI + 1.0, 0.0, offset, 2), 1);
+    assert_eq!(dir_target(-0.5, 1.57, offset, 2), 0);
 }
 
 fn sedan(x: f64, y: f64, yaw: f64) -> Box3d {
