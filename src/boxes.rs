@@ -12,7 +12,8 @@ use serde::{Deserialize, Serialize};
 pub enum ObjClass {
     /// K-Radar `Sedan`.
     Sedan,
-    /// K-Radar `Bus or Truck`.
+    /// K-Radar `Bus or Truck` (JSON also accepts K-Radar's spelling).
+    #[serde(alias = "Bus or Truck")]
     BusOrTruck,
 }
 

@@ -15,56 +15,19 @@
 use std::path::Path;
 
 use plotters::prelude::*;
-use serde::{Deserialize, Serialize};
+use serde::Deserialize;
 
-use crate::boxes::{Box3d, ObjClass};
+use crate::boxes::Box3d;
 use crate::data::points::Points;
 use crate::data::roi::Roi;
+use crate::detect::decode::Detection;
 use crate::error::{Error, Result};
-
-/// A detection to draw: a radar-frame box and its score.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Detection {
-    pub bbox: Box3d,
-    pub score: f64,
-}
-
-/// One detection as stored in JSON (flat fields).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct DetectionRecord {
-    pub class: String,
-    pub x: f64,
-    pub y: f64,
-    pub z: f64,
-    pub l: f64,
-    pub w: f64,
-    pub h: f64,
-    pub yaw: f64,
-    pub score: f64,
-}
-
-impl From<&Detection> for DetectionRecord {
-    fn from(d: &Detection) -> Self {
-        let b = d.bbox;
-        DetectionRecord {
-            class: b.class.kradar_name().to_string(),
-            x: b.x,
-            y: b.y,
-            z: b.z,
-            l: b.l,
-            w: b.w,
-            h: b.h,
-            yaw: b.yaw,
-            score: d.score,
-        }
-    }
-}
 
 #[derive(Deserialize)]
 #[serde(untagged)]
 enum DetectionFile {
-    Wrapped { detections: Vec<DetectionRecord> },
-    Bare(Vec<DetectionRecord>),
+    Wrapped { detections: Vec<Detection> },
+    Bare(Vec<Detection>),
 }
 
 /// Parses a detections JSON text (see the module docs).
@@ -75,44 +38,21 @@ pub fn parse_detections(text: &str, path: &Path) -> Result<Vec<Detection>> {
             format!("not a detections file (`{{\"detections\": [...]}}` or `[...]`): {e}"),
         )
     })?;
-    let recs = match file {
+    let dets = match file {
         DetectionFile::Wrapped { detections } => detections,
         DetectionFile::Bare(v) => v,
     };
-    recs.iter()
-        .enumerate()
-        .map(|(i, r)| {
-            let class = ObjClass::from_kradar_name(&r.class)
-                .or(if r.class.trim() == "BusOrTruck" {
-                    Some(ObjClass::BusOrTruck)
-                } else {
-                    None
-                })
-                .ok_or_else(|| {
-                    Error::format(path, format!("detection {i}: unknown class `{}`", r.class))
-                })?;
-            let vals = [r.x, r.y, r.z, r.l, r.w, r.h, r.yaw, r.score];
-            if vals.iter().any(|v| !v.is_finite()) {
-                return Err(Error::format(
-                    path,
-                    format!("detection {i}: non-finite value"),
-                ));
-            }
-            Ok(Detection {
-                bbox: Box3d {
-                    class,
-                    x: r.x,
-                    y: r.y,
-                    z: r.z,
-                    l: r.l,
-                    w: r.w,
-                    h: r.h,
-                    yaw: r.yaw,
-                },
-                score: r.score,
-            })
-        })
-        .collect()
+    for (i, d) in dets.iter().enumerate() {
+        let b = d.bbox;
+        let vals = [b.x, b.y, b.z, b.l, b.w, b.h, b.yaw, d.score];
+        if vals.iter().any(|v| !v.is_finite()) {
+            return Err(Error::format(
+                path,
+                format!("detection {i}: non-finite value"),
+            ));
+        }
+    }
+    Ok(dets)
 }
 
 /// Reads a detections JSON file.
