@@ -1,4 +1,4 @@
-//! The shipped model files against REFERENCE.md (parameter count, layer
+//! The shipped model files against docs/model.md (parameter count, layer
 //! grids, tensor shapes), and the input stage by hand: BTI quantile, ROI
 //! crop, first-point-wins voxelisation and BTI step subsets.
 
@@ -16,7 +16,7 @@ fn wide() -> Topology {
     Topology::from_toml(WIDE, "spikingrtnh-wide.toml").unwrap()
 }
 
-/// REFERENCE.md's layer table, counted by hand: (c_in, c_out, kernel volume,
+/// docs/model.md's layer table, counted by hand: (c_in, c_out, kernel volume,
 /// has BN) per weighted layer.
 fn reference_layers() -> Vec<(&'static str, usize, usize, usize, bool)> {
     vec![
