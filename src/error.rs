@@ -34,6 +34,36 @@ pub enum Error {
     /// A configuration value is out of range or contradicts another one.
     #[error("config: {0}")]
     Config(String),
+    /// An output path exists and is not a regular file (a device, FIFO,
+    /// directory...), or a symlink to one; it is never replaced.
+    #[error("{}: refusing to write over {kind}", path.display())]
+    NotRegular { path: PathBuf, kind: String },
+    /// Another process holds the lock of an output.
+    #[error("{}: another process is writing this output (lock {} is held)", path.display(), lock.display())]
+    Locked { path: PathBuf, lock: PathBuf },
+    /// An output directory holds results made with other inputs or settings.
+    /// `differs` names each differing key with the stored and the new value.
+    #[error("{}: holds results made with other inputs ({}); use another output directory or delete it", path.display(), differs.join("; "))]
+    Mismatch { path: PathBuf, differs: Vec<String> },
+    /// A run would need more memory than allowed; nothing was allocated.
+    #[error("{what}: needs about {} but the limit is {} (raise it with --max-memory)", crate::error::fmt_bytes(*need), crate::error::fmt_bytes(*limit))]
+    TooLarge { what: String, need: u64, limit: u64 },
+}
+
+/// Bytes as a short human figure (binary units, 3 significant digits).
+pub fn fmt_bytes(n: u64) -> String {
+    const UNITS: [&str; 6] = ["B", "KiB", "MiB", "GiB", "TiB", "PiB"];
+    let mut v = n as f64;
+    let mut u = 0;
+    while v >= 1024.0 && u + 1 < UNITS.len() {
+        v /= 1024.0;
+        u += 1;
+    }
+    if u == 0 {
+        format!("{n} B")
+    } else {
+        format!("{v:.3} {} ({n} bytes)", UNITS[u])
+    }
 }
 
 /// The library's result type.

@@ -1,15 +1,22 @@
 //! The whole pipeline behind one type: a compiled `Plan` (model file +
 //! weights -> topology -> network -> synaptic graph) that runs frames.
+//!
+//! Before anything large is allocated, [`memory_estimate`] turns a model's
+//! grids, channels and parameters, the engine, the time steps and the points
+//! per frame into an upper estimate of the bytes a run needs, and
+//! [`check_memory`] refuses a run above the limit (`--max-memory`, default
+//! the machine's physical memory) with both figures.
 
 use std::path::Path;
 
 use crate::data::points::Points;
 use crate::detect::decode::HeadDecoder;
 use crate::engine::{self, EngineKind, RunOptions, RunResult};
-use crate::error::Result;
+use crate::error::{Error, Result};
 use crate::graph::SynapticGraph;
 use crate::input::{self, VoxelFrame};
 use crate::model::network::Network;
+use crate::ledger::OpCounts;
 use crate::model::topology::Topology;
 use crate::model::weights::{self, TensorMap};
 use crate::neuron::Activation;
@@ -90,5 +97,104 @@ impl Plan {
     pub fn run_points(&self, points: &Points, opts: &FrameOptions, at: &str) -> Result<RunResult> {
         let inputs = self.inputs(points, opts, at)?;
         engine::run(&self.graph, &inputs, opts.engine, opts.run)
+    }
+}
+
+/// The default memory limit: the machine's physical memory (`MemTotal` in
+/// `/proc/meminfo`), or 16 GiB where that cannot be read.
+pub fn default_memory_limit() -> u64 {
+    std::fs::read_to_string("/proc/meminfo")
+        .ok()
+        .and_then(|t| {
+            t.lines()
+                .find_map(|l| l.strip_prefix("MemTotal:"))
+                .and_then(|v| v.trim().trim_end_matches("kB").trim().parse::<u64>().ok())
+        })
+        .map_or(16 << 30, |kib| kib.saturating_mul(1024))
+}
+
+/// What a memory estimate is made for.
+#[derive(Debug, Clone, Copy)]
+pub struct MemoryUse {
+    pub engine: EngineKind,
+    pub steps: usize,
+    /// Points of the largest frame (0 when not yet known).
+    pub points: usize,
+    /// Frames run at once, each with its own engine state.
+    pub workers: usize,
+}
+
+/// An upper estimate, in bytes, of what running `t` as `u` says takes:
+/// checkpoint tensors in up to four copies (file, tensor map, folded
+/// network, delivery layout) at 4 bytes a parameter; per worker the engine
+/// state of every layer (event: membrane, accumulator, stamp and tracking
+/// words, 8 bytes a neuron + 8 a site; dense: membrane, accumulator, output
+/// and the kept outputs of the step, 16 bytes a neuron + 2 a site); per step
+/// the ledger rows and the step's voxel input. Saturates instead of
+/// overflowing.
+pub fn memory_estimate(t: &Topology, u: &MemoryUse) -> u64 {
+    let params = t.parameter_count() as u64;
+    let weights = params.saturating_mul(16);
+    let mut state = 0u64;
+    let input_sites = t.geometry.grid.sites() as u64;
+    for (i, n) in t.nodes.iter().enumerate() {
+        let sites = n.out_grid.sites() as u64;
+        let neurons = sites.saturating_mul(n.out_channels as u64);
+        let (per_neuron, per_site) = match (u.engine, i) {
+            (EngineKind::Event, 0) => (0, 0),
+            (EngineKind::Dense, 0) => (4, 1),
+            (EngineKind::Event, _) => (8, 8),
+            (EngineKind::Dense, _) => (16, 2),
+        };
+        state = state
+            .saturating_add(neurons.saturating_mul(per_neuron))
+            .saturating_add(sites.saturating_mul(per_site));
+    }
+    let voxels = (u.points as u64).min(input_sites);
+    let per_step = (t.nodes.len() as u64 * std::mem::size_of::<OpCounts>() as u64)
+        .saturating_add(voxels.saturating_mul(4 + 4 * t.geometry.input_dim as u64));
+    weights
+        .saturating_add(state.saturating_mul(u.workers.max(1) as u64))
+        .saturating_add(per_step.saturating_mul(u.steps as u64))
+}
+
+/// The estimate of `t` run as `u`, or [`Error::TooLarge`] when it is above
+/// `limit` bytes.
+pub fn check_memory(t: &Topology, u: &MemoryUse, limit: u64) -> Result<u64> {
+    let need = memory_estimate(t, u);
+    if need > limit {
+        return Err(Error::TooLarge {
+            what: format!(
+                "model {} ({}, grid {}, T = {}, {} worker(s))",
+                t.name,
+                t.source,
+                t.geometry.grid,
+                u.steps,
+                u.workers.max(1)
+            ),
+            need,
+            limit,
+        });
+    }
+    Ok(need)
+}
+
+impl Plan {
+    /// [`Plan::load`] after checking the model's memory estimate against
+    /// `limit`, before the weights are read.
+    pub fn load_within(
+        model: &Path,
+        weights_path: &Path,
+        ann: bool,
+        u: &MemoryUse,
+        limit: u64,
+    ) -> Result<Self> {
+        let mut topology = Topology::from_file(model)?;
+        if ann {
+            topology = topology.with_activation(Activation::Relu);
+        }
+        check_memory(&topology, u, limit)?;
+        let map = weights::load(weights_path, &topology)?;
+        Self::from_tensors(topology, &map)
     }
 }

@@ -39,6 +39,7 @@ pub struct Args {
 
 /// A seeded synthetic radar frame (clear weather) at `density`.
 pub fn synthetic_frame(seed: u64, density: f64) -> anyhow::Result<(Points, usize)> {
+    super::validate::in_range("--density", density, f64::MIN_POSITIVE, 1.0)?;
     let cfg = SynthConfig {
         density,
         ..SynthConfig::with_seed(seed)
@@ -55,8 +56,15 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         (WIDE, "models/spikingrtnh-wide.toml")
     };
     let topo = Topology::from_toml(text, &format!("{name} (embedded)"))?;
+    let opts = a.frame.options(false, false)?;
+    a.frame.costs()?;
     let (points, objects) = synthetic_frame(a.seed, a.density)?;
-    let threads = a.frame.threads();
+    spikingrtnh::pipeline::check_memory(
+        &topo,
+        &a.frame.memory_use(&opts, points.len()),
+        super::run::memory_limit(a.frame.max_memory),
+    )?;
+    let threads = opts.run.threads;
     let t0 = Instant::now();
     let calib = input::step_inputs(&topo.geometry, &points, 1, None, "demo frame")?.remove(0);
     let mut map = init::random_tensors(&topo, a.seed);
@@ -70,7 +78,6 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         a.seed,
         t0.elapsed().as_secs_f64()
     );
-    let opts = a.frame.options(false, false);
     let (res, report) = super::run::run_and_report(&plan, &points, &a.frame, &opts, "demo frame")?;
     super::run::finish(&plan, &res, &report, a.report.as_deref(), None)
 }

@@ -30,9 +30,17 @@ pub struct Args {
 
 pub fn run(a: Args) -> anyhow::Result<()> {
     let topo = Topology::from_file(&a.model)?;
-    let threads = a
-        .threads
-        .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+    let threads = super::validate::threads("--threads", a.threads)?;
+    spikingrtnh::pipeline::check_memory(
+        &topo,
+        &spikingrtnh::pipeline::MemoryUse {
+            engine: spikingrtnh::engine::EngineKind::Event,
+            steps: 1,
+            points: 0,
+            workers: 1,
+        },
+        spikingrtnh::pipeline::default_memory_limit(),
+    )?;
     let points = match &a.points {
         Some(p) => read_points(p)?,
         None => crate::cli::demo::synthetic_frame(a.seed, a.density)?.0,

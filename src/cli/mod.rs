@@ -9,3 +9,4 @@ pub mod run;
 pub mod show;
 pub mod synth;
 pub mod train;
+pub mod validate;

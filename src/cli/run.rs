@@ -8,7 +8,7 @@ use anyhow::Context;
 use spikingrtnh::data::points::read_points;
 use spikingrtnh::engine::{EngineKind, RunOptions};
 use spikingrtnh::ledger::energy::CostTable;
-use spikingrtnh::pipeline::{FrameOptions, Plan};
+use spikingrtnh::pipeline::{FrameOptions, MemoryUse, Plan};
 use spikingrtnh::report::Report;
 
 /// The engine to use: the one asked for, else the event engine for a
@@ -48,13 +48,20 @@ pub struct FrameArgs {
     /// Energy cost table (TOML, `[energy]` in pJ per op); default: the paper's 45 nm model.
     #[arg(long)]
     pub costs: Option<PathBuf>,
+    /// Refuse a run whose memory estimate is above this (e.g. 8G, 512M);
+    /// default: the machine's physical memory.
+    #[arg(long, value_parser = super::validate::parse_bytes)]
+    pub max_memory: Option<u64>,
+}
+
+/// The `--max-memory` limit, or the default.
+pub fn memory_limit(v: Option<u64>) -> u64 {
+    v.unwrap_or_else(spikingrtnh::pipeline::default_memory_limit)
 }
 
 impl FrameArgs {
-    pub fn threads(&self) -> usize {
-        self.threads
-            .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
-            .max(1)
+    pub fn threads(&self) -> anyhow::Result<usize> {
+        super::validate::threads("--threads", self.threads)
     }
 
     /// The engine to use for a spiking (`ann = false`) or ReLU network.
@@ -62,15 +69,26 @@ impl FrameArgs {
         pick_engine(self.engine, ann)
     }
 
-    pub fn options(&self, record_spikes: bool, ann: bool) -> FrameOptions {
-        FrameOptions {
-            steps: self.steps,
-            ratio: self.ratio,
+    /// The validated options (steps, ratio, threads).
+    pub fn options(&self, record_spikes: bool, ann: bool) -> anyhow::Result<FrameOptions> {
+        Ok(FrameOptions {
+            steps: super::validate::steps("--steps", self.steps)?,
+            ratio: super::validate::ratio("--ratio", self.ratio)?,
             engine: self.engine(ann),
             run: RunOptions {
-                threads: self.threads(),
+                threads: self.threads()?,
                 record_spikes,
             },
+        })
+    }
+
+    /// What the memory estimate of a run of `points` points covers.
+    pub fn memory_use(&self, opts: &FrameOptions, points: usize) -> MemoryUse {
+        MemoryUse {
+            engine: opts.engine,
+            steps: opts.steps,
+            points,
+            workers: 1,
         }
     }
 
@@ -105,9 +123,17 @@ pub struct Args {
 }
 
 pub fn run(a: Args) -> anyhow::Result<()> {
-    let plan = Plan::load(&a.model, &a.weights, a.ann)?;
+    let opts = a.frame.options(a.dump_spikes.is_some(), a.ann)?;
+    // Costs first: a bad table fails before the frame is run.
+    a.frame.costs()?;
     let points = read_points(&a.points)?;
-    let opts = a.frame.options(a.dump_spikes.is_some(), a.ann);
+    let plan = Plan::load_within(
+        &a.model,
+        &a.weights,
+        a.ann,
+        &a.frame.memory_use(&opts, points.len()),
+        memory_limit(a.frame.max_memory),
+    )?;
     let (res, report) = run_and_report(
         &plan,
         &points,

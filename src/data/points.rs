@@ -82,10 +82,27 @@ impl Points {
     }
 }
 
+/// Reads a regular file whole (devices, FIFOs and directories are refused:
+/// `/dev/zero` would never end).
+pub fn read_regular(path: &Path) -> Result<Vec<u8>> {
+    let meta = std::fs::metadata(path).map_err(|e| Error::io(path, e))?;
+    if !meta.is_file() {
+        return Err(Error::format(
+            path,
+            "not a regular file (a device, FIFO or directory)",
+        ));
+    }
+    std::fs::read(path).map_err(|e| Error::io(path, e))
+}
+
 /// Reads a K-Radar points file (see the module docs for the accepted forms).
 pub fn read_points(path: &Path) -> Result<Points> {
-    let file = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
-    let npy = NpyFile::new(std::io::BufReader::new(file))
+    parse_points(&read_regular(path)?, path)
+}
+
+/// Parses the bytes of a points file; `path` names it in errors.
+pub fn parse_points(bytes: &[u8], path: &Path) -> Result<Points> {
+    let npy = NpyFile::new(bytes)
         .map_err(|e| Error::format(path, format!("not a readable .npy file: {e}")))?;
     let shape = npy.shape().to_vec();
     if shape.len() != 2 {
@@ -116,9 +133,7 @@ pub fn read_points(path: &Path) -> Result<Points> {
     };
     // The shape is checked against the file size first: the reader allocates
     // for the whole shape up front, and a corrupt header must not exhaust memory.
-    let file_len = std::fs::metadata(path)
-        .map_err(|e| Error::io(path, e))?
-        .len();
+    let file_len = bytes.len() as u64;
     let need = (n as u64)
         .checked_mul(cols as u64)
         .and_then(|v| v.checked_mul(width));

@@ -6,7 +6,8 @@
 //! `idle_neuron_pj`, `bias_add_pj`, `spike_out_pj`, and the memory reads
 //! `weight_read_pj` (one per MAC or AC: each reads one weight) and
 //! `membrane_access_pj` (one per computed neuron update). Unknown keys are
-//! errors.
+//! errors, and so is a price that is not a finite number >= 0 (the error
+//! names the file and the key).
 
 use std::path::Path;
 
@@ -61,8 +62,42 @@ impl CostTable {
     /// Reads a cost table file (`[energy]` table).
     pub fn from_file(path: &Path) -> Result<Self> {
         let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
-        let f: CostFile = toml::from_str(&text).map_err(|e| Error::format(path, e.to_string()))?;
+        Self::from_toml(&text, path)
+    }
+
+    /// Parses cost-table text; `path` names it in errors.
+    pub fn from_toml(text: &str, path: &Path) -> Result<Self> {
+        let f: CostFile = toml::from_str(text).map_err(|e| Error::format(path, e.to_string()))?;
+        f.energy.validate(path)?;
         Ok(f.energy)
+    }
+
+    /// Every price with its key, in file order.
+    pub fn entries(&self) -> [(&'static str, f64); 9] {
+        [
+            ("mac_pj", self.mac_pj),
+            ("ac_pj", self.ac_pj),
+            ("update_with_input_pj", self.update_with_input_pj),
+            ("update_without_input_pj", self.update_without_input_pj),
+            ("idle_neuron_pj", self.idle_neuron_pj),
+            ("bias_add_pj", self.bias_add_pj),
+            ("spike_out_pj", self.spike_out_pj),
+            ("weight_read_pj", self.weight_read_pj),
+            ("membrane_access_pj", self.membrane_access_pj),
+        ]
+    }
+
+    /// Refuses NaN, infinite and negative prices; `path` names the table.
+    pub fn validate(&self, path: &Path) -> Result<()> {
+        for (key, v) in self.entries() {
+            if !(v.is_finite() && v >= 0.0) {
+                return Err(Error::format(
+                    path,
+                    format!("[energy] {key} = {v}: a price must be a finite number >= 0 pJ"),
+                ));
+            }
+        }
+        Ok(())
     }
 
     /// Joules of a set of counts.

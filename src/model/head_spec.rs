@@ -1,6 +1,6 @@
 //! The `[head]` section of a model file: which readout layers hold the class,
 //! box and direction maps, the anchors of each class and the post-processing
-//! of AnchorHeadSingle (OpenPCDet conventions, see REFERENCE.md).
+//! of AnchorHeadSingle (OpenPCDet conventions, see docs/evaluation.md).
 //!
 //! Shape contract: the anchors of one BEV cell are ordered (class, rotation),
 //! so a cell holds `classes.len() * rotations` anchors; the class map has
@@ -29,6 +29,9 @@ pub struct AnchorClass {
     /// IoU below which an anchor is a negative.
     pub unmatched_threshold: f64,
 }
+
+/// Largest number of direction bins.
+pub const MAX_DIR_BINS: usize = 64;
 
 fn default_score_threshold() -> f64 {
     0.1
@@ -104,7 +107,7 @@ impl HeadSpec {
 
 impl HeadSpec {
     /// The `[head]` of the wide K-Radar config used by SpikingRTNH
-    /// (REFERENCE.md): readout layers `conv_cls`, `conv_box`, `conv_dir_cls`,
+    /// (the authors' config): readout layers `conv_cls`, `conv_box`, `conv_dir_cls`,
     /// Sedan [4.2, 2.1, 2.0] and Bus or Truck [9.5, 3.2, 3.7], rotations
     /// [0, 1.57], bottom height -1.08, OpenPCDet post-processing defaults.
     pub fn kradar_wide() -> Self {
@@ -190,18 +193,52 @@ impl HeadSpec {
                 );
             }
         }
-        if self.dir_bins == 0 {
-            return bad("dir_bins", "must be at least 1".to_string());
+        if self.dir_bins == 0 || self.dir_bins > MAX_DIR_BINS {
+            return bad(
+                "dir_bins",
+                format!("must be 1 to {MAX_DIR_BINS}, got {}", self.dir_bins),
+            );
         }
         for (key, v) in [
-            ("score_threshold", self.score_threshold),
-            ("nms_iou", self.nms_iou),
-            ("eval_score_threshold", self.eval_score_threshold),
             ("dir_offset", self.dir_offset),
             ("dir_limit_offset", self.dir_limit_offset),
         ] {
             if !v.is_finite() {
                 return bad(key, format!("{v} is not finite"));
+            }
+        }
+        // Scores are sigmoids and IoUs ratios: both live in [0, 1] (NaN fails).
+        for (key, v) in [
+            ("score_threshold", self.score_threshold),
+            ("nms_iou", self.nms_iou),
+            ("eval_score_threshold", self.eval_score_threshold),
+        ] {
+            if !(0.0..=1.0).contains(&v) {
+                return bad(key, format!("must be in [0, 1], got {v}"));
+            }
+        }
+        for c in &self.classes {
+            for (key, v) in [
+                ("class.matched_threshold", c.matched_threshold),
+                ("class.unmatched_threshold", c.unmatched_threshold),
+            ] {
+                if !(0.0..=1.0).contains(&v) {
+                    return bad(key, format!("`{}`: must be in [0, 1], got {v}", c.name));
+                }
+            }
+            if c.unmatched_threshold > c.matched_threshold {
+                return bad(
+                    "class.unmatched_threshold",
+                    format!(
+                        "`{}`: {} is above matched_threshold {}",
+                        c.name, c.unmatched_threshold, c.matched_threshold
+                    ),
+                );
+            }
+        }
+        for (key, v) in [("nms_pre", self.nms_pre), ("nms_post", self.nms_post)] {
+            if v == 0 {
+                return bad(key, "must be at least 1".to_string());
             }
         }
         Ok(())

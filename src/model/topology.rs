@@ -18,12 +18,23 @@ use crate::ops::{self, Grid, Kernel};
 /// Name of the input pseudo-layer (the voxel grid).
 pub const INPUT: &str = "voxels";
 
+/// Largest voxel count along one axis of the input grid.
+pub const MAX_AXIS: usize = 1 << 16;
+/// Largest site count of one layer's grid: spikes pack a site in 32 bits.
+pub const MAX_SITES: usize = u32::MAX as usize;
+/// Largest channel count of one layer.
+pub const MAX_CHANNELS: usize = 1 << 16;
+/// Largest kernel size, stride and padding along one axis.
+pub const MAX_KERNEL: usize = 64;
+
 #[derive(Debug, Clone, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
 struct GeometryFile {
-    roi_x: [f64; 2],
-    roi_y: [f64; 2],
-    roi_z: [f64; 2],
+    // Vectors, not `[f64; 2]`: the TOML reader would take the first two of
+    // three elements silently; `build` checks the length.
+    roi_x: Vec<f64>,
+    roi_y: Vec<f64>,
+    roi_z: Vec<f64>,
     voxel_size: f64,
     #[serde(default = "default_input_dim")]
     input_dim: usize,
@@ -239,19 +250,57 @@ fn err(source: &str, layer: &str, msg: impl Into<String>) -> Error {
 
 fn build(f: ModelFile, source: &str) -> Result<Topology> {
     let g = &f.geometry;
+    let geo_err = |key: &str, msg: String| Error::Model {
+        at: format!("{source}: [geometry] {key}"),
+        msg,
+    };
+    if !(g.voxel_size.is_finite() && g.voxel_size > 0.0) {
+        return Err(geo_err(
+            "voxel_size",
+            format!("must be a positive number, got {}", g.voxel_size),
+        ));
+    }
     let mut dims = [0usize; 3];
-    for (axis, (r, name)) in [(g.roi_z, "roi_z"), (g.roi_y, "roi_y"), (g.roi_x, "roi_x")]
+    let mut roi = [[0.0; 2]; 3];
+    for (axis, (r, name)) in [(&g.roi_z, "roi_z"), (&g.roi_y, "roi_y"), (&g.roi_x, "roi_x")]
         .into_iter()
         .enumerate()
     {
-        let range = r[1] - r[0];
-        if !(range.is_finite() && range > 0.0 && g.voxel_size > 0.0) {
-            return Err(Error::Model {
-                at: format!("{source}: [geometry] {name}"),
-                msg: "range must be finite, increasing, with a positive voxel_size".into(),
-            });
+        let &[lo, hi] = r.as_slice() else {
+            return Err(geo_err(
+                name,
+                format!("needs exactly 2 elements [min, max], got {}", r.len()),
+            ));
+        };
+        let range = hi - lo;
+        if !(lo.is_finite() && hi.is_finite() && range.is_finite() && range > 0.0) {
+            return Err(geo_err(
+                name,
+                format!("[{lo}, {hi}] must be finite and increasing"),
+            ));
         }
-        dims[axis] = (range / g.voxel_size).round() as usize;
+        let cells = (range / g.voxel_size).round();
+        if !(cells >= 1.0 && cells <= MAX_AXIS as f64) {
+            return Err(geo_err(
+                name,
+                format!(
+                    "range {range} at voxel_size {} gives {cells} voxels; 1 to {MAX_AXIS} are allowed",
+                    g.voxel_size
+                ),
+            ));
+        }
+        dims[axis] = cells as usize;
+        roi[2 - axis] = [lo, hi];
+    }
+    let sites = dims.iter().try_fold(1usize, |a, &d| a.checked_mul(d));
+    if sites.is_none_or(|s| s > MAX_SITES) {
+        return Err(geo_err(
+            "voxel_size",
+            format!(
+                "the grid {} x {} x {} has more than {MAX_SITES} voxels",
+                dims[0], dims[1], dims[2]
+            ),
+        ));
     }
     if !(g.input_dim == 4 || g.input_dim == 5) {
         return Err(Error::Model {
@@ -260,10 +309,32 @@ fn build(f: ModelFile, source: &str) -> Result<Topology> {
         });
     }
     let n = &f.neuron;
-    if !(n.decay.is_finite() && n.threshold.is_finite() && n.init_high.is_finite()) {
+    let neuron_err = |key: &str, msg: String| Error::Model {
+        at: format!("{source}: [neuron] {key}"),
+        msg,
+    };
+    if !(0.0..=1.0).contains(&n.decay) {
+        return Err(neuron_err(
+            "decay",
+            format!("must be in [0, 1], got {}", n.decay),
+        ));
+    }
+    if !(n.threshold.is_finite() && n.threshold > 0.0) {
+        return Err(neuron_err(
+            "threshold",
+            format!("must be a positive number, got {}", n.threshold),
+        ));
+    }
+    if !(n.init_high.is_finite() && n.init_high >= 0.0) {
+        return Err(neuron_err(
+            "init_high",
+            format!("must be a number >= 0, got {}", n.init_high),
+        ));
+    }
+    if !(f.bn_eps.is_finite() && f.bn_eps > 0.0) {
         return Err(Error::Model {
-            at: format!("{source}: [neuron]"),
-            msg: "decay, threshold and init_high must be finite".into(),
+            at: format!("{source}: bn_eps"),
+            msg: format!("must be a positive number, got {}", f.bn_eps),
         });
     }
     let lif = LifParams {
@@ -275,7 +346,7 @@ fn build(f: ModelFile, source: &str) -> Result<Topology> {
         init_seed: n.init_seed,
     };
     let geometry = Geometry {
-        roi: [g.roi_x, g.roi_y, g.roi_z],
+        roi,
         voxel_size: g.voxel_size,
         grid: Grid::new(dims[0], dims[1], dims[2]),
         input_dim: g.input_dim,
@@ -386,6 +457,26 @@ fn build(f: ModelFile, source: &str) -> Result<Topology> {
             .out_channels
             .filter(|&c| c > 0)
             .ok_or_else(|| err(source, &l.name, "needs a positive `out_channels`"))?;
+        if c_out > MAX_CHANNELS {
+            return Err(err(
+                source,
+                &l.name,
+                format!("out_channels {c_out} is above the limit of {MAX_CHANNELS}"),
+            ));
+        }
+        for (key, v) in [
+            ("kernel", l.kernel.unwrap_or(0)),
+            ("stride", l.stride),
+            ("padding", l.padding),
+        ] {
+            if v > MAX_KERNEL {
+                return Err(err(
+                    source,
+                    &l.name,
+                    format!("{key} {v} is above the limit of {MAX_KERNEL}"),
+                ));
+            }
+        }
         let k = l.kernel.unwrap_or(0);
         let two_d = matches!(l.op, OpName::ConvTranspose2d | OpName::Conv2d);
         if two_d && in_grid.z != 1 {
@@ -425,6 +516,13 @@ fn build(f: ModelFile, source: &str) -> Result<Topology> {
                 ),
             )
         })?;
+        if out_grid.sites() > MAX_SITES {
+            return Err(err(
+                source,
+                &l.name,
+                format!("its {out_grid} grid has more than {MAX_SITES} sites"),
+            ));
+        }
         let weight = l
             .weight
             .clone()
@@ -487,6 +585,13 @@ fn build(f: ModelFile, source: &str) -> Result<Topology> {
 fn validate_head(t: &Topology) -> Result<()> {
     let h = &t.head;
     let at = format!("{}: [head]", t.source);
+    h.validate().map_err(|e| match e {
+        Error::Model { at, msg } => Error::Model {
+            at: format!("{}: {at}", t.source),
+            msg,
+        },
+        e => e,
+    })?;
     if h.classes.is_empty() || h.classes.iter().any(|c| c.rotations.len() != h.rotations()) {
         return Err(Error::Model {
             at,

@@ -6,6 +6,12 @@
 //! BatchNorm vectors `(c_out)`, `num_batches_tracked` a scalar (optional).
 //! f32, f16, bf16 and f64 tensors load (converted to f32); integer tensors are
 //! accepted only for `num_batches_tracked`.
+//!
+//! Reads are bounded: a checkpoint must be a regular file whose size is what
+//! its header says (8-byte length + JSON header + the end of the last
+//! tensor), and no larger than the model's tensors can take in f64; devices
+//! (`/dev/zero`), truncated files and oversized files are refused before
+//! their data is read.
 
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -88,7 +94,11 @@ pub fn expected_tensors(t: &Topology) -> Vec<Expected> {
 /// Reads a safetensors file and checks it against the model: a missing,
 /// extra or mis-shaped tensor is an error naming it.
 pub fn load(path: &Path, t: &Topology) -> Result<TensorMap> {
-    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    let expected_bytes: u64 = expected_tensors(t)
+        .iter()
+        .map(|e| e.shape.iter().product::<usize>().max(1) as u64 * 8)
+        .sum();
+    let bytes = read_bounded(path, expected_bytes)?;
     let st = SafeTensors::deserialize(&bytes)
         .map_err(|e| Error::format(path, format!("not a safetensors file: {e}")))?;
     let mut map = TensorMap::new();
@@ -153,6 +163,78 @@ pub fn load(path: &Path, t: &Topology) -> Result<TensorMap> {
         }
     }
     Ok(map)
+}
+
+/// safetensors' own limit on the JSON header.
+pub const MAX_HEADER: u64 = 100_000_000;
+
+/// Reads a safetensors file whose tensor data may take at most `max_data`
+/// bytes, checking its size against its header before reading the data.
+pub fn read_bounded(path: &Path, max_data: u64) -> Result<Vec<u8>> {
+    use std::io::Read;
+    let bad = |msg: String| Error::format(path, msg);
+    let mut f = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
+    let meta = f.metadata().map_err(|e| Error::io(path, e))?;
+    if !meta.is_file() {
+        return Err(bad(
+            "not a regular file (a device, FIFO or directory); a checkpoint must be a file".into(),
+        ));
+    }
+    let size = meta.len();
+    if size < 8 {
+        return Err(bad(format!(
+            "not a safetensors file: {size} bytes, shorter than its 8-byte header length"
+        )));
+    }
+    let mut len = [0u8; 8];
+    f.read_exact(&mut len).map_err(|e| Error::io(path, e))?;
+    let n = u64::from_le_bytes(len);
+    if n > MAX_HEADER || n > size - 8 {
+        return Err(bad(format!(
+            "not a safetensors file: its header claims {n} bytes but the file has {size}"
+        )));
+    }
+    let mut header = vec![0u8; n as usize];
+    f.read_exact(&mut header).map_err(|e| Error::io(path, e))?;
+    let json: serde_json::Value = serde_json::from_slice(&header)
+        .map_err(|e| bad(format!("not a safetensors file: header is not JSON: {e}")))?;
+    let obj = json
+        .as_object()
+        .ok_or_else(|| bad("not a safetensors file: header is not a JSON object".into()))?;
+    let mut end = 0u64;
+    for (name, v) in obj {
+        if name == "__metadata__" {
+            continue;
+        }
+        let off = v
+            .get("data_offsets")
+            .and_then(|o| o.as_array())
+            .filter(|o| o.len() == 2)
+            .and_then(|o| Some((o[0].as_u64()?, o[1].as_u64()?)))
+            .ok_or_else(|| bad(format!("tensor `{name}` has no valid data_offsets")))?;
+        end = end.max(off.1);
+    }
+    let data = size - 8 - n;
+    if data != end {
+        return Err(bad(format!(
+            "its header places tensor data up to byte {end} after the header, but the file holds {data} (truncated or padded)"
+        )));
+    }
+    if data > max_data {
+        return Err(bad(format!(
+            "holds {data} bytes of tensor data; the model's tensors take at most {max_data}"
+        )));
+    }
+    let mut bytes = Vec::with_capacity(size as usize);
+    bytes.extend_from_slice(&len);
+    bytes.extend_from_slice(&header);
+    f.take(data)
+        .read_to_end(&mut bytes)
+        .map_err(|e| Error::io(path, e))?;
+    if bytes.len() as u64 != size {
+        return Err(bad("the file changed size while it was read".into()));
+    }
+    Ok(bytes)
 }
 
 fn to_f32(dtype: Dtype, raw: &[u8]) -> Option<Vec<f32>> {

@@ -18,12 +18,6 @@ fn fixture(name: &str) -> PathBuf {
         .join(name)
 }
 
-fn shared(name: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("../shared/kradar")
-        .join(name)
-}
-
 fn close(a: f64, b: f64) -> bool {
     (a - b).abs() < 1e-9
 }
@@ -86,12 +80,6 @@ fn real_example_new_header_fixture() {
 #[test]
 fn real_example_old_header_fixture() {
     check_old_header_example(&fixture("label_example_v1_0_old_header.txt"));
-}
-
-#[test]
-fn real_examples_in_shared() {
-    check_new_header_example(&shared("label_example_v1_0.txt"));
-    check_old_header_example(&shared("label_example_v1_0_old_header.txt"));
 }
 
 const HDR: &str = "* idx(tesseract_os2-64_cam-front_os1-128_cam-lrr)=00012_00010_00030_00010_00029, timestamp=1.5";
