@@ -41,10 +41,15 @@ pub enum Error {
     /// Another process holds the lock of an output.
     #[error("{}: another process is writing this output (lock {} is held)", path.display(), lock.display())]
     Locked { path: PathBuf, lock: PathBuf },
-    /// An output directory holds results made with other inputs or settings.
-    /// `differs` names each differing key with the stored and the new value.
-    #[error("{}: holds results made with other inputs ({}); use another output directory or delete it", path.display(), differs.join("; "))]
-    Mismatch { path: PathBuf, differs: Vec<String> },
+    /// Stored results (or a stored pair of files) do not match the inputs
+    /// they must go with. `differs` names each differing key with the stored
+    /// and the new value; `hint` says what to do.
+    #[error("{}: made with other inputs ({}); {hint}", path.display(), differs.join("; "))]
+    Mismatch {
+        path: PathBuf,
+        differs: Vec<String>,
+        hint: String,
+    },
     /// A run would need more memory than allowed; nothing was allocated.
     #[error("{what}: needs about {} but the limit is {} (raise it with --max-memory)", crate::error::fmt_bytes(*need), crate::error::fmt_bytes(*limit))]
     TooLarge { what: String, need: u64, limit: u64 },

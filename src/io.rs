@@ -211,6 +211,33 @@ pub fn remove_stale_temps_of(file: &Path) -> Result<usize> {
     Ok(n)
 }
 
+/// Reads a regular file whole. Devices, FIFOs and directories are refused
+/// (`/dev/zero` would never end), naming the file.
+pub fn read_regular(path: &Path) -> Result<Vec<u8>> {
+    let meta = std::fs::metadata(path).map_err(|e| Error::io(path, e))?;
+    if let Some(kind) = non_regular_kind(&meta) {
+        return Err(Error::format(
+            path,
+            format!("is {kind}, not a regular file; give a file"),
+        ));
+    }
+    std::fs::read(path).map_err(|e| Error::io(path, e))
+}
+
+/// [`read_regular`] as UTF-8 text.
+pub fn read_text(path: &Path) -> Result<String> {
+    String::from_utf8(read_regular(path)?)
+        .map_err(|e| Error::format(path, format!("not UTF-8 text: {e}")))
+}
+
+/// The SHA-256 of `bytes`, as 64 lowercase hex digits: the content key of
+/// inputs whose results are reused.
+pub fn sha256_hex(bytes: &[u8]) -> String {
+    use sha2::Digest;
+    let d = sha2::Sha256::digest(bytes);
+    d.iter().map(|b| format!("{b:02x}")).collect()
+}
+
 /// An exclusive lock on an output (a directory or a file), held until drop
 /// or process exit.
 #[derive(Debug)]

@@ -179,7 +179,40 @@ pub fn check_memory(t: &Topology, u: &MemoryUse, limit: u64) -> Result<u64> {
     Ok(need)
 }
 
+/// Content keys (SHA-256) of the files a plan was built from.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct InputDigests {
+    pub model_sha256: String,
+    pub weights_sha256: String,
+}
+
 impl Plan {
+    /// [`Plan::load_within`], also returning the SHA-256 of the exact bytes
+    /// of the model file and checkpoint that were used.
+    pub fn load_hashed(
+        model: &Path,
+        weights_path: &Path,
+        ann: bool,
+        u: &MemoryUse,
+        limit: u64,
+    ) -> Result<(Self, InputDigests)> {
+        let bytes = crate::io::read_regular(model)?;
+        let text = std::str::from_utf8(&bytes)
+            .map_err(|_| Error::format(model, "a model file must be UTF-8 text"))?;
+        let mut topology = Topology::from_toml(text, &model.display().to_string())?;
+        if ann {
+            topology = topology.with_activation(Activation::Relu);
+        }
+        check_memory(&topology, u, limit)?;
+        let wbytes = weights::read_bounded(weights_path, weights::max_checkpoint_data(&topology))?;
+        let map = weights::load_from_bytes(&wbytes, weights_path, &topology)?;
+        let digests = InputDigests {
+            model_sha256: crate::io::sha256_hex(&bytes),
+            weights_sha256: crate::io::sha256_hex(&wbytes),
+        };
+        Ok((Self::from_tensors(topology, &map)?, digests))
+    }
+
     /// [`Plan::load`] after checking the model's memory estimate against
     /// `limit`, before the weights are read.
     pub fn load_within(

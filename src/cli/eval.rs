@@ -20,7 +20,7 @@ use spikingrtnh::eval::runner::{
 };
 use spikingrtnh::eval::split::{ground_truth, read_split_predictions};
 use spikingrtnh::eval::{evaluate, EvalConfig, IouConvention, Matching, RecallPoints};
-use spikingrtnh::pipeline::{FrameOptions, Plan};
+use spikingrtnh::pipeline::{FrameOptions, MemoryUse, Plan};
 
 #[derive(clap::ValueEnum, Clone, Copy, Debug)]
 pub enum RecallArg {
@@ -103,6 +103,10 @@ pub struct Args {
     /// Mode B: energy cost table (TOML `[energy]`); default 45 nm MAC/AC.
     #[arg(long)]
     pub costs: Option<PathBuf>,
+    /// Mode B: refuse a run whose memory estimate is above this (e.g. 8G);
+    /// default: the machine's physical memory.
+    #[arg(long, value_parser = super::validate::parse_bytes)]
+    pub max_memory: Option<u64>,
 }
 
 fn eval_config(a: &Args) -> EvalConfig {
@@ -132,8 +136,13 @@ fn layout(a: &Args) -> Layout {
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
+    if let Some(m) = args.min_score {
+        super::validate::in_range("--min-score", m, f64::MIN, f64::MAX)?;
+    }
     let cfg = eval_config(&args);
     let layout = layout(&args);
+    // Mode B's lock on `--out`, held until eval.json is written.
+    let mut _lock = None;
     let report = if let Some(pdir) = &args.predictions {
         // Mode A: ground truth filtered by the wide ROI and azimuth.
         let frames = load_split(&layout, &args.split, &Roi::WIDE).with_context(|| {
@@ -146,7 +155,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             energy: None,
         }
     } else if let (Some(model), Some(weights)) = (&args.model, &args.weights) {
-        run_model(&args, &cfg, &layout, model, weights)?
+        let (report, lock) = run_model(&args, &cfg, &layout, model, weights)?;
+        _lock = Some(lock);
+        report
     } else {
         bail!("give either --predictions PDIR (mode A) or --model M --weights W (mode B)");
     };
@@ -168,14 +179,27 @@ fn run_model(
     layout: &Layout,
     model: &std::path::Path,
     weights: &std::path::Path,
-) -> anyhow::Result<EvalReport> {
-    if args.steps == 0 {
-        bail!("--steps must be at least 1");
-    }
+) -> anyhow::Result<(EvalReport, spikingrtnh::io::OutputLock)> {
+    let steps = super::validate::steps("--steps", args.steps)?;
+    let ratio = super::validate::ratio("--ratio", args.ratio)?;
     let Some(out_dir) = args.out.clone() else {
         bail!("mode B needs --out ODIR for its per-frame predictions");
     };
-    let plan = Plan::load(model, weights, args.ann)?;
+    let jobs = super::validate::threads("--jobs", args.jobs)?;
+    let costs = super::run::load_costs(args.costs.as_deref())?;
+    let engine_kind = super::run::pick_engine(args.engine, args.ann);
+    let (plan, digests) = Plan::load_hashed(
+        model,
+        weights,
+        args.ann,
+        &MemoryUse {
+            engine: engine_kind,
+            steps,
+            points: 0,
+            workers: jobs,
+        },
+        super::run::memory_limit(args.max_memory),
+    )?;
     let g = &plan.topology.geometry;
     let roi = Roi {
         x: g.roi[0],
@@ -184,20 +208,14 @@ fn run_model(
         voxel: g.voxel_size,
     };
     let decoder = plan.decoder()?;
-    let engine_kind = super::run::pick_engine(args.engine, args.ann);
     let frames = load_split(layout, &args.split, &roi)
         .with_context(|| format!("reading split `{}` of {}", args.split, args.data.display()))?;
-    let jobs = args
-        .jobs
-        .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
-        .max(1);
-    let costs = super::run::load_costs(args.costs.as_deref())?;
     let runner = SplitRunner {
         plan: &plan,
         decoder: &decoder,
         opts: FrameOptions {
-            steps: args.steps,
-            ratio: args.ratio,
+            steps,
+            ratio,
             engine: engine_kind,
             run: RunOptions {
                 // Parallelism is over frames; one engine thread per frame.
@@ -212,15 +230,19 @@ fn run_model(
         costs,
         settings: RunSettings {
             model: model.display().to_string(),
+            model_sha256: digests.model_sha256,
             weights: weights.display().to_string(),
-            steps: args.steps,
-            ratio: args.ratio,
+            weights_sha256: digests.weights_sha256,
+            steps,
+            ratio,
             engine: engine_name(engine_kind).to_string(),
             ann: args.ann,
         },
         out_dir,
         jobs,
     };
+    // Held until the report is written: a second eval into `--out` refuses.
+    let lock = runner.open()?;
     let bar = ProgressBar::new(frames.len() as u64);
     if let Ok(style) = ProgressStyle::with_template(
         "{bar:40} {pos}/{len} frames {elapsed_precise} eta {eta} {msg}",
@@ -238,8 +260,11 @@ fn run_model(
     bar.finish();
     let gt = ground_truth(&frames);
     let dt: Vec<_> = results.iter().map(|r| r.eval_detections()).collect();
-    Ok(EvalReport {
-        table: evaluate(&gt, &dt, cfg)?,
-        energy: Some(energy_summary(&results)),
-    })
+    Ok((
+        EvalReport {
+            table: evaluate(&gt, &dt, cfg)?,
+            energy: Some(energy_summary(&results)),
+        },
+        lock,
+    ))
 }

@@ -10,7 +10,8 @@ use spikingrtnh::data::writer::{write_dataset, DatasetOptions};
 /// Arguments of `spikingrtnh synth`.
 #[derive(clap::Args, Debug)]
 pub struct Args {
-    /// Output directory (created if missing; finished frames are kept).
+    /// Output directory (created if missing; finished frames of the same
+    /// settings are kept, other settings are refused).
     #[arg(long)]
     pub out: PathBuf,
     /// Number of frames.
@@ -53,9 +54,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         doppler: args.doppler,
         ..Default::default()
     };
-    let threads = args
-        .threads
-        .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+    let threads = super::validate::threads("--threads", args.threads)?;
     let opts = DatasetOptions {
         out: args.out.clone(),
         frames: args.frames,

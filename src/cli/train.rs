@@ -89,10 +89,24 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     if args.epochs == 0 {
         bail!("--epochs must be at least 1");
     }
-    let threads = args
-        .threads
-        .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
-        .max(1);
+    if args.batch == 0 {
+        bail!("--batch must be at least 1");
+    }
+    use super::validate::{non_negative, positive};
+    positive("--lr", args.lr)?;
+    non_negative("--weight-decay", args.weight_decay)?;
+    positive("--sharpness", f64::from(args.sharpness))?;
+    let threads = super::validate::threads("--threads", args.threads)?;
+    // One trainer per checkpoint: a second process refuses. Under the lock,
+    // temp files of a killed run are stale.
+    let _lock = spikingrtnh::io::OutputLock::file(&args.out)?;
+    for p in [
+        args.out.clone(),
+        state::sidecar_path(&args.out),
+        loss_log_path(&args.out),
+    ] {
+        spikingrtnh::io::remove_stale_temps_of(&p)?;
+    }
     let cfg = TrainConfig {
         epochs: args.epochs,
         batch: args.batch,

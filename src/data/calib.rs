@@ -95,7 +95,7 @@ pub fn parse_calib(text: &str, path: &Path) -> Result<Calib> {
 
 /// Reads a calibration file.
 pub fn read_calib(path: &Path) -> Result<Calib> {
-    let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+    let text = crate::io::read_text(path)?;
     parse_calib(&text, path)
 }
 

@@ -178,13 +178,19 @@ pub fn parse_header(line: &str, path: &Path, lineno: usize) -> Result<LabelHeade
         let mut timestamp = None;
         for p in parts {
             if let Some(v) = p.strip_prefix("timestamp=") {
-                timestamp = Some(v.trim().parse::<f64>().map_err(|_| {
-                    line_err(
-                        path,
-                        lineno,
-                        format!("header timestamp `{v}` is not a number"),
-                    )
-                })?);
+                timestamp = Some(
+                    v.trim()
+                        .parse::<f64>()
+                        .ok()
+                        .filter(|t| t.is_finite())
+                        .ok_or_else(|| {
+                            line_err(
+                                path,
+                                lineno,
+                                format!("header timestamp `{v}` is not a finite number"),
+                            )
+                        })?,
+                );
             }
         }
         return Ok(LabelHeader {
@@ -221,9 +227,9 @@ pub fn parse_header(line: &str, path: &Path, lineno: usize) -> Result<LabelHeade
                 }
                 "lidar idx" | "camera idx" => others.push(v.to_string()),
                 "time" => {
-                    timestamp = Some(v.parse::<f64>().map_err(|_| {
-                        line_err(path, lineno, format!("header time `{v}` is not a number"))
-                    })?)
+                    timestamp = Some(v.parse::<f64>().ok().filter(|t| t.is_finite()).ok_or_else(
+                        || line_err(path, lineno, format!("header time `{v}` is not a finite number")),
+                    )?)
                 }
                 _ => {}
             }
@@ -337,6 +343,14 @@ pub fn parse_object(
                 format!("{name} is negative ({})", v[k]),
             ));
         }
+        // The box uses full extents: the doubled value must stay finite.
+        if !(2.0 * v[k]).is_finite() {
+            return Err(line_err(
+                path,
+                lineno,
+                format!("{name} = {} is too large (twice it is not finite)", v[k]),
+            ));
+        }
     }
     Ok(LabelObject {
         class: ObjClass::from_kradar_name(&class_name),
@@ -398,7 +412,7 @@ pub fn parse_labels(text: &str, path: &Path, version: Option<LabelVersion>) -> R
 
 /// Reads and parses a label file (see [`parse_labels`]).
 pub fn read_labels(path: &Path, version: Option<LabelVersion>) -> Result<LabelFile> {
-    let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+    let text = crate::io::read_text(path)?;
     parse_labels(&text, path, version)
 }
 

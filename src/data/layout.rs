@@ -90,9 +90,11 @@ impl Layout {
 }
 
 /// Parses a split file's text: `seq,name` per line, blank lines ignored. A
-/// name without `.txt` gets it appended.
+/// name without `.txt` gets it appended. A frame listed twice is an error
+/// naming both lines (it would be scored twice).
 pub fn parse_split(text: &str, path: &Path) -> Result<Vec<SplitEntry>> {
     let mut out = Vec::new();
+    let mut seen: std::collections::HashMap<(String, String), usize> = Default::default();
     for (i, line) in text.lines().enumerate() {
         let t = line.trim();
         if t.is_empty() {
@@ -118,6 +120,11 @@ pub fn parse_split(text: &str, path: &Path) -> Result<Vec<SplitEntry>> {
         } else {
             format!("{name}.txt")
         };
+        if let Some(first) = seen.insert((seq.to_string(), name.clone()), i + 1) {
+            return Err(bad(format!(
+                "frame `{seq},{name}` is listed again (first on line {first})"
+            )));
+        }
         out.push(SplitEntry {
             seq: seq.to_string(),
             name,
@@ -128,7 +135,7 @@ pub fn parse_split(text: &str, path: &Path) -> Result<Vec<SplitEntry>> {
 
 /// Reads a split file.
 pub fn read_split(path: &Path) -> Result<Vec<SplitEntry>> {
-    let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+    let text = crate::io::read_text(path)?;
     parse_split(&text, path)
 }
 

@@ -82,22 +82,9 @@ impl Points {
     }
 }
 
-/// Reads a regular file whole (devices, FIFOs and directories are refused:
-/// `/dev/zero` would never end).
-pub fn read_regular(path: &Path) -> Result<Vec<u8>> {
-    let meta = std::fs::metadata(path).map_err(|e| Error::io(path, e))?;
-    if !meta.is_file() {
-        return Err(Error::format(
-            path,
-            "not a regular file (a device, FIFO or directory)",
-        ));
-    }
-    std::fs::read(path).map_err(|e| Error::io(path, e))
-}
-
 /// Reads a K-Radar points file (see the module docs for the accepted forms).
 pub fn read_points(path: &Path) -> Result<Points> {
-    parse_points(&read_regular(path)?, path)
+    parse_points(&crate::io::read_regular(path)?, path)
 }
 
 /// Parses the bytes of a points file; `path` names it in errors.

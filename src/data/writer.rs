@@ -10,10 +10,20 @@
 //! and label files both exist is not generated again, so an interrupted run
 //! resumes where it stopped. Frame `i` is in the test split when
 //! `floor((i + 1) f) > floor(i f)` for test fraction `f`.
+//!
+//! Reuse is keyed by content: `{out}/synth.json` ([`SynthManifest`]) records
+//! every setting that changes a frame (seed, density, weather, Doppler, test
+//! fraction, frames per sequence, and a SHA-256 of the simulator's remaining
+//! configuration). A run into a directory whose manifest differs, or that
+//! holds frames but no manifest, is refused with [`Error::Mismatch`] naming
+//! what differs; `--frames` may change (frames are independent of it). The
+//! directory is locked for the run and temp files of killed runs removed.
 
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Mutex;
+
+use serde::{Deserialize, Serialize};
 
 use crate::data::calib::{write_calib, Calib};
 use crate::data::labels::{write_labels_v2_0, LabelHeader};
@@ -22,6 +32,108 @@ use crate::data::points::write_points;
 use crate::data::synth::{generate_frame, in_box_fraction, SynthConfig};
 use crate::data::weather::Weather;
 use crate::error::{Error, Result};
+use crate::io::OutputLock;
+
+/// Most frames one data set may hold.
+pub const MAX_FRAMES: u64 = 10_000_000;
+/// Most frames per sequence: radar indices have 5 digits.
+pub const MAX_FRAMES_PER_SEQ: u64 = 99_999;
+
+/// `{out}/synth.json`: the settings a data set's frames were made with.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SynthManifest {
+    pub seed: u64,
+    pub density: f64,
+    pub weather: String,
+    pub doppler: bool,
+    pub test_fraction: f64,
+    pub frames_per_seq: u64,
+    /// SHA-256 of the radar, scene and ROI configuration.
+    pub generator_sha256: String,
+}
+
+impl SynthManifest {
+    /// The manifest of a run.
+    pub fn of(cfg: &SynthConfig, opts: &DatasetOptions) -> Self {
+        let gen = format!("{:?} {:?} {:?}", cfg.radar, cfg.scene, cfg.roi);
+        SynthManifest {
+            seed: cfg.seed,
+            density: cfg.density,
+            weather: format!("{:?}", cfg.weather),
+            doppler: cfg.doppler,
+            test_fraction: opts.test_fraction,
+            frames_per_seq: opts.frames_per_seq,
+            generator_sha256: crate::io::sha256_hex(gen.as_bytes()),
+        }
+    }
+
+    /// Keys that differ from `stored`, as `key: stored -> now`.
+    pub fn differences(&self, stored: &SynthManifest) -> Vec<String> {
+        let mut d = Vec::new();
+        let mut cmp = |k: &str, a: String, b: String| {
+            if a != b {
+                d.push(format!("{k}: {a} -> {b}"));
+            }
+        };
+        cmp("seed", stored.seed.to_string(), self.seed.to_string());
+        cmp("density", stored.density.to_string(), self.density.to_string());
+        cmp("weather", stored.weather.clone(), self.weather.clone());
+        cmp("doppler", stored.doppler.to_string(), self.doppler.to_string());
+        cmp(
+            "test_fraction",
+            stored.test_fraction.to_string(),
+            self.test_fraction.to_string(),
+        );
+        cmp(
+            "frames_per_seq",
+            stored.frames_per_seq.to_string(),
+            self.frames_per_seq.to_string(),
+        );
+        cmp(
+            "generator_sha256",
+            stored.generator_sha256.clone(),
+            self.generator_sha256.clone(),
+        );
+        d
+    }
+}
+
+/// Checks `{out}/synth.json` against `now`, writing it for a new directory.
+fn check_manifest(out: &Path, now: &SynthManifest) -> Result<()> {
+    let p = out.join("synth.json");
+    match std::fs::read_to_string(&p) {
+        Ok(text) => {
+            let stored: SynthManifest = serde_json::from_str(&text).map_err(|e| {
+                Error::format(&p, format!("not a synth manifest ({e}); delete the directory to start over"))
+            })?;
+            let differs = now.differences(&stored);
+            if !differs.is_empty() {
+                return Err(Error::Mismatch {
+                    path: out.to_path_buf(),
+                    differs,
+                    hint: "use another --out or delete it".into(),
+                });
+            }
+            Ok(())
+        }
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+            let layout = Layout::synth(out);
+            if layout.sparse_dir.exists() || layout.split_path("train").exists() {
+                return Err(Error::Mismatch {
+                    path: out.to_path_buf(),
+                    differs: vec![
+                        "it holds frames but no synth.json, so their settings are unknown".into(),
+                    ],
+                    hint: "use another --out or delete it".into(),
+                });
+            }
+            let json = serde_json::to_vec_pretty(now)
+                .map_err(|e| Error::format(&p, e.to_string()))?;
+            crate::io::write_atomic(&p, &json)
+        }
+        Err(e) => Err(Error::io(&p, e)),
+    }
+}
 
 /// The radar-LiDAR offset written for every synthetic sequence (close to the
 /// real K-Radar calibration): radar = LiDAR + (dx, dy), z + 0.7.
@@ -145,12 +257,27 @@ pub fn write_dataset(
     cfg.validate()?;
     if !(0.0..=1.0).contains(&opts.test_fraction) {
         return Err(Error::Config(format!(
-            "test fraction must be in [0, 1], got {}",
+            "--test-fraction must be in [0, 1], got {}",
             opts.test_fraction
         )));
     }
+    if !(1..=MAX_FRAMES).contains(&opts.frames) {
+        return Err(Error::Config(format!(
+            "--frames {}: must be 1 to {MAX_FRAMES}",
+            opts.frames
+        )));
+    }
+    if !(1..=MAX_FRAMES_PER_SEQ).contains(&opts.frames_per_seq) {
+        return Err(Error::Config(format!(
+            "--frames-per-seq {}: must be 1 to {MAX_FRAMES_PER_SEQ}",
+            opts.frames_per_seq
+        )));
+    }
+    let _lock = OutputLock::dir(&opts.out)?;
+    crate::io::remove_stale_temps(&opts.out)?;
+    check_manifest(&opts.out, &SynthManifest::of(cfg, opts))?;
     let layout = Layout::synth(&opts.out);
-    let fps = opts.frames_per_seq.max(1);
+    let fps = opts.frames_per_seq;
     // Calibration files first (small; rewritten only when missing).
     let n_seq = opts.frames.div_ceil(fps);
     for s in 1..=n_seq {

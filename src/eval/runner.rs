@@ -7,9 +7,19 @@
 //! score > the head's `eval_score_threshold`, the dummy row if none) and then
 //! `{out}/pred/{seq}/{stem}.json` (a `FrameResult`: every post-NMS
 //! detection, the op counts and joules). The JSON is written last, so its
-//! presence marks a finished frame; a rerun with the same settings reuses
-//! it. Frames run in parallel (`jobs` workers, one engine thread each) and
-//! the results, kept in split order, are identical to a serial run.
+//! presence marks a finished frame. Frames run in parallel (`jobs` workers,
+//! one engine thread each) and the results, kept in split order, are
+//! identical to a serial run.
+//!
+//! Reuse is keyed by content: `{out}/run.json` records the [`RunSettings`]
+//! (SHA-256 of the model file and of the checkpoint, T, r, engine, ANN) of
+//! the directory's results. [`SplitRunner::open`] locks `{out}` (a second
+//! process refuses), deletes temp files a killed run left, and refuses a
+//! rerun whose settings differ from `run.json`, naming every differing key.
+//! A stored frame is reused only when its settings and the SHA-256 of its
+//! points file match; its prediction rows are rewritten from its JSON, so
+//! rows and JSON always agree. Energy is not part of the key: joules are
+//! priced from the stored op counts under the current cost table.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -19,25 +29,68 @@ use std::sync::Mutex;
 use serde::{Deserialize, Serialize};
 
 use crate::data::layout::FrameRef;
-use crate::data::points::read_points;
 use crate::detect::{above_score, Detection, HeadDecoder};
 use crate::engine::EngineKind;
 use crate::error::{Error, Result};
+use crate::io::OutputLock;
+use crate::ledger::{OpCounts, OpKind};
 use crate::eval::kitti_rows::write_predictions;
 use crate::eval::report::{write_json, EnergySummary};
 use crate::ledger::energy::CostTable;
 use crate::pipeline::{FrameOptions, Plan};
 
 /// The settings a stored frame result was made with; a resumed run reuses a
-/// frame only when they match.
+/// frame only when they match. The paths are kept for the reader; the
+/// content keys are what is compared.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct RunSettings {
     pub model: String,
+    pub model_sha256: String,
     pub weights: String,
+    pub weights_sha256: String,
     pub steps: usize,
     pub ratio: Option<f64>,
     pub engine: String,
     pub ann: bool,
+}
+
+impl RunSettings {
+    /// Every result-changing key whose value differs from `stored`, as
+    /// `key: stored -> now`.
+    pub fn differences(&self, stored: &RunSettings) -> Vec<String> {
+        let mut d = Vec::new();
+        let mut cmp = |key: &str, a: String, b: String| {
+            if a != b {
+                d.push(format!("{key}: {a} -> {b}"));
+            }
+        };
+        let short = |h: &str, p: &str| format!("{} ({p})", &h[..h.len().min(12)]);
+        cmp(
+            "model_sha256",
+            short(&stored.model_sha256, &stored.model),
+            short(&self.model_sha256, &self.model),
+        );
+        cmp(
+            "weights_sha256",
+            short(&stored.weights_sha256, &stored.weights),
+            short(&self.weights_sha256, &self.weights),
+        );
+        cmp("steps", stored.steps.to_string(), self.steps.to_string());
+        cmp(
+            "ratio",
+            format!("{:?}", stored.ratio),
+            format!("{:?}", self.ratio),
+        );
+        cmp("engine", stored.engine.clone(), self.engine.clone());
+        cmp("ann", stored.ann.to_string(), self.ann.to_string());
+        d
+    }
+}
+
+/// `{out}/run.json`: the settings every result in the directory was made with.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RunManifest {
+    pub settings: RunSettings,
 }
 
 /// One frame's stored result.
@@ -46,13 +99,17 @@ pub struct FrameResult {
     pub seq: String,
     pub name: String,
     pub settings: RunSettings,
+    /// SHA-256 of the points file the frame was run on.
+    #[serde(default)]
+    pub points_sha256: String,
     /// Every detection after NMS, by descending score.
     pub detections: Vec<Detection>,
     /// The threshold the evaluation applies (`score > threshold`).
     pub eval_score_threshold: f64,
     /// Op counts of the run, summed over layers and steps, by op key.
     pub ops: BTreeMap<String, u64>,
-    /// Joules of those ops under the cost table.
+    /// Joules of those ops under the cost table of the run that reported
+    /// it (a reused frame is priced again from `ops`).
     pub joules: f64,
     /// The conventional estimate of the same run (rate x dense ops).
     pub estimate: FrameEstimate,
@@ -72,6 +129,25 @@ impl FrameResult {
     /// The detections the evaluation scores.
     pub fn eval_detections(&self) -> Vec<Detection> {
         above_score(&self.detections, self.eval_score_threshold)
+    }
+
+    /// The stored op counts as `OpCounts` (unknown keys are ignored).
+    pub fn counts(&self) -> OpCounts {
+        let mut c = OpCounts::default();
+        for k in OpKind::ALL {
+            if let Some(&v) = self.ops.get(k.key()) {
+                c.add(k, v);
+            }
+        }
+        c
+    }
+
+    /// Prices the stored counts under `costs` (joules and the estimate's).
+    pub fn reprice(&mut self, costs: &CostTable) {
+        self.joules = costs.joules(&self.counts());
+        self.estimate.joules =
+            (self.estimate.mac * costs.mac_pj + self.estimate.ac * costs.ac_pj) * 1e-12;
+        self.estimate.paper_table_joules = 10.0 * self.estimate.joules;
     }
 }
 
@@ -121,22 +197,70 @@ impl SplitRunner<'_> {
             .join(format!("{}.json", stem(name)))
     }
 
-    fn load_done(&self, f: &FrameRef) -> Option<FrameResult> {
+    /// The run manifest of an output directory.
+    pub fn manifest_path(out_dir: &Path) -> PathBuf {
+        out_dir.join("run.json")
+    }
+
+    /// Locks the output directory, removes temp files of killed runs and
+    /// checks (or writes) `run.json`; refuses with [`Error::Mismatch`] when
+    /// the directory holds results of other settings. Keep the lock while
+    /// the run lasts.
+    pub fn open(&self) -> Result<OutputLock> {
+        let lock = OutputLock::dir(&self.out_dir)?;
+        crate::io::remove_stale_temps(&self.out_dir)?;
+        let mpath = Self::manifest_path(&self.out_dir);
+        match std::fs::read_to_string(&mpath) {
+            Ok(text) => {
+                let m: RunManifest = serde_json::from_str(&text).map_err(|e| {
+                    Error::format(
+                        &mpath,
+                        format!("not a run manifest ({e}); delete the directory to start over"),
+                    )
+                })?;
+                let differs = self.settings.differences(&m.settings);
+                if !differs.is_empty() {
+                    return Err(Error::Mismatch {
+                        path: self.out_dir.clone(),
+                        differs,
+                        hint: "use another --out or delete it".into(),
+                    });
+                }
+            }
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+                let m = RunManifest {
+                    settings: self.settings.clone(),
+                };
+                write_json(&mpath, &m)?;
+            }
+            Err(e) => return Err(Error::io(&mpath, e)),
+        }
+        Ok(lock)
+    }
+
+    fn load_done(&self, f: &FrameRef, points_sha256: &str) -> Option<FrameResult> {
         let text = std::fs::read_to_string(self.json_path(&f.seq, &f.name)).ok()?;
         let r: FrameResult = serde_json::from_str(&text).ok()?;
-        (r.seq == f.seq && r.name == f.name && r.settings == self.settings).then_some(r)
+        (r.seq == f.seq
+            && r.name == f.name
+            && r.settings == self.settings
+            && r.points_sha256 == points_sha256)
+            .then_some(r)
     }
 
     /// Runs (or resumes) one frame and writes its files.
     pub fn frame(&self, f: &FrameRef) -> Result<(FrameResult, FrameSource)> {
         let rows = self.rows_path(&f.seq, &f.name);
-        if let Some(r) = self.load_done(f) {
-            if !rows.exists() {
-                write_predictions(&rows, &r.eval_detections())?;
-            }
+        let bytes = crate::io::read_regular(&f.points_path)?;
+        let points_sha256 = crate::io::sha256_hex(&bytes);
+        if let Some(mut r) = self.load_done(f, &points_sha256) {
+            // Rows follow the JSON (a killed or mixed run may have left
+            // others), and the counts are priced under today's table.
+            write_predictions(&rows, &r.eval_detections())?;
+            r.reprice(&self.costs);
             return Ok((r, FrameSource::Resumed));
         }
-        let points = read_points(&f.points_path)?;
+        let points = crate::data::points::parse_points(&bytes, &f.points_path)?;
         let at = format!("{},{}", f.seq, f.name);
         let run = self.plan.run_points(&points, &self.opts, &at)?;
         let detections = self.decoder.decode(&run.head)?;
@@ -152,6 +276,7 @@ impl SplitRunner<'_> {
             seq: f.seq.clone(),
             name: f.name.clone(),
             settings: self.settings.clone(),
+            points_sha256,
             detections,
             eval_score_threshold: self.decoder.spec().eval_score_threshold,
             ops,

@@ -61,7 +61,7 @@ impl CostTable {
 
     /// Reads a cost table file (`[energy]` table).
     pub fn from_file(path: &Path) -> Result<Self> {
-        let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+        let text = crate::io::read_text(path)?;
         Self::from_toml(&text, path)
     }
 

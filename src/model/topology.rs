@@ -186,7 +186,7 @@ pub struct Topology {
 impl Topology {
     /// Reads and validates a model file.
     pub fn from_file(path: &Path) -> Result<Self> {
-        let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+        let text = crate::io::read_text(path)?;
         Self::from_toml(&text, &path.display().to_string())
     }
 

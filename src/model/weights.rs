@@ -94,12 +94,21 @@ pub fn expected_tensors(t: &Topology) -> Vec<Expected> {
 /// Reads a safetensors file and checks it against the model: a missing,
 /// extra or mis-shaped tensor is an error naming it.
 pub fn load(path: &Path, t: &Topology) -> Result<TensorMap> {
-    let expected_bytes: u64 = expected_tensors(t)
+    let bytes = read_bounded(path, max_checkpoint_data(t))?;
+    load_from_bytes(&bytes, path, t)
+}
+
+/// The most bytes a checkpoint of `t` can hold: every tensor in f64.
+pub fn max_checkpoint_data(t: &Topology) -> u64 {
+    expected_tensors(t)
         .iter()
         .map(|e| e.shape.iter().product::<usize>().max(1) as u64 * 8)
-        .sum();
-    let bytes = read_bounded(path, expected_bytes)?;
-    let st = SafeTensors::deserialize(&bytes)
+        .sum()
+}
+
+/// [`load`] from the bytes of a safetensors file; `path` names it in errors.
+pub fn load_from_bytes(bytes: &[u8], path: &Path, t: &Topology) -> Result<TensorMap> {
+    let st = SafeTensors::deserialize(bytes)
         .map_err(|e| Error::format(path, format!("not a safetensors file: {e}")))?;
     let mut map = TensorMap::new();
     let expected = expected_tensors(t);

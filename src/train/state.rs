@@ -1,7 +1,14 @@
 //! The optimiser sidecar of a checkpoint, for exact resumption:
 //! `{checkpoint}.adam.safetensors` holds `m.{param}` and `v.{param}` (f32,
 //! the delivery layout of `TrainNet::params`) and metadata `t` (optimiser
-//! steps), `epoch` (epochs finished) and `seed`.
+//! steps), `epoch` (epochs finished), `seed` and `checkpoint_sha256`.
+//!
+//! The pair is committed as one unit: the trainer writes the checkpoint
+//! first and the sidecar last, and the sidecar records the SHA-256 of the
+//! checkpoint beside it (or `none` when there is none). [`load`] refuses a
+//! sidecar whose record does not match the checkpoint on disk, so a kill
+//! between the two renames, or a checkpoint replaced by hand, cannot resume
+//! from mismatched state.
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -16,6 +23,26 @@ pub fn sidecar_path(checkpoint: &Path) -> PathBuf {
     let mut s = checkpoint.as_os_str().to_owned();
     s.push(".adam.safetensors");
     PathBuf::from(s)
+}
+
+/// The checkpoint a sidecar belongs to (the inverse of [`sidecar_path`]).
+pub fn checkpoint_of(sidecar: &Path) -> Option<PathBuf> {
+    let s = sidecar.to_str()?;
+    s.strip_suffix(".adam.safetensors").map(PathBuf::from)
+}
+
+/// The record of the checkpoint beside `sidecar`: its SHA-256, or `none`.
+fn checkpoint_record(sidecar: &Path) -> Result<String> {
+    let Some(ck) = checkpoint_of(sidecar) else {
+        return Ok("none".to_string());
+    };
+    match std::fs::metadata(&ck) {
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok("none".to_string()),
+        Err(e) => Err(Error::io(&ck, e)),
+        Ok(_) => Ok(crate::io::sha256_hex(&crate::io::read_regular(
+            &ck,
+        )?)),
+    }
 }
 
 /// Progress stored beside the optimiser moments.
@@ -46,6 +73,7 @@ pub fn save(path: &Path, names: &[String], opt: &AdamW, progress: Progress) -> R
         ("t".to_string(), opt.t.to_string()),
         ("epoch".to_string(), progress.epoch.to_string()),
         ("seed".to_string(), progress.seed.to_string()),
+        ("checkpoint_sha256".to_string(), checkpoint_record(path)?),
     ]
     .into_iter()
     .collect();
@@ -54,9 +82,11 @@ pub fn save(path: &Path, names: &[String], opt: &AdamW, progress: Progress) -> R
     crate::io::write_atomic(path, &bytes)
 }
 
-/// Reads a sidecar into `opt` (shapes must match the parameters).
+/// Reads a sidecar into `opt` (shapes must match the parameters), after
+/// checking that it was written together with the checkpoint beside it.
 pub fn load(path: &Path, names: &[String], opt: &mut AdamW) -> Result<Progress> {
-    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    let max: u64 = opt.m.iter().map(|m| m.len() as u64 * 8).sum();
+    let bytes = crate::model::weights::read_bounded(path, max)?;
     let (_, header) = SafeTensors::read_metadata(&bytes)
         .map_err(|e| Error::format(path, format!("not a safetensors file: {e}")))?;
     let st = SafeTensors::deserialize(&bytes)
@@ -67,6 +97,24 @@ pub fn load(path: &Path, names: &[String], opt: &mut AdamW) -> Result<Progress> 
             .and_then(|v| v.parse().ok())
             .ok_or_else(|| Error::format(path, format!("metadata `{k}` missing or not a number")))
     };
+    let recorded = meta.get("checkpoint_sha256").ok_or_else(|| {
+        Error::format(
+            path,
+            "metadata `checkpoint_sha256` missing: this optimiser state cannot be matched to its checkpoint",
+        )
+    })?;
+    let actual = checkpoint_record(path)?;
+    if *recorded != actual {
+        let ck = checkpoint_of(path).unwrap_or_default();
+        return Err(Error::Mismatch {
+            path: ck,
+            differs: vec![format!(
+                "checkpoint_sha256: {recorded} recorded in {} -> {actual} on disk (the checkpoint and its optimiser state were not written together: a run stopped between the two writes, or the checkpoint was replaced)",
+                path.display()
+            )],
+            hint: "resume from a checkpoint whose optimiser state matches, or train without --resume".into(),
+        });
+    }
     opt.t = num("t")?;
     let progress = Progress {
         epoch: num("epoch")? as usize,

@@ -494,7 +494,9 @@ mod split_runs {
             costs: CostTable::default(),
             settings: RunSettings {
                 model: "tiny".into(),
+                model_sha256: "tiny-model".into(),
                 weights: "random-3".into(),
+                weights_sha256: "random-3-weights".into(),
                 steps: 1,
                 ratio: None,
                 engine: "event".into(),
