@@ -563,3 +563,504 @@ fn cli_rejects_bad_points_steps_and_ratio_without_panicking() {
     assert!(err.contains("tensor `backbone."), "{err}");
     assert!(!err.contains("panicked"), "no panic: {err}");
 }
+
+// ---- issue 13: range checks, bounded reads, safe outputs, content-keyed reuse ----
+
+mod issue13 {
+    use super::*;
+    use spikingrtnh::data::labels::parse_labels;
+    use spikingrtnh::data::layout::parse_split;
+    use spikingrtnh::error::Error;
+    use spikingrtnh::eval::runner::{RunSettings, SplitRunner};
+    use spikingrtnh::io::{self, OutputLock};
+    use spikingrtnh::ledger::energy::CostTable;
+    use spikingrtnh::pipeline::{check_memory, memory_estimate, FrameOptions, MemoryUse, Plan};
+    use spikingrtnh::train::optim::AdamW;
+    use spikingrtnh::train::state;
+
+    #[test]
+    fn out_of_range_model_values_are_named() {
+        let cases: Vec<(String, &str, &[&str])> = vec![
+            (
+                TINY.replace("roi_x = [0.0, 64.0]", "roi_x = [0.0, 64.0, 80.0]"),
+                "roi3.toml",
+                &["roi3.toml", "roi_x", "exactly 2"],
+            ),
+            (
+                TINY.replacen("padding = 1", "padding = 9223372036854775807", 1),
+                "pad.toml",
+                &["pad.toml", "conv0_0", "padding"],
+            ),
+            (
+                TINY.replace("bn_eps = 1e-5", "bn_eps = nan"),
+                "eps-nan.toml",
+                &["eps-nan.toml", "bn_eps"],
+            ),
+            (
+                TINY.replace("bn_eps = 1e-5", "bn_eps = -1e-5"),
+                "eps-neg.toml",
+                &["bn_eps"],
+            ),
+            (
+                TINY.replace("decay = 0.25", "decay = -1.0"),
+                "decay-1.toml",
+                &["[neuron] decay"],
+            ),
+            (
+                TINY.replace("decay = 0.25", "decay = 2.0"),
+                "decay2.toml",
+                &["[neuron] decay"],
+            ),
+            (
+                TINY.replace("threshold = 0.5\n", "threshold = 0.0\n"),
+                "th0.toml",
+                &["[neuron] threshold"],
+            ),
+            (
+                TINY.replace("nms_iou = 0.01", "nms_iou = 1.5"),
+                "iou.toml",
+                &["iou.toml", "nms_iou"],
+            ),
+            (
+                TINY.replace("score_threshold = 0.1", "score_threshold = -0.1"),
+                "score.toml",
+                &["score_threshold"],
+            ),
+            (
+                TINY.replace("nms_pre = 4096", "nms_pre = 0"),
+                "pre.toml",
+                &["nms_pre"],
+            ),
+            (
+                TINY.replace("nms_post = 500", "nms_post = 0"),
+                "post.toml",
+                &["nms_post"],
+            ),
+            (
+                TINY.replacen("out_channels = 8", "out_channels = 9223372036854775807", 1),
+                "chan-max.toml",
+                &["conv0_0", "out_channels"],
+            ),
+            (
+                TINY.replacen("out_channels = 8", "out_channels = 1099511627776", 1),
+                "chan-2e40.toml",
+                &["conv0_0", "out_channels"],
+            ),
+            (
+                TINY.replace("voxel_size = 0.8", "voxel_size = 1e-6"),
+                "tiny-voxel.toml",
+                &["tiny-voxel.toml", "[geometry]", "voxels"],
+            ),
+            (
+                TINY.replace("roi_x = [0.0, 64.0]", "roi_x = [0.0, 1e300]"),
+                "huge-roi.toml",
+                &["roi_x"],
+            ),
+            (
+                TINY.replace("voxel_size = 0.8", "voxel_size = nan"),
+                "voxel-nan.toml",
+                &["voxel_size"],
+            ),
+        ];
+        for (text, name, needles) in cases {
+            assert_mentions(&model_err(&text, name), needles);
+        }
+        // A 100000^3 grid: each axis is over the limit, nothing is allocated.
+        let big = TINY
+            .replace("roi_x = [0.0, 64.0]", "roi_x = [0.0, 100000.0]")
+            .replace("roi_y = [-16.0, 16.0]", "roi_y = [0.0, 100000.0]")
+            .replace("roi_z = [-2.0, 7.6]", "roi_z = [0.0, 100000.0]")
+            .replace("voxel_size = 0.8", "voxel_size = 1.0");
+        assert_mentions(&model_err(&big, "cube.toml"), &["cube.toml", "100000"]);
+    }
+
+    #[test]
+    fn memory_estimate_refuses_before_allocation_and_counts_steps() {
+        // 192 x 640 x 1280 voxels (157M sites) with the tiny channels.
+        let text = TINY.replace("voxel_size = 0.8", "voxel_size = 0.05");
+        let t = Topology::from_toml(&text, "fine.toml").unwrap();
+        let u = |steps, points, workers| MemoryUse {
+            engine: EngineKind::Event,
+            steps,
+            points,
+            workers,
+        };
+        let err = check_memory(&t, &u(1, 0, 1), 1 << 30).unwrap_err();
+        assert!(matches!(err, Error::TooLarge { .. }), "{err}");
+        assert_mentions(&err.to_string(), &["fine.toml", "--max-memory", "GiB"]);
+        // By hand: the per-step part is the ledger rows plus the voxels.
+        let tiny = tiny();
+        let one = memory_estimate(&tiny, &u(1, 1000, 1));
+        let two = memory_estimate(&tiny, &u(2, 1000, 1));
+        let rows = tiny.nodes.len() as u64 * 64;
+        assert_eq!(two - one, rows + 1000 * (4 + 4 * 4));
+        // A second worker adds one engine state: 8 bytes a neuron and 8 a
+        // site for every layer.
+        let state: u64 = tiny.nodes[1..]
+            .iter()
+            .map(|n| {
+                let s = n.out_grid.sites() as u64;
+                s * n.out_channels as u64 * 8 + s * 8
+            })
+            .sum();
+        assert_eq!(memory_estimate(&tiny, &u(1, 1000, 2)) - one, state);
+        // Saturates instead of overflowing for absurd step counts.
+        assert_eq!(memory_estimate(&tiny, &u(usize::MAX, 1 << 40, 1)), u64::MAX);
+    }
+
+    #[test]
+    fn cost_tables_with_nan_inf_or_negative_prices_are_named() {
+        let p = Path::new("costs.toml");
+        for (v, key) in [
+            ("nan", "ac_pj"),
+            ("inf", "mac_pj"),
+            ("-0.5", "idle_neuron_pj"),
+        ] {
+            let err = CostTable::from_toml(&format!("[energy]\n{key} = {v}\n"), p).unwrap_err();
+            assert_mentions(&err.to_string(), &["costs.toml", key]);
+        }
+        for t in ["energy-45nm.toml", "energy-loihi.toml"] {
+            let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("models").join(t);
+            CostTable::from_file(&path).unwrap();
+        }
+    }
+
+    #[test]
+    fn huge_label_extent_and_duplicate_split_lines_are_refused() {
+        let hdr = "* idx(tesseract_os2-64_cam-front_os1-128_cam-lrr)=00012_00010_00030_00010_00029, timestamp=1.5";
+        let p = Path::new("label.txt");
+        let text = format!("{hdr}\n*, 0, Sedan, 10.0, 1.0, 0.0, 5.0, 2.0, 1e308, 0.8\n");
+        let err = parse_labels(&text, p, None).unwrap_err();
+        assert_mentions(&err.to_string(), &["label.txt:2", "w/2"]);
+        let text = format!("{hdr}\n*, 0, Sedan, 10.0, 1.0, 0.0, 5.0, 2.0, 1e307, 0.8\n");
+        assert!(parse_labels(&text, p, None).is_ok());
+        let s = Path::new("test.txt");
+        let err = parse_split("1,00001_00001.txt\n2,00002_00002\n1,00001_00001\n", s).unwrap_err();
+        assert_mentions(&err.to_string(), &["test.txt:3", "listed again", "line 1"]);
+    }
+
+    #[test]
+    fn checkpoint_reads_are_bounded_by_the_header_and_the_model() {
+        let t = tiny();
+        let dir = tempfile::tempdir().unwrap();
+        let good = dir.path().join("w.safetensors");
+        weights::save(&good, &t, &init::random_tensors(&t, 1)).unwrap();
+        let bytes = std::fs::read(&good).unwrap();
+        let err = weights::load(Path::new("/dev/zero"), &t).unwrap_err();
+        assert_mentions(&err.to_string(), &["/dev/zero", "regular file"]);
+        // Truncated, padded and a lying header length.
+        let cut = dir.path().join("cut.safetensors");
+        std::fs::write(&cut, &bytes[..bytes.len() - 4]).unwrap();
+        assert_mentions(&weights::load(&cut, &t).unwrap_err().to_string(), &["cut.safetensors", "truncated"]);
+        let pad = dir.path().join("pad.safetensors");
+        let mut padded = bytes.clone();
+        padded.extend_from_slice(&[0; 16]);
+        std::fs::write(&pad, &padded).unwrap();
+        assert_mentions(&weights::load(&pad, &t).unwrap_err().to_string(), &["pad.safetensors", "padded"]);
+        let lie = dir.path().join("lie.safetensors");
+        let mut l = bytes.clone();
+        l[..8].copy_from_slice(&u64::MAX.to_le_bytes());
+        std::fs::write(&lie, &l).unwrap();
+        assert_mentions(&weights::load(&lie, &t).unwrap_err().to_string(), &["lie.safetensors", "header claims"]);
+        // A checkpoint far larger than the model's tensors is refused
+        // before its data is read.
+        let small = Topology::from_toml(&TINY.replace("out_channels = 8", "out_channels = 2"), "s.toml");
+        if let Ok(small) = small {
+            let err = weights::read_bounded(&good, weights::max_checkpoint_data(&small) / 100);
+            assert!(err.is_err());
+        }
+        assert_eq!(weights::load(&good, &t).unwrap().len(), init::random_tensors(&t, 1).len());
+    }
+
+    #[cfg(unix)]
+    #[test]
+    fn outputs_refuse_devices_and_fifos_and_write_through_symlinks() {
+        let dir = tempfile::tempdir().unwrap();
+        // A device, directly and through a symlink: refused, left alone.
+        for p in [Path::new("/dev/null").to_path_buf(), {
+            let l = dir.path().join("null-link");
+            std::os::unix::fs::symlink("/dev/null", &l).unwrap();
+            l
+        }] {
+            let err = io::write_atomic(&p, b"x").unwrap_err();
+            assert!(matches!(err, Error::NotRegular { .. }), "{err}");
+            assert_mentions(&err.to_string(), &["character device"]);
+        }
+        assert!(std::fs::symlink_metadata(dir.path().join("null-link"))
+            .unwrap()
+            .file_type()
+            .is_symlink());
+        // A FIFO: refused (opening it would block).
+        let fifo = dir.path().join("fifo");
+        let status = Command::new("mkfifo").arg(&fifo).status();
+        if status.is_ok_and(|s| s.success()) {
+            let err = io::write_atomic(&fifo, b"x").unwrap_err();
+            assert_mentions(&err.to_string(), &["FIFO"]);
+        }
+        // A directory.
+        assert!(io::write_atomic(dir.path(), b"x").is_err());
+        // A symlink to a regular file: the target is replaced, the link kept.
+        let target = dir.path().join("sub").join("real.json");
+        std::fs::create_dir_all(target.parent().unwrap()).unwrap();
+        std::fs::write(&target, b"old").unwrap();
+        let link = dir.path().join("link.json");
+        std::os::unix::fs::symlink("sub/real.json", &link).unwrap();
+        io::write_atomic(&link, b"new").unwrap();
+        assert_eq!(std::fs::read(&target).unwrap(), b"new");
+        assert!(std::fs::symlink_metadata(&link).unwrap().file_type().is_symlink());
+        // A dangling link creates its target.
+        let dangling = dir.path().join("dangling.json");
+        std::os::unix::fs::symlink("made.json", &dangling).unwrap();
+        io::write_atomic(&dangling, b"made").unwrap();
+        assert_eq!(std::fs::read(dir.path().join("made.json")).unwrap(), b"made");
+    }
+
+    #[test]
+    fn a_locked_output_refuses_a_second_writer_and_stale_temps_are_removed() {
+        let dir = tempfile::tempdir().unwrap();
+        let out = dir.path().join("out");
+        let first = OutputLock::dir(&out).unwrap();
+        let err = OutputLock::dir(&out).unwrap_err();
+        assert!(matches!(err, Error::Locked { .. }), "{err}");
+        assert_mentions(&err.to_string(), &["another process", "out"]);
+        drop(first);
+        let _again = OutputLock::dir(&out).unwrap();
+        // A killed write leaves `.tmp-{name}.{rand}.tmp`; a live output is kept.
+        std::fs::create_dir_all(out.join("pred/1")).unwrap();
+        std::fs::write(out.join("pred/1/.tmp-00001.txt.AbC123.tmp"), b"half").unwrap();
+        std::fs::write(out.join("pred/1/00001.txt"), b"done").unwrap();
+        assert_eq!(io::remove_stale_temps(&out).unwrap(), 1);
+        assert!(out.join("pred/1/00001.txt").exists());
+        // Per file: only the temps of that file.
+        let ck = dir.path().join("w.safetensors");
+        std::fs::write(dir.path().join(".tmp-w.safetensors.Zz9Yy8.tmp"), b"").unwrap();
+        std::fs::write(dir.path().join(".tmp-w.safetensors.adam.safetensors.Qq1Ww2.tmp"), b"").unwrap();
+        assert_eq!(io::remove_stale_temps_of(&ck).unwrap(), 1);
+        assert!(dir.path().join(".tmp-w.safetensors.adam.safetensors.Qq1Ww2.tmp").exists());
+    }
+
+    #[test]
+    fn resume_refuses_a_checkpoint_and_optimiser_state_not_written_together() {
+        let dir = tempfile::tempdir().unwrap();
+        let ck = dir.path().join("w.safetensors");
+        let params = vec![vec![1.0f32, 2.0], vec![3.0]];
+        let opt = AdamW::new(&params, 0.01);
+        let names = vec!["a".to_string(), "b".to_string()];
+        let side = state::sidecar_path(&ck);
+        assert_eq!(state::checkpoint_of(&side).unwrap(), ck);
+        std::fs::write(&ck, b"epoch 1 weights").unwrap();
+        let prog = state::Progress { epoch: 1, seed: 3 };
+        state::save(&side, &names, &opt, prog).unwrap();
+        let mut back = AdamW::new(&params, 0.01);
+        assert_eq!(state::load(&side, &names, &mut back).unwrap(), prog);
+        // A kill after the checkpoint's rename and before the sidecar's.
+        std::fs::write(&ck, b"epoch 2 weights").unwrap();
+        let err = state::load(&side, &names, &mut back).unwrap_err();
+        assert!(matches!(err, Error::Mismatch { .. }), "{err}");
+        assert_mentions(&err.to_string(), &["w.safetensors", "checkpoint_sha256", "not written together"]);
+    }
+
+    fn runner<'a>(
+        plan: &'a Plan,
+        decoder: &'a spikingrtnh::detect::HeadDecoder,
+        out: &Path,
+        weights_sha256: &str,
+        costs: CostTable,
+    ) -> SplitRunner<'a> {
+        SplitRunner {
+            plan,
+            decoder,
+            opts: FrameOptions::default(),
+            costs,
+            settings: RunSettings {
+                model: "tiny.toml".into(),
+                model_sha256: "m".repeat(64),
+                weights: "w.safetensors".into(),
+                weights_sha256: weights_sha256.into(),
+                steps: 1,
+                ratio: None,
+                engine: "event".into(),
+                ann: false,
+            },
+            out_dir: out.to_path_buf(),
+            jobs: 1,
+        }
+    }
+
+    #[test]
+    fn eval_output_is_keyed_by_content_and_priced_per_table() {
+        use spikingrtnh::data::layout::{load_split, Layout};
+        use spikingrtnh::data::roi::Roi;
+        use spikingrtnh::data::synth::SynthConfig;
+        use spikingrtnh::data::writer::{write_dataset, DatasetOptions};
+        let dir = tempfile::tempdir().unwrap();
+        let data = dir.path().join("data");
+        write_dataset(
+            &SynthConfig::with_seed(4),
+            &DatasetOptions {
+                out: data.clone(),
+                frames: 4,
+                test_fraction: 1.0,
+                threads: 1,
+                frames_per_seq: 50,
+            },
+            &|| {},
+        )
+        .unwrap();
+        let t = tiny();
+        let plan = Plan::from_tensors(t.clone(), &init::random_tensors(&t, 5)).unwrap();
+        let decoder = plan.decoder().unwrap();
+        let g = &plan.topology.geometry;
+        let roi = Roi { x: g.roi[0], y: g.roi[1], z: g.roi[2], voxel: g.voxel_size };
+        let frames = load_split(&Layout::synth(&data), "test", &roi).unwrap();
+        assert!(!frames.is_empty());
+        let out = dir.path().join("out");
+        let a = "a".repeat(64);
+        let r = runner(&plan, &decoder, &out, &a, CostTable::default());
+        let lock = r.open().unwrap();
+        // A second process (here: a second lock) refuses while the first runs.
+        assert!(matches!(runner(&plan, &decoder, &out, &a, CostTable::default()).open(), Err(Error::Locked { .. })));
+        let first = r.run(&frames, &|_| {}).unwrap();
+        drop(lock);
+        // Other weights into the same --out: refused, naming what differs.
+        let err = runner(&plan, &decoder, &out, &"b".repeat(64), CostTable::default())
+            .open()
+            .unwrap_err();
+        assert!(matches!(err, Error::Mismatch { .. }), "{err}");
+        assert_mentions(&err.to_string(), &["weights_sha256", "aaaaaaaaaaaa", "bbbbbbbbbbbb", "--out"]);
+        // Another cost table: the stored counts are priced again, equal to a
+        // fresh run under that table.
+        let loihi = CostTable::from_file(&Path::new(env!("CARGO_MANIFEST_DIR")).join("models/energy-loihi.toml")).unwrap();
+        let again = runner(&plan, &decoder, &out, &a, loihi);
+        let _l = again.open().unwrap();
+        // Rows that disagree with the JSON are repaired by the rerun.
+        let rows = again.rows_path(&frames[0].seq, &frames[0].name);
+        let good_rows = std::fs::read(&rows).unwrap();
+        std::fs::write(&rows, b"Sedan 0 0 0 0 0 50 50 1 1 1 1 1 1 0 0.99\n").unwrap();
+        let repriced = again.run(&frames, &|_| {}).unwrap();
+        assert_eq!(std::fs::read(&rows).unwrap(), good_rows);
+        let fresh_dir = dir.path().join("fresh");
+        let fresh = runner(&plan, &decoder, &fresh_dir, &a, loihi).run(&frames, &|_| {}).unwrap();
+        for ((x, y), z) in repriced.iter().zip(&fresh).zip(&first) {
+            assert_eq!(x.joules, y.joules);
+            assert_eq!(x.ops, z.ops);
+            assert_ne!(x.joules, z.joules, "Loihi prices neuron updates");
+        }
+        // A changed points file is recomputed, not reused.
+        std::fs::copy(&frames[1].points_path, &frames[0].points_path).unwrap();
+        let src = std::sync::Mutex::new(Vec::new());
+        again.run(&frames, &|s| src.lock().unwrap().push(s)).unwrap();
+        let n_computed = src
+            .into_inner()
+            .unwrap()
+            .iter()
+            .filter(|s| **s == spikingrtnh::eval::runner::FrameSource::Computed)
+            .count();
+        assert_eq!(n_computed, 1);
+    }
+
+    #[test]
+    fn cli_refuses_absurd_flags_and_survives_a_closed_pipe() {
+        let f = cli_files();
+        let run = |extra: &[&str]| {
+            let mut v: Vec<OsString> = vec![
+                "run".into(),
+                "--model".into(),
+                f.model.clone().into(),
+                "--weights".into(),
+                f.weights.clone().into(),
+                "--points".into(),
+                f.good_points.clone().into(),
+            ];
+            v.extend(extra.iter().map(OsString::from));
+            cli(&v)
+        };
+        for (extra, needle) in [
+            (&["--threads", "100000"][..], "--threads"),
+            (&["--threads", "1099511627776"][..], "--threads"),
+            (&["--steps", "1000000"][..], "--steps"),
+            (&["--ratio", "nan"][..], "--ratio"),
+            (&["--max-memory", "1K"][..], "--max-memory"),
+        ] {
+            let (ok, err) = run(extra);
+            assert!(!ok, "{extra:?} must fail");
+            assert_mentions(&err, &[needle]);
+            assert!(!err.contains("panicked"), "{err}");
+        }
+        let (ok, err) = cli(&[
+            "run".into(),
+            "--model".into(),
+            f.model.clone().into(),
+            "--weights".into(),
+            "/dev/zero".into(),
+            "--points".into(),
+            f.good_points.clone().into(),
+        ]);
+        assert!(!ok);
+        assert_mentions(&err, &["/dev/zero"]);
+        let dir = tempfile::tempdir().unwrap();
+        let costs = dir.path().join("nan-costs.toml");
+        std::fs::write(&costs, "[energy]\nmac_pj = nan\n").unwrap();
+        let (ok, err) = run(&["--costs", costs.to_str().unwrap()]);
+        assert!(!ok);
+        assert_mentions(&err, &["nan-costs.toml", "mac_pj"]);
+        // Training flags that would write a non-finite checkpoint.
+        for (flag, v) in [("--weight-decay", "nan"), ("--sharpness", "0"), ("--sharpness", "nan"), ("--lr", "-1")] {
+            let (ok, err) = cli(&[
+                "train".into(),
+                "--model".into(),
+                f.model.clone().into(),
+                "--data".into(),
+                dir.path().into(),
+                "--out".into(),
+                dir.path().join("w.safetensors").into(),
+                flag.into(),
+                v.into(),
+            ]);
+            assert!(!ok);
+            assert_mentions(&err, &[flag]);
+        }
+        // synth: zero frames per sequence, absurd frame counts, and another
+        // seed into an existing data set.
+        let data = dir.path().join("data");
+        for (extra, needle) in [
+            (&["--frames-per-seq", "0"][..], "--frames-per-seq"),
+            (&["--frames", "18446744073709551615"][..], "--frames"),
+        ] {
+            let mut v: Vec<OsString> = vec!["synth".into(), "--out".into(), data.clone().into(), "--frames".into(), "2".into()];
+            v.extend(extra.iter().map(OsString::from));
+            let (ok, err) = cli(&v);
+            assert!(!ok);
+            assert_mentions(&err, &[needle]);
+        }
+        let synth = |seed: &str| {
+            cli(&[
+                "synth".into(), "--out".into(), data.clone().into(), "--frames".into(), "2".into(),
+                "--seed".into(), seed.into(), "--threads".into(), "1".into(),
+            ])
+        };
+        assert!(synth("1").0);
+        assert!(synth("1").0, "the same settings resume");
+        let (ok, err) = synth("2");
+        assert!(!ok);
+        assert_mentions(&err, &["seed: 1 -> 2"]);
+        let (ok, err) = cli(&[
+            "eval".into(), "--predictions".into(), dir.path().into(), "--data".into(), data.clone().into(),
+            "--min-score".into(), "nan".into(),
+        ]);
+        assert!(!ok);
+        assert_mentions(&err, &["--min-score"]);
+        // A closed pipe: the binary ends quietly, without a panic message.
+        let mut child = Command::new(env!("CARGO_BIN_EXE_spikingrtnh"))
+            .args(["graph", "--model"])
+            .arg(&f.model)
+            .stdout(std::process::Stdio::piped())
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .unwrap();
+        drop(child.stdout.take());
+        let out = child.wait_with_output().unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!err.contains("panicked"), "{err}");
+    }
+}

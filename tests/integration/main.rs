@@ -5,6 +5,7 @@ mod bad_input;
 mod detection;
 mod engine_equivalence;
 mod evaluation;
+mod fuzz_parsers;
 mod labels;
 mod ledger;
 mod model_files;
