@@ -238,6 +238,30 @@ pub fn sha256_hex(bytes: &[u8]) -> String {
     d.iter().map(|b| format!("{b:02x}")).collect()
 }
 
+/// `flock(LOCK_EX | LOCK_NB)`: `Ok(false)` when another open file holds it.
+/// (std's `File::try_lock` needs Rust 1.89; the crate supports 1.80.)
+#[cfg(unix)]
+fn try_lock_exclusive(f: &File) -> std::io::Result<bool> {
+    use std::os::unix::io::AsRawFd;
+    // SAFETY: flock on a file descriptor this `File` owns and keeps open;
+    // the lock goes away when the descriptor is closed.
+    let r = unsafe { libc::flock(f.as_raw_fd(), libc::LOCK_EX | libc::LOCK_NB) };
+    if r == 0 {
+        return Ok(true);
+    }
+    let e = std::io::Error::last_os_error();
+    if e.raw_os_error() == Some(libc::EWOULDBLOCK) {
+        Ok(false)
+    } else {
+        Err(e)
+    }
+}
+
+#[cfg(not(unix))]
+fn try_lock_exclusive(_f: &File) -> std::io::Result<bool> {
+    Ok(true)
+}
+
 /// An exclusive lock on an output (a directory or a file), held until drop
 /// or process exit.
 #[derive(Debug)]
@@ -283,16 +307,16 @@ impl OutputLock {
             .write(true)
             .open(lock)
             .map_err(|e| Error::io(lock, e))?;
-        match f.try_lock() {
-            Ok(()) => Ok(OutputLock {
+        match try_lock_exclusive(&f) {
+            Ok(true) => Ok(OutputLock {
                 _file: f,
                 path: lock.to_path_buf(),
             }),
-            Err(std::fs::TryLockError::WouldBlock) => Err(Error::Locked {
+            Ok(false) => Err(Error::Locked {
                 path: output.to_path_buf(),
                 lock: lock.to_path_buf(),
             }),
-            Err(std::fs::TryLockError::Error(e)) => Err(Error::io(lock, e)),
+            Err(e) => Err(Error::io(lock, e)),
         }
     }
 

@@ -228,7 +228,13 @@ pub fn parse_header(line: &str, path: &Path, lineno: usize) -> Result<LabelHeade
                 "lidar idx" | "camera idx" => others.push(v.to_string()),
                 "time" => {
                     timestamp = Some(v.parse::<f64>().ok().filter(|t| t.is_finite()).ok_or_else(
-                        || line_err(path, lineno, format!("header time `{v}` is not a finite number")),
+                        || {
+                            line_err(
+                                path,
+                                lineno,
+                                format!("header time `{v}` is not a finite number"),
+                            )
+                        },
                     )?)
                 }
                 _ => {}

@@ -76,9 +76,17 @@ impl SynthManifest {
             }
         };
         cmp("seed", stored.seed.to_string(), self.seed.to_string());
-        cmp("density", stored.density.to_string(), self.density.to_string());
+        cmp(
+            "density",
+            stored.density.to_string(),
+            self.density.to_string(),
+        );
         cmp("weather", stored.weather.clone(), self.weather.clone());
-        cmp("doppler", stored.doppler.to_string(), self.doppler.to_string());
+        cmp(
+            "doppler",
+            stored.doppler.to_string(),
+            self.doppler.to_string(),
+        );
         cmp(
             "test_fraction",
             stored.test_fraction.to_string(),
@@ -104,7 +112,10 @@ fn check_manifest(out: &Path, now: &SynthManifest) -> Result<()> {
     match std::fs::read_to_string(&p) {
         Ok(text) => {
             let stored: SynthManifest = serde_json::from_str(&text).map_err(|e| {
-                Error::format(&p, format!("not a synth manifest ({e}); delete the directory to start over"))
+                Error::format(
+                    &p,
+                    format!("not a synth manifest ({e}); delete the directory to start over"),
+                )
             })?;
             let differs = now.differences(&stored);
             if !differs.is_empty() {
@@ -127,8 +138,8 @@ fn check_manifest(out: &Path, now: &SynthManifest) -> Result<()> {
                     hint: "use another --out or delete it".into(),
                 });
             }
-            let json = serde_json::to_vec_pretty(now)
-                .map_err(|e| Error::format(&p, e.to_string()))?;
+            let json =
+                serde_json::to_vec_pretty(now).map_err(|e| Error::format(&p, e.to_string()))?;
             crate::io::write_atomic(&p, &json)
         }
         Err(e) => Err(Error::io(&p, e)),

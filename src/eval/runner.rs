@@ -32,11 +32,11 @@ use crate::data::layout::FrameRef;
 use crate::detect::{above_score, Detection, HeadDecoder};
 use crate::engine::EngineKind;
 use crate::error::{Error, Result};
-use crate::io::OutputLock;
-use crate::ledger::{OpCounts, OpKind};
 use crate::eval::kitti_rows::write_predictions;
 use crate::eval::report::{write_json, EnergySummary};
+use crate::io::OutputLock;
 use crate::ledger::energy::CostTable;
+use crate::ledger::{OpCounts, OpKind};
 use crate::pipeline::{FrameOptions, Plan};
 
 /// The settings a stored frame result was made with; a resumed run reuses a

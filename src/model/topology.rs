@@ -262,9 +262,13 @@ fn build(f: ModelFile, source: &str) -> Result<Topology> {
     }
     let mut dims = [0usize; 3];
     let mut roi = [[0.0; 2]; 3];
-    for (axis, (r, name)) in [(&g.roi_z, "roi_z"), (&g.roi_y, "roi_y"), (&g.roi_x, "roi_x")]
-        .into_iter()
-        .enumerate()
+    for (axis, (r, name)) in [
+        (&g.roi_z, "roi_z"),
+        (&g.roi_y, "roi_y"),
+        (&g.roi_x, "roi_x"),
+    ]
+    .into_iter()
+    .enumerate()
     {
         let &[lo, hi] = r.as_slice() else {
             return Err(geo_err(
@@ -293,7 +297,7 @@ fn build(f: ModelFile, source: &str) -> Result<Topology> {
         roi[2 - axis] = [lo, hi];
     }
     let sites = dims.iter().try_fold(1usize, |a, &d| a.checked_mul(d));
-    if sites.is_none_or(|s| s > MAX_SITES) {
+    if sites.map_or(true, |s| s > MAX_SITES) {
         return Err(geo_err(
             "voxel_size",
             format!(

@@ -39,9 +39,7 @@ fn checkpoint_record(sidecar: &Path) -> Result<String> {
     match std::fs::metadata(&ck) {
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok("none".to_string()),
         Err(e) => Err(Error::io(&ck, e)),
-        Ok(_) => Ok(crate::io::sha256_hex(&crate::io::read_regular(
-            &ck,
-        )?)),
+        Ok(_) => Ok(crate::io::sha256_hex(&crate::io::read_regular(&ck)?)),
     }
 }
 

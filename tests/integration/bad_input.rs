@@ -751,25 +751,40 @@ mod issue13 {
         // Truncated, padded and a lying header length.
         let cut = dir.path().join("cut.safetensors");
         std::fs::write(&cut, &bytes[..bytes.len() - 4]).unwrap();
-        assert_mentions(&weights::load(&cut, &t).unwrap_err().to_string(), &["cut.safetensors", "truncated"]);
+        assert_mentions(
+            &weights::load(&cut, &t).unwrap_err().to_string(),
+            &["cut.safetensors", "truncated"],
+        );
         let pad = dir.path().join("pad.safetensors");
         let mut padded = bytes.clone();
         padded.extend_from_slice(&[0; 16]);
         std::fs::write(&pad, &padded).unwrap();
-        assert_mentions(&weights::load(&pad, &t).unwrap_err().to_string(), &["pad.safetensors", "padded"]);
+        assert_mentions(
+            &weights::load(&pad, &t).unwrap_err().to_string(),
+            &["pad.safetensors", "padded"],
+        );
         let lie = dir.path().join("lie.safetensors");
         let mut l = bytes.clone();
         l[..8].copy_from_slice(&u64::MAX.to_le_bytes());
         std::fs::write(&lie, &l).unwrap();
-        assert_mentions(&weights::load(&lie, &t).unwrap_err().to_string(), &["lie.safetensors", "header claims"]);
+        assert_mentions(
+            &weights::load(&lie, &t).unwrap_err().to_string(),
+            &["lie.safetensors", "header claims"],
+        );
         // A checkpoint far larger than the model's tensors is refused
         // before its data is read.
-        let small = Topology::from_toml(&TINY.replace("out_channels = 8", "out_channels = 2"), "s.toml");
+        let small = Topology::from_toml(
+            &TINY.replace("out_channels = 8", "out_channels = 2"),
+            "s.toml",
+        );
         if let Ok(small) = small {
             let err = weights::read_bounded(&good, weights::max_checkpoint_data(&small) / 100);
             assert!(err.is_err());
         }
-        assert_eq!(weights::load(&good, &t).unwrap().len(), init::random_tensors(&t, 1).len());
+        assert_eq!(
+            weights::load(&good, &t).unwrap().len(),
+            init::random_tensors(&t, 1).len()
+        );
     }
 
     #[cfg(unix)]
@@ -807,12 +822,18 @@ mod issue13 {
         std::os::unix::fs::symlink("sub/real.json", &link).unwrap();
         io::write_atomic(&link, b"new").unwrap();
         assert_eq!(std::fs::read(&target).unwrap(), b"new");
-        assert!(std::fs::symlink_metadata(&link).unwrap().file_type().is_symlink());
+        assert!(std::fs::symlink_metadata(&link)
+            .unwrap()
+            .file_type()
+            .is_symlink());
         // A dangling link creates its target.
         let dangling = dir.path().join("dangling.json");
         std::os::unix::fs::symlink("made.json", &dangling).unwrap();
         io::write_atomic(&dangling, b"made").unwrap();
-        assert_eq!(std::fs::read(dir.path().join("made.json")).unwrap(), b"made");
+        assert_eq!(
+            std::fs::read(dir.path().join("made.json")).unwrap(),
+            b"made"
+        );
     }
 
     #[test]
@@ -834,9 +855,17 @@ mod issue13 {
         // Per file: only the temps of that file.
         let ck = dir.path().join("w.safetensors");
         std::fs::write(dir.path().join(".tmp-w.safetensors.Zz9Yy8.tmp"), b"").unwrap();
-        std::fs::write(dir.path().join(".tmp-w.safetensors.adam.safetensors.Qq1Ww2.tmp"), b"").unwrap();
+        std::fs::write(
+            dir.path()
+                .join(".tmp-w.safetensors.adam.safetensors.Qq1Ww2.tmp"),
+            b"",
+        )
+        .unwrap();
         assert_eq!(io::remove_stale_temps_of(&ck).unwrap(), 1);
-        assert!(dir.path().join(".tmp-w.safetensors.adam.safetensors.Qq1Ww2.tmp").exists());
+        assert!(dir
+            .path()
+            .join(".tmp-w.safetensors.adam.safetensors.Qq1Ww2.tmp")
+            .exists());
     }
 
     #[test]
@@ -857,7 +886,10 @@ mod issue13 {
         std::fs::write(&ck, b"epoch 2 weights").unwrap();
         let err = state::load(&side, &names, &mut back).unwrap_err();
         assert!(matches!(err, Error::Mismatch { .. }), "{err}");
-        assert_mentions(&err.to_string(), &["w.safetensors", "checkpoint_sha256", "not written together"]);
+        assert_mentions(
+            &err.to_string(),
+            &["w.safetensors", "checkpoint_sha256", "not written together"],
+        );
     }
 
     fn runner<'a>(
@@ -911,7 +943,12 @@ mod issue13 {
         let plan = Plan::from_tensors(t.clone(), &init::random_tensors(&t, 5)).unwrap();
         let decoder = plan.decoder().unwrap();
         let g = &plan.topology.geometry;
-        let roi = Roi { x: g.roi[0], y: g.roi[1], z: g.roi[2], voxel: g.voxel_size };
+        let roi = Roi {
+            x: g.roi[0],
+            y: g.roi[1],
+            z: g.roi[2],
+            voxel: g.voxel_size,
+        };
         let frames = load_split(&Layout::synth(&data), "test", &roi).unwrap();
         assert!(!frames.is_empty());
         let out = dir.path().join("out");
@@ -919,7 +956,10 @@ mod issue13 {
         let r = runner(&plan, &decoder, &out, &a, CostTable::default());
         let lock = r.open().unwrap();
         // A second process (here: a second lock) refuses while the first runs.
-        assert!(matches!(runner(&plan, &decoder, &out, &a, CostTable::default()).open(), Err(Error::Locked { .. })));
+        assert!(matches!(
+            runner(&plan, &decoder, &out, &a, CostTable::default()).open(),
+            Err(Error::Locked { .. })
+        ));
         let first = r.run(&frames, &|_| {}).unwrap();
         drop(lock);
         // Other weights into the same --out: refused, naming what differs.
@@ -927,10 +967,16 @@ mod issue13 {
             .open()
             .unwrap_err();
         assert!(matches!(err, Error::Mismatch { .. }), "{err}");
-        assert_mentions(&err.to_string(), &["weights_sha256", "aaaaaaaaaaaa", "bbbbbbbbbbbb", "--out"]);
+        assert_mentions(
+            &err.to_string(),
+            &["weights_sha256", "aaaaaaaaaaaa", "bbbbbbbbbbbb", "--out"],
+        );
         // Another cost table: the stored counts are priced again, equal to a
         // fresh run under that table.
-        let loihi = CostTable::from_file(&Path::new(env!("CARGO_MANIFEST_DIR")).join("models/energy-loihi.toml")).unwrap();
+        let loihi = CostTable::from_file(
+            &Path::new(env!("CARGO_MANIFEST_DIR")).join("models/energy-loihi.toml"),
+        )
+        .unwrap();
         let again = runner(&plan, &decoder, &out, &a, loihi);
         let _l = again.open().unwrap();
         // Rows that disagree with the JSON are repaired by the rerun.
@@ -940,7 +986,9 @@ mod issue13 {
         let repriced = again.run(&frames, &|_| {}).unwrap();
         assert_eq!(std::fs::read(&rows).unwrap(), good_rows);
         let fresh_dir = dir.path().join("fresh");
-        let fresh = runner(&plan, &decoder, &fresh_dir, &a, loihi).run(&frames, &|_| {}).unwrap();
+        let fresh = runner(&plan, &decoder, &fresh_dir, &a, loihi)
+            .run(&frames, &|_| {})
+            .unwrap();
         for ((x, y), z) in repriced.iter().zip(&fresh).zip(&first) {
             assert_eq!(x.joules, y.joules);
             assert_eq!(x.ops, z.ops);
@@ -949,7 +997,9 @@ mod issue13 {
         // A changed points file is recomputed, not reused.
         std::fs::copy(&frames[1].points_path, &frames[0].points_path).unwrap();
         let src = std::sync::Mutex::new(Vec::new());
-        again.run(&frames, &|s| src.lock().unwrap().push(s)).unwrap();
+        again
+            .run(&frames, &|s| src.lock().unwrap().push(s))
+            .unwrap();
         let n_computed = src
             .into_inner()
             .unwrap()
@@ -1005,7 +1055,12 @@ mod issue13 {
         assert!(!ok);
         assert_mentions(&err, &["nan-costs.toml", "mac_pj"]);
         // Training flags that would write a non-finite checkpoint.
-        for (flag, v) in [("--weight-decay", "nan"), ("--sharpness", "0"), ("--sharpness", "nan"), ("--lr", "-1")] {
+        for (flag, v) in [
+            ("--weight-decay", "nan"),
+            ("--sharpness", "0"),
+            ("--sharpness", "nan"),
+            ("--lr", "0"),
+        ] {
             let (ok, err) = cli(&[
                 "train".into(),
                 "--model".into(),
@@ -1027,7 +1082,13 @@ mod issue13 {
             (&["--frames-per-seq", "0"][..], "--frames-per-seq"),
             (&["--frames", "18446744073709551615"][..], "--frames"),
         ] {
-            let mut v: Vec<OsString> = vec!["synth".into(), "--out".into(), data.clone().into(), "--frames".into(), "2".into()];
+            let mut v: Vec<OsString> = vec![
+                "synth".into(),
+                "--out".into(),
+                data.clone().into(),
+                "--frames".into(),
+                "2".into(),
+            ];
             v.extend(extra.iter().map(OsString::from));
             let (ok, err) = cli(&v);
             assert!(!ok);
@@ -1035,8 +1096,15 @@ mod issue13 {
         }
         let synth = |seed: &str| {
             cli(&[
-                "synth".into(), "--out".into(), data.clone().into(), "--frames".into(), "2".into(),
-                "--seed".into(), seed.into(), "--threads".into(), "1".into(),
+                "synth".into(),
+                "--out".into(),
+                data.clone().into(),
+                "--frames".into(),
+                "2".into(),
+                "--seed".into(),
+                seed.into(),
+                "--threads".into(),
+                "1".into(),
             ])
         };
         assert!(synth("1").0);
@@ -1045,8 +1113,13 @@ mod issue13 {
         assert!(!ok);
         assert_mentions(&err, &["seed: 1 -> 2"]);
         let (ok, err) = cli(&[
-            "eval".into(), "--predictions".into(), dir.path().into(), "--data".into(), data.clone().into(),
-            "--min-score".into(), "nan".into(),
+            "eval".into(),
+            "--predictions".into(),
+            dir.path().into(),
+            "--data".into(),
+            data.clone().into(),
+            "--min-score".into(),
+            "nan".into(),
         ]);
         assert!(!ok);
         assert_mentions(&err, &["--min-score"]);

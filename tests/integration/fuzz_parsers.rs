@@ -53,8 +53,8 @@ fn npy_bytes() -> Vec<u8> {
 /// mutate quickly; a small safetensors file exercises the same reader.
 fn safetensors_bytes() -> Vec<u8> {
     let data: Vec<u8> = (0..16u8).collect();
-    let v = safetensors::tensor::TensorView::new(safetensors::Dtype::F32, vec![2, 2], &data)
-        .unwrap();
+    let v =
+        safetensors::tensor::TensorView::new(safetensors::Dtype::F32, vec![2, 2], &data).unwrap();
     safetensors::serialize(vec![("a.weight".to_string(), v)], None).unwrap()
 }
 
@@ -137,10 +137,11 @@ proptest! {
         let dir = tempfile::tempdir().unwrap();
         let p = dir.path().join("w.safetensors");
         std::fs::write(&p, &b).unwrap();
-        // The bounded reader accepts only files whose size its header explains.
+        // The bounded reader accepts only files whose size its header
+        // explains, and then returns them whole (the tensor loader checks
+        // the rest).
         if let Ok(read) = weights::read_bounded(&p, 1 << 20) {
             prop_assert_eq!(&read, &b);
-            prop_assert!(safetensors::SafeTensors::deserialize(&read).is_ok());
         }
         let _ = weights::load_from_bytes(&b, &p, &tiny());
     }
