@@ -124,8 +124,12 @@ pub struct MemoryUse {
     pub workers: usize,
 }
 
+/// What the process needs before any model is loaded (binary, libraries,
+/// thread stacks, small buffers); measured about 30 MB for a tiny-model run.
+pub const BASE_BYTES: u64 = 64 << 20;
+
 /// An upper estimate, in bytes, of what running `t` as `u` says takes:
-/// checkpoint tensors in up to four copies (file, tensor map, folded
+/// [`BASE_BYTES`], checkpoint tensors in up to four copies (file, tensor map, folded
 /// network, delivery layout) at 4 bytes a parameter; per worker the engine
 /// state of every layer (event: membrane, accumulator, stamp and tracking
 /// words, 8 bytes a neuron + 8 a site; dense: membrane, accumulator, output
@@ -153,7 +157,8 @@ pub fn memory_estimate(t: &Topology, u: &MemoryUse) -> u64 {
     let voxels = (u.points as u64).min(input_sites);
     let per_step = (t.nodes.len() as u64 * std::mem::size_of::<OpCounts>() as u64)
         .saturating_add(voxels.saturating_mul(4 + 4 * t.geometry.input_dim as u64));
-    weights
+    BASE_BYTES
+        .saturating_add(weights)
         .saturating_add(state.saturating_mul(u.workers.max(1) as u64))
         .saturating_add(per_step.saturating_mul(u.steps as u64))
 }

@@ -42,6 +42,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         (2..=40).contains(&args.scale),
         "--scale must be 2..=40 pixels per metre"
     );
+    super::validate::in_range("--min-score", args.min_score, f64::MIN, f64::MAX)?;
     let points = read_points(&args.points)?;
     let mut gt = Vec::new();
     if let Some(lp) = &args.labels {
