@@ -8,7 +8,7 @@ use anyhow::Context;
 use spikingrtnh::data::points::read_points;
 use spikingrtnh::engine::{EngineKind, Readout, RunOptions};
 use spikingrtnh::ledger::energy::CostTable;
-use spikingrtnh::pipeline::{FrameOptions, Plan};
+use spikingrtnh::pipeline::{FrameOptions, MemoryUse, Plan};
 use spikingrtnh::report::Report;
 
 /// The engine to use: the one asked for, else the event engine for a
@@ -52,6 +52,10 @@ pub struct FrameArgs {
     /// step only (the paper's text; the head then does no work before it).
     #[arg(long, value_enum, default_value_t = ReadoutArg::Mean)]
     pub readout: ReadoutArg,
+    /// Refuse a run whose memory estimate is above this (e.g. 8G, 512M);
+    /// default: the machine's physical memory.
+    #[arg(long, value_parser = super::validate::parse_bytes)]
+    pub max_memory: Option<u64>,
 }
 
 /// The `--readout` choices (the library's `Readout` stays free of CLI words).
@@ -70,11 +74,14 @@ impl From<ReadoutArg> for Readout {
     }
 }
 
+/// The `--max-memory` limit, or the default.
+pub fn memory_limit(v: Option<u64>) -> u64 {
+    v.unwrap_or_else(spikingrtnh::pipeline::default_memory_limit)
+}
+
 impl FrameArgs {
-    pub fn threads(&self) -> usize {
-        self.threads
-            .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
-            .max(1)
+    pub fn threads(&self) -> anyhow::Result<usize> {
+        super::validate::threads("--threads", self.threads)
     }
 
     /// The engine to use for a spiking (`ann = false`) or ReLU network.
@@ -82,16 +89,27 @@ impl FrameArgs {
         pick_engine(self.engine, ann)
     }
 
-    pub fn options(&self, record_spikes: bool, ann: bool) -> FrameOptions {
-        FrameOptions {
-            steps: self.steps,
-            ratio: self.ratio,
+    /// The validated options (steps, ratio, threads).
+    pub fn options(&self, record_spikes: bool, ann: bool) -> anyhow::Result<FrameOptions> {
+        Ok(FrameOptions {
+            steps: super::validate::steps("--steps", self.steps)?,
+            ratio: super::validate::ratio("--ratio", self.ratio)?,
             engine: self.engine(ann),
             run: RunOptions {
-                threads: self.threads(),
+                threads: self.threads()?,
                 record_spikes,
                 readout: self.readout.into(),
             },
+        })
+    }
+
+    /// What the memory estimate of a run of `points` points covers.
+    pub fn memory_use(&self, opts: &FrameOptions, points: usize) -> MemoryUse {
+        MemoryUse {
+            engine: opts.engine,
+            steps: opts.steps,
+            points,
+            workers: 1,
         }
     }
 
@@ -126,9 +144,17 @@ pub struct Args {
 }
 
 pub fn run(a: Args) -> anyhow::Result<()> {
-    let plan = Plan::load(&a.model, &a.weights, a.ann)?;
+    let opts = a.frame.options(a.dump_spikes.is_some(), a.ann)?;
+    // Costs first: a bad table fails before the frame is run.
+    a.frame.costs()?;
     let points = read_points(&a.points)?;
-    let opts = a.frame.options(a.dump_spikes.is_some(), a.ann);
+    let plan = Plan::load_within(
+        &a.model,
+        &a.weights,
+        a.ann,
+        &a.frame.memory_use(&opts, points.len()),
+        memory_limit(a.frame.max_memory),
+    )?;
     let (res, report) = run_and_report(
         &plan,
         &points,
