@@ -1,25 +1,29 @@
-//! `spikingrtnh eval`: score a split by the K-Radar protocol.
+//! `spikingrtnh eval`: score a split by an evaluation protocol
+//! (`--protocol kradar-revised|kradar-legacy|exact`).
 //!
 //! Mode A (`--predictions PDIR`) scores KITTI-style prediction rows made
-//! elsewhere (`PDIR/{seq}/{name}.txt`). Mode B (`--model M --weights W`) runs
-//! the simulator on every frame first, writing `ODIR/pred/...`, resuming
-//! frames already done. Both print the AP table and, with `--out`, write
-//! `ODIR/eval.json`.
+//! elsewhere (`PDIR/{seq}/{name}.txt`, or mode B's output directory). Its
+//! region is `--roi`, else the `--model` file's, else the wide one. Mode B
+//! (`--model M --weights W`) runs the simulator on every frame first, writing
+//! `ODIR/pred/...`, resuming frames already done; its region is the model's.
+//! Both print the AP table and, with `--out`, write `ODIR/eval.json` with the
+//! whole configuration.
 
 use std::path::PathBuf;
 
 use anyhow::{bail, Context};
 use indicatif::{ProgressBar, ProgressStyle};
 
-use spikingrtnh::data::layout::{load_split, Layout};
+use spikingrtnh::data::layout::Layout;
 use spikingrtnh::data::roi::Roi;
+use spikingrtnh::eval::split::{load_eval_split, resolve_prediction_dir, GroundTruthRules};
 use spikingrtnh::engine::{EngineKind, RunOptions};
-use spikingrtnh::eval::report::{format_energy, format_table, write_json, EvalReport};
+use spikingrtnh::eval::report::{format_energy, format_table, write_json, EvalReport, EvalSetup};
 use spikingrtnh::eval::runner::{
     energy_summary, engine_name, FrameSource, RunSettings, SplitRunner,
 };
 use spikingrtnh::eval::split::{ground_truth, read_split_predictions};
-use spikingrtnh::eval::{evaluate, EvalConfig, IouConvention, Matching, RecallPoints};
+use spikingrtnh::eval::{evaluate, EvalConfig, Matching, Protocol, RecallPoints};
 use spikingrtnh::pipeline::{FrameOptions, Plan};
 
 #[derive(clap::ValueEnum, Clone, Copy, Debug)]
@@ -41,21 +45,24 @@ pub enum MatchingArg {
 }
 
 #[derive(clap::ValueEnum, Clone, Copy, Debug)]
-pub enum IouArg {
-    /// True radar-frame geometry.
+pub enum ProtocolArg {
+    /// K-Radar's get_official_eval_result_revised (the paper's tables).
+    KradarRevised,
+    /// K-Radar's older get_official_eval_result (11 points, z_center 1.0).
+    KradarLegacy,
+    /// True geometry, unrounded ground truth (differs from published numbers).
     Exact,
-    /// As KITTI's code reads K-Radar rows (l/w swapped, z as bottom).
-    KradarRows,
 }
 
 /// Arguments of `spikingrtnh eval`.
 #[derive(clap::Args, Debug)]
 pub struct Args {
-    /// Mode A: directory of prediction rows `{seq}/{name}.txt`.
-    #[arg(long, conflicts_with_all = ["model", "weights"])]
+    /// Mode A: directory of prediction rows `{seq}/{name}.txt` (or mode B's
+    /// output directory).
+    #[arg(long, conflicts_with = "weights")]
     pub predictions: Option<PathBuf>,
-    /// Mode B: model file (TOML).
-    #[arg(long, requires = "weights")]
+    /// Model file (TOML). Mode B runs it; in mode A its ROI is evaluated.
+    #[arg(long)]
     pub model: Option<PathBuf>,
     /// Mode B: safetensors checkpoint.
     #[arg(long, requires = "model")]
@@ -72,15 +79,20 @@ pub struct Args {
     /// Output directory: `eval.json`, and in mode B `pred/{seq}/...`.
     #[arg(long)]
     pub out: Option<PathBuf>,
-    /// Recall sampling of the AP.
-    #[arg(long, value_enum, default_value = "k41")]
-    pub recall: RecallArg,
-    /// Matching rule.
-    #[arg(long, value_enum, default_value = "kitti")]
-    pub matching: MatchingArg,
-    /// IoU geometry.
-    #[arg(long, value_enum, default_value = "exact")]
-    pub iou: IouArg,
+    /// Evaluation protocol: IoU convention, rounding, filters and averaging.
+    #[arg(long, value_enum, default_value = "kradar-revised")]
+    pub protocol: ProtocolArg,
+    /// Override the protocol's recall sampling (the result is then no
+    /// K-Radar protocol).
+    #[arg(long, value_enum)]
+    pub recall: Option<RecallArg>,
+    /// Override the protocol's matching rule (KITTI's).
+    #[arg(long, value_enum)]
+    pub matching: Option<MatchingArg>,
+    /// Mode A: evaluated region `x_min,y_min,z_min,x_max,y_max,z_max`
+    /// (metres, radar frame); default the `--model` file's, else the wide ROI.
+    #[arg(long, conflicts_with = "weights")]
+    pub roi: Option<String>,
     /// Mode A: keep only predictions with score above this.
     #[arg(long)]
     pub min_score: Option<f64>,
@@ -105,22 +117,76 @@ pub struct Args {
     pub costs: Option<PathBuf>,
 }
 
+fn protocol(a: &Args) -> Protocol {
+    match a.protocol {
+        ProtocolArg::KradarRevised => Protocol::KRadarRevised,
+        ProtocolArg::KradarLegacy => Protocol::KRadarLegacy,
+        ProtocolArg::Exact => Protocol::Exact,
+    }
+}
+
 fn eval_config(a: &Args) -> EvalConfig {
-    EvalConfig {
-        recall: match a.recall {
+    let mut c = protocol(a).config();
+    if let Some(r) = a.recall {
+        c.recall = match r {
             RecallArg::K41 => RecallPoints::K41,
             RecallArg::R40 => RecallPoints::R40,
             RecallArg::R11 => RecallPoints::R11,
-        },
-        matching: match a.matching {
+        };
+    }
+    if let Some(m) = a.matching {
+        c.matching = match m {
             MatchingArg::Kitti => Matching::Kitti,
             MatchingArg::ScoreGreedy => Matching::ScoreGreedy,
-        },
-        convention: match a.iou {
-            IouArg::Exact => IouConvention::Exact,
-            IouArg::KradarRows => IouConvention::KRadarRows,
-        },
-        ..EvalConfig::default()
+        };
+    }
+    c
+}
+
+/// Parses `--roi x_min,y_min,z_min,x_max,y_max,z_max`.
+fn parse_roi(text: &str) -> anyhow::Result<Roi> {
+    let v: Vec<f64> = text
+        .split(',')
+        .map(|t| t.trim().parse::<f64>())
+        .collect::<Result<_, _>>()
+        .map_err(|_| anyhow::anyhow!("--roi `{text}`: expected six comma-separated numbers x_min,y_min,z_min,x_max,y_max,z_max"))?;
+    if v.len() != 6 || v.iter().any(|x| !x.is_finite()) {
+        bail!("--roi `{text}`: expected six finite comma-separated numbers x_min,y_min,z_min,x_max,y_max,z_max");
+    }
+    if !(v[0] < v[3] && v[1] < v[4] && v[2] < v[5]) {
+        bail!("--roi `{text}`: every minimum must be below its maximum");
+    }
+    Ok(Roi {
+        x: [v[0], v[3]],
+        y: [v[1], v[4]],
+        z: [v[2], v[5]],
+        voxel: Roi::WIDE.voxel,
+    })
+}
+
+fn model_roi(g: &spikingrtnh::model::topology::Geometry) -> Roi {
+    Roi {
+        x: g.roi[0],
+        y: g.roi[1],
+        z: g.roi[2],
+        voxel: g.voxel_size,
+    }
+}
+
+fn setup(a: &Args, cfg: &EvalConfig, roi: &Roi, roi_source: &str) -> EvalSetup {
+    EvalSetup {
+        protocol: cfg.protocol.name().to_string(),
+        pure_protocol: cfg.is_pure_protocol(),
+        ground_truth: GroundTruthRules::of(cfg.protocol),
+        roi: [roi.x[0], roi.y[0], roi.z[0], roi.x[1], roi.y[1], roi.z[1]],
+        roi_source: roi_source.to_string(),
+        data: a.data.display().to_string(),
+        split: a.split.clone(),
+        mode: if a.predictions.is_some() { "A" } else { "B" }.to_string(),
+        predictions: a.predictions.as_ref().map(|p| p.display().to_string()),
+        min_score: a.min_score,
+        run: None,
+        model: None,
     }
 }
 
@@ -135,13 +201,25 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let cfg = eval_config(&args);
     let layout = layout(&args);
     let report = if let Some(pdir) = &args.predictions {
-        // Mode A: ground truth filtered by the wide ROI and azimuth.
-        let frames = load_split(&layout, &args.split, &Roi::WIDE).with_context(|| {
-            format!("reading split `{}` of {}", args.split, args.data.display())
-        })?;
+        // Mode A: the region is --roi, else the model file's, else the wide one.
+        let (roi, source) = match (&args.roi, &args.model) {
+            (Some(r), _) => (parse_roi(r)?, "--roi"),
+            (None, Some(m)) => {
+                let t = spikingrtnh::model::topology::Topology::from_file(m)?;
+                (model_roi(&t.geometry), "model")
+            }
+            (None, None) => (Roi::WIDE, "wide"),
+        };
+        let frames = load_eval_split(&layout, &args.split, &roi, GroundTruthRules::of(cfg.protocol))
+            .with_context(|| {
+                format!("reading split `{}` of {}", args.split, args.data.display())
+            })?;
         let gt = ground_truth(&frames);
-        let dt = read_split_predictions(pdir, &frames, args.min_score)?;
+        let dt = read_split_predictions(&resolve_prediction_dir(pdir), &frames, args.min_score)?;
+        let mut setup = setup(&args, &cfg, &roi, source);
+        setup.model = args.model.as_ref().map(|m| m.display().to_string());
         EvalReport {
+            setup,
             table: evaluate(&gt, &dt, &cfg)?,
             energy: None,
         }
@@ -176,16 +254,10 @@ fn run_model(
         bail!("mode B needs --out ODIR for its per-frame predictions");
     };
     let plan = Plan::load(model, weights, args.ann)?;
-    let g = &plan.topology.geometry;
-    let roi = Roi {
-        x: g.roi[0],
-        y: g.roi[1],
-        z: g.roi[2],
-        voxel: g.voxel_size,
-    };
+    let roi = model_roi(&plan.topology.geometry);
     let decoder = plan.decoder()?;
     let engine_kind = super::run::pick_engine(args.engine, args.ann);
-    let frames = load_split(layout, &args.split, &roi)
+    let frames = load_eval_split(layout, &args.split, &roi, GroundTruthRules::of(cfg.protocol))
         .with_context(|| format!("reading split `{}` of {}", args.split, args.data.display()))?;
     let jobs = args
         .jobs
@@ -238,7 +310,10 @@ fn run_model(
     bar.finish();
     let gt = ground_truth(&frames);
     let dt: Vec<_> = results.iter().map(|r| r.eval_detections()).collect();
+    let mut setup = setup(args, cfg, &roi, "model");
+    setup.run = Some(runner.settings.clone());
     Ok(EvalReport {
+        setup,
         table: evaluate(&gt, &dt, cfg)?,
         energy: Some(energy_summary(&results)),
     })

@@ -16,6 +16,10 @@
 //! Parsed boxes have full extents and yaw in radians, still in the LiDAR
 //! frame; [`crate::data::calib::Calib`] moves them to the radar frame. Blank
 //! lines are ignored; anything else malformed is an [`Error::Line`].
+//!
+//! Visibility: [`Visibility`] selects the evaluated objects by their tag.
+//! K-Radar evaluates every object (`onlyR: False` in all its configs);
+//! [`LabelObject::radar_visible`] is the `onlyR: True` rule.
 
 use std::fmt::Write as _;
 use std::path::Path;
@@ -125,6 +129,27 @@ impl LabelObject {
             Some(a) => a.trim() == "R",
         }
     }
+
+    /// Whether the object is evaluated under a visibility rule.
+    pub fn passes(&self, v: Visibility) -> bool {
+        match v {
+            Visibility::All => true,
+            Visibility::RadarOnly => self.radar_visible(),
+        }
+    }
+}
+
+/// Which objects of a label file are evaluated, by their availability tag
+/// (`R`, `L`, `L1` in v1.1 / v2.1 labels; v1.0 and v2.0 have none and count
+/// as `R`, as K-Radar's loaders set it).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Visibility {
+    /// Every object, whatever its tag: K-Radar's `onlyR: False`, which every
+    /// one of its configs sets.
+    All,
+    /// Only objects tagged `R` (or untagged): K-Radar's `onlyR: True`.
+    RadarOnly,
 }
 
 /// A parsed label file.

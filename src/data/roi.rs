@@ -1,10 +1,17 @@
-//! The region of interest and the evaluation filter.
+//! The region of interest: the point crop and the object filters.
 //!
 //! Contract: the wide SpikingRTNH ROI, radar frame, x [0, 72], y [-16, 16],
 //! z [-2, 7.6] metres, gridded into 0.4 m cells, 180 x 80 x 24 (X x Y x Z).
-//! A point is inside when strictly inside on every axis. An object is kept for
-//! evaluation when its centre is inside and its azimuth atan2(y, x) is within
-//! +-53 degrees.
+//! Two rules, kept apart on purpose:
+//! - the *point crop* of the input ([`Roi::contains`]) is strict on every
+//!   axis (`min < c < max`), as the authors' voxeliser (`filter_roi`) is;
+//! - the *object filter* of the evaluation ([`ObjectFilter::KRadar`],
+//!   [`Roi::keep_object`]) keeps an object exactly on a bound, as K-Radar's
+//!   label loader does (it drops an object only if `x < x_min or x > x_max`,
+//!   ..., or its azimuth `atan2(y, x) * 180 / pi` is below -53 or above 53).
+//!
+//! [`Roi::keep_for_eval`] is the project's older strict object rule; the
+//! synthetic labeller and training still use it.
 
 use crate::boxes::Box3d;
 
@@ -45,10 +52,44 @@ impl Roi {
             && z < self.z[1]
     }
 
-    /// The evaluation filter: centre inside and |azimuth| <= 53 degrees.
+    /// The project's strict object rule: centre strictly inside and
+    /// |azimuth| <= 53 degrees (synthetic labels and training use it).
     pub fn keep_for_eval(&self, b: &Box3d) -> bool {
         self.contains(b.x, b.y, b.z) && b.y.atan2(b.x).abs() <= AZIMUTH_FOV_DEG.to_radians()
     }
+
+    /// K-Radar's object filter (`get_label` with `consider_roi`, after the
+    /// calibration): bounds inclusive, azimuth in degrees within [-53, 53].
+    pub fn keep_object_kradar(&self, b: &Box3d) -> bool {
+        let az = b.y.atan2(b.x) * (180.0 / std::f64::consts::PI);
+        if az < -AZIMUTH_FOV_DEG || az > AZIMUTH_FOV_DEG {
+            return false;
+        }
+        !(b.x < self.x[0]
+            || b.x > self.x[1]
+            || b.y < self.y[0]
+            || b.y > self.y[1]
+            || b.z < self.z[0]
+            || b.z > self.z[1])
+    }
+
+    /// Whether an object's centre passes `filter`.
+    pub fn keep_object(&self, b: &Box3d, filter: ObjectFilter) -> bool {
+        match filter {
+            ObjectFilter::KRadar => self.keep_object_kradar(b),
+            ObjectFilter::Strict => self.keep_for_eval(b),
+        }
+    }
+}
+
+/// Which objects of a frame the evaluation keeps, by their centre.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ObjectFilter {
+    /// K-Radar's: inclusive bounds, azimuth within +-53 degrees inclusive.
+    KRadar,
+    /// The project's older rule: strictly inside, |azimuth| <= 53 degrees.
+    Strict,
 }
 
 /// Whether the point lies inside the oriented box (boundary included).

@@ -5,13 +5,18 @@
 //!
 //! Shape contract: `gt[f]` and `dt[f]` are the ground-truth boxes and the
 //! detections of frame `f` (same frame count). Per class, boxes of other
-//! classes are ignored. AP is in percent; `None` when the class has no
-//! ground truth.
+//! classes are ignored. AP is in percent; a class without ground truth gets
+//! 0 under the K-Radar protocols (as their code prints) and `None` under
+//! `exact`. [`Protocol`] fixes the IoU convention, recall averaging and
+//! empty-class rule together (and, through `eval::split`, ground-truth
+//! rounding and object filters).
 
 use serde::{Deserialize, Serialize};
 
 use crate::boxes::{Box3d, ObjClass};
-use crate::detect::iou::{bev_iou, iou_3d};
+use crate::data::labels::Visibility;
+use crate::data::roi::ObjectFilter;
+use crate::detect::iou::{bev_iou, iou_3d, kitti_3d_iou, kitti_bev_iou};
 use crate::detect::Detection;
 use crate::error::{Error, Result};
 
@@ -82,35 +87,107 @@ pub enum Matching {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, Default)]
 #[serde(rename_all = "kebab-case")]
 pub enum IouConvention {
-    /// The boxes' true geometry in the radar frame.
+    /// The boxes' true geometry in the radar frame (f64, exact polygon
+    /// clipping, vertical extent [z - h/2, z + h/2]).
     #[default]
     Exact,
-    /// What KITTI's eval computes from K-Radar's rows: the BEV rectangle
-    /// sees `l` and `w` swapped (rows put radar y first, and KITTI's corner
-    /// rotation is clockwise), and z is taken as the box bottom (KITTI's
-    /// camera y), so the vertical extent is [z - h, z].
-    KRadarRows,
+    /// K-Radar's KITTI code reading its rows, `eval_revised.py`: f32 rotated
+    /// IoU of `[y, x, l, w, yaw]` (every rectangle turned 90 degrees) with its
+    /// 1e-6 point-in-box tolerance; vertical extent [z - h/2, z + h/2]
+    /// (z_center 0.5).
+    KRadarRevised,
+    /// The same with `eval.py`'s z_center 1.0: vertical extent [z - h, z].
+    KRadarLegacy,
 }
 
 impl IouConvention {
-    fn view(self, b: &Box3d) -> Box3d {
+    /// IoU of a ground truth `gt` and a detection `dt` under this convention
+    /// (K-Radar's code is not symmetric in f32, so the order matters).
+    pub fn iou(self, metric: Metric, gt: &Box3d, dt: &Box3d) -> f64 {
+        match (self, metric) {
+            (IouConvention::Exact, Metric::Bev) => bev_iou(gt, dt),
+            (IouConvention::Exact, Metric::ThreeD) => iou_3d(gt, dt),
+            (_, Metric::Bev) => kitti_bev_iou(gt, dt),
+            (IouConvention::KRadarRevised, Metric::ThreeD) => kitti_3d_iou(gt, dt, 0.5),
+            (IouConvention::KRadarLegacy, Metric::ThreeD) => kitti_3d_iou(gt, dt, 1.0),
+        }
+    }
+}
+
+/// An evaluation protocol: IoU convention, ground-truth rounding, object
+/// filters, recall averaging and the empty-class rule, fixed together so they
+/// cannot be mixed by accident. `docs/evaluation.md` gives each rule with the
+/// K-Radar file it comes from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum Protocol {
+    /// K-Radar's `get_official_eval_result_revised` (`is_validation_updated:
+    /// True`, the paper's tables): 41 points / 41, z_center 0.5.
+    #[default]
+    KRadarRevised,
+    /// K-Radar's older `get_official_eval_result`: 11 points, z_center 1.0.
+    KRadarLegacy,
+    /// True geometry, unrounded ground truth; otherwise as `KRadarRevised`.
+    /// Differs from published K-Radar numbers by design.
+    Exact,
+}
+
+impl Protocol {
+    /// The name used on the command line and in reports.
+    pub fn name(self) -> &'static str {
         match self {
-            IouConvention::Exact => *b,
-            IouConvention::KRadarRows => Box3d {
-                l: b.w,
-                w: b.l,
-                z: b.z - b.h / 2.0,
-                ..*b
-            },
+            Protocol::KRadarRevised => "kradar-revised",
+            Protocol::KRadarLegacy => "kradar-legacy",
+            Protocol::Exact => "exact",
         }
     }
 
-    /// IoU of two boxes under this convention.
-    pub fn iou(self, metric: Metric, a: &Box3d, b: &Box3d) -> f64 {
-        let (a, b) = (self.view(a), self.view(b));
-        match metric {
-            Metric::Bev => bev_iou(&a, &b),
-            Metric::ThreeD => iou_3d(&a, &b),
+    pub fn convention(self) -> IouConvention {
+        match self {
+            Protocol::KRadarRevised => IouConvention::KRadarRevised,
+            Protocol::KRadarLegacy => IouConvention::KRadarLegacy,
+            Protocol::Exact => IouConvention::Exact,
+        }
+    }
+
+    pub fn recall(self) -> RecallPoints {
+        match self {
+            Protocol::KRadarLegacy => RecallPoints::R11,
+            _ => RecallPoints::K41,
+        }
+    }
+
+    /// Whether ground-truth boxes are rounded to 2 decimals, as K-Radar's
+    /// `dict_datum_to_kitti` writes them.
+    pub fn rounds_ground_truth(self) -> bool {
+        self != Protocol::Exact
+    }
+
+    /// Whether a class without ground truth scores 0 (K-Radar) rather than
+    /// `None`.
+    pub fn empty_class_scores_zero(self) -> bool {
+        self != Protocol::Exact
+    }
+
+    /// Which labelled objects are evaluated. Every K-Radar config sets
+    /// `onlyR: False`, and `exact` keeps the same objects.
+    pub fn visibility(self) -> Visibility {
+        Visibility::All
+    }
+
+    /// The object filter: K-Radar's inclusive ROI and azimuth test.
+    pub fn object_filter(self) -> ObjectFilter {
+        ObjectFilter::KRadar
+    }
+
+    /// The evaluation settings of this protocol (KITTI matching).
+    pub fn config(self) -> EvalConfig {
+        EvalConfig {
+            recall: self.recall(),
+            convention: self.convention(),
+            empty_class_zero: self.empty_class_scores_zero(),
+            protocol: self,
+            ..EvalConfig::default()
         }
     }
 }
@@ -122,23 +199,40 @@ pub struct EvalConfig {
     pub metrics: Vec<Metric>,
     /// Minimum overlaps; a match needs IoU strictly greater.
     pub iou_thresholds: Vec<f64>,
+    /// The protocol the other fields were taken from.
+    pub protocol: Protocol,
     pub recall: RecallPoints,
     pub matching: Matching,
     pub convention: IouConvention,
+    /// A class without ground truth gets AP 0 (K-Radar) instead of `None`.
+    pub empty_class_zero: bool,
 }
 
 impl Default for EvalConfig {
-    /// Sedan and Bus or Truck, BEV and 3D, IoU 0.3 / 0.5 / 0.7, 41 points,
-    /// KITTI matching, exact geometry.
+    /// Sedan and Bus or Truck, BEV and 3D, IoU 0.3 / 0.5 / 0.7, the revised
+    /// K-Radar protocol, KITTI matching.
     fn default() -> Self {
         EvalConfig {
             classes: vec![ObjClass::Sedan, ObjClass::BusOrTruck],
             metrics: vec![Metric::Bev, Metric::ThreeD],
             iou_thresholds: vec![0.3, 0.5, 0.7],
+            protocol: Protocol::KRadarRevised,
             recall: RecallPoints::K41,
             matching: Matching::Kitti,
-            convention: IouConvention::Exact,
+            convention: IouConvention::KRadarRevised,
+            empty_class_zero: true,
         }
+    }
+}
+
+impl EvalConfig {
+    /// Whether the settings are exactly their protocol's (no override).
+    pub fn is_pure_protocol(&self) -> bool {
+        let p = self.protocol.config();
+        self.recall == p.recall
+            && self.matching == p.matching
+            && self.convention == p.convention
+            && self.empty_class_zero == p.empty_class_zero
     }
 }
 
@@ -304,7 +398,7 @@ fn frames_for(
                 scores: ds.iter().map(|x| x.score).collect(),
                 iou: ds
                     .iter()
-                    .map(|x| gs.iter().map(|b| conv.iou(metric, &x.bbox, b)).collect())
+                    .map(|x| gs.iter().map(|b| conv.iou(metric, b, &x.bbox)).collect())
                     .collect(),
                 num_gt: gs.len(),
             }
@@ -397,7 +491,8 @@ pub struct ApEntry {
     pub class: ObjClass,
     pub metric: Metric,
     pub iou: f64,
-    /// Percent; `None` when the class has no ground truth.
+    /// Percent; `None` when the class has no ground truth and the protocol
+    /// does not score such a class 0.
     pub ap: Option<f64>,
     pub num_gt: usize,
     pub num_det: usize,
@@ -437,7 +532,11 @@ pub fn evaluate(gt: &[Vec<Box3d>], dt: &[Vec<Detection>], cfg: &EvalConfig) -> R
                     class,
                     metric,
                     iou,
-                    ap: (pr.num_gt > 0).then(|| pr.ap(cfg.recall)),
+                    ap: if pr.num_gt > 0 || cfg.empty_class_zero {
+                        Some(pr.ap(cfg.recall))
+                    } else {
+                        None
+                    },
                     num_gt: pr.num_gt,
                     num_det: pr.num_det,
                 });

@@ -8,5 +8,6 @@ pub mod runner;
 pub mod split;
 
 pub use ap::{
-    evaluate, ApEntry, ApTable, EvalConfig, IouConvention, Matching, Metric, RecallPoints,
+    evaluate, ApEntry, ApTable, EvalConfig, IouConvention, Matching, Metric, Protocol,
+    RecallPoints,
 };

@@ -2,7 +2,10 @@
 //!
 //! Shape contract: the table has one row per (class, metric) and one column
 //! per IoU threshold, AP in percent with two decimals (`-` when the class
-//! has no ground truth). The JSON report is `EvalReport` serialised.
+//! has no ground truth and the protocol does not score it 0). The JSON
+//! report is `EvalReport` serialised: the whole setup (protocol, rules, ROI,
+//! data, mode, and in mode B model, weights, T, r, engine), the table, and
+//! the energy in mode B.
 
 use std::fmt::Write as _;
 use std::path::Path;
@@ -28,9 +31,39 @@ pub struct EnergySummary {
     pub estimate_per_frame: crate::eval::runner::FrameEstimate,
 }
 
+/// The whole configuration of an evaluation, as `eval.json` records it.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct EvalSetup {
+    /// `kradar-revised`, `kradar-legacy` or `exact`.
+    pub protocol: String,
+    /// False when `--recall` or `--matching` overrode the protocol's rule.
+    pub pure_protocol: bool,
+    /// Ground-truth visibility, object filter and rounding.
+    pub ground_truth: crate::eval::split::GroundTruthRules,
+    /// The evaluated region `[x_min, y_min, z_min, x_max, y_max, z_max]`.
+    pub roi: [f64; 6],
+    /// Where the ROI came from: `model`, `--roi` or `wide`.
+    pub roi_source: String,
+    pub data: String,
+    pub split: String,
+    /// `A` (prediction rows) or `B` (simulated).
+    pub mode: String,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub predictions: Option<String>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub min_score: Option<f64>,
+    /// Mode B: model, weights, steps T, BTI ratio r, engine, ANN.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub run: Option<crate::eval::runner::RunSettings>,
+    /// Mode A with `--model`: the model file the ROI came from.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub model: Option<String>,
+}
+
 /// Everything `spikingrtnh eval` reports.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct EvalReport {
+    pub setup: EvalSetup,
     pub table: ApTable,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub energy: Option<EnergySummary>,
@@ -39,10 +72,20 @@ pub struct EvalReport {
 /// The AP table as text.
 pub fn format_table(t: &ApTable) -> String {
     let mut s = String::new();
+    let c = &t.config;
     let _ = writeln!(
         s,
-        "AP ({:?} recall points, {:?} matching, {:?} IoU), {} frames",
-        t.config.recall, t.config.matching, t.config.convention, t.frames
+        "AP, protocol {}{} ({:?} recall points, {:?} matching, {:?} IoU), {} frames",
+        c.protocol.name(),
+        if c.is_pure_protocol() {
+            ""
+        } else {
+            " with overrides (not a K-Radar protocol)"
+        },
+        c.recall,
+        c.matching,
+        c.convention,
+        t.frames
     );
     let _ = write!(s, "{:<14} {:<4} {:>6} {:>6}", "class", "kind", "gt", "det");
     for iou in &t.config.iou_thresholds {

@@ -1,23 +1,143 @@
-//! Ground truth and predictions of a split, frame by frame (mode A of
-//! `spikingrtnh eval`).
+//! Ground truth and predictions of a split, frame by frame, under an
+//! evaluation protocol.
 //!
-//! Shape contract: frames come from `data::layout::load_split` (split order,
-//! frames without an evaluated object skipped); the predictions of frame
-//! `{seq},{name}` are read from `{pdir}/{seq}/{name}` (KITTI prediction
-//! rows; `name` ends in `.txt`). A missing prediction file is an error: the
-//! K-Radar tools write a dummy row for a frame without detections.
+//! Shape contract: [`load_eval_split`] reads `{root}/{split}.txt` and returns,
+//! in split order, the frames that keep at least one object (K-Radar's
+//! `remove_0_obj`), each with its radar-frame boxes chosen by the protocol's
+//! [`GroundTruthRules`]: detected classes only, the visibility rule, the
+//! object filter (on unrounded centres, after the calibration), then, for the
+//! K-Radar protocols, every number rounded to 2 decimals as
+//! `dict_datum_to_kitti` writes its rows. The predictions of frame
+//! `{seq},{name}` are read from `{pdir}/{seq}/{name}` (KITTI prediction rows;
+//! `name` ends in `.txt`). A missing prediction file is an error: the
+//! K-Radar tools, and mode B, write a dummy row for a frame without
+//! detections.
 
+use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
+use serde::{Deserialize, Serialize};
+
 use crate::boxes::Box3d;
-use crate::data::layout::FrameRef;
+use crate::data::calib::{read_calib, Calib};
+use crate::data::labels::{read_labels, Visibility};
+use crate::data::layout::{read_split, FrameRef, Layout, SplitEntry};
+use crate::data::roi::{ObjectFilter, Roi};
 use crate::detect::Detection;
 use crate::error::Result;
+use crate::eval::ap::Protocol;
 use crate::eval::kitti_rows::read_predictions;
+
+/// How ground-truth boxes are chosen and written.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+pub struct GroundTruthRules {
+    pub visibility: Visibility,
+    pub filter: ObjectFilter,
+    /// Round every box number to 2 decimals (numpy's `np.round(v, 2)`).
+    pub round_2dp: bool,
+}
+
+impl GroundTruthRules {
+    /// The rules of a protocol.
+    pub fn of(p: Protocol) -> Self {
+        GroundTruthRules {
+            visibility: p.visibility(),
+            filter: p.object_filter(),
+            round_2dp: p.rounds_ground_truth(),
+        }
+    }
+}
+
+/// numpy's `np.round(v, 2)`: `rint(v * 100) / 100` (ties to even).
+pub fn round_2dp(v: f64) -> f64 {
+    (v * 100.0).round_ties_even() / 100.0
+}
+
+/// A box with every number rounded as K-Radar's ground-truth rows are.
+pub fn round_box(b: &Box3d) -> Box3d {
+    Box3d {
+        class: b.class,
+        x: round_2dp(b.x),
+        y: round_2dp(b.y),
+        z: round_2dp(b.z),
+        l: round_2dp(b.l),
+        w: round_2dp(b.w),
+        h: round_2dp(b.h),
+        yaw: round_2dp(b.yaw),
+    }
+}
+
+/// One frame's evaluated ground truth.
+pub fn load_eval_frame(
+    layout: &Layout,
+    entry: &SplitEntry,
+    roi: &Roi,
+    rules: GroundTruthRules,
+    calib: &Calib,
+) -> Result<FrameRef> {
+    let label_path = layout.label_path(&entry.seq, &entry.name);
+    let labels = read_labels(&label_path, None)?;
+    let boxes = labels
+        .objects
+        .iter()
+        .filter(|o| o.passes(rules.visibility))
+        .filter_map(|o| o.bbox_lidar())
+        .map(|b| calib.lidar_to_radar(&b))
+        .filter(|b| roi.keep_object(b, rules.filter))
+        .map(|b| if rules.round_2dp { round_box(&b) } else { b })
+        .collect();
+    Ok(FrameRef {
+        seq: entry.seq.clone(),
+        name: entry.name.clone(),
+        points_path: layout.points_path(&entry.seq, &labels.header.rdr_idx),
+        header: labels.header,
+        label_path,
+        boxes,
+    })
+}
+
+/// The frames of a split with at least one evaluated object, in split order.
+pub fn load_eval_split(
+    layout: &Layout,
+    split: &str,
+    roi: &Roi,
+    rules: GroundTruthRules,
+) -> Result<Vec<FrameRef>> {
+    let entries = read_split(&layout.split_path(split))?;
+    let mut calibs: HashMap<String, Calib> = HashMap::new();
+    let mut out = Vec::with_capacity(entries.len());
+    for e in &entries {
+        let calib = match calibs.get(&e.seq) {
+            Some(c) => *c,
+            None => {
+                let c = read_calib(&layout.calib_path(&e.seq))?;
+                calibs.insert(e.seq.clone(), c);
+                c
+            }
+        };
+        let f = load_eval_frame(layout, e, roi, rules, &calib)?;
+        if !f.boxes.is_empty() {
+            out.push(f);
+        }
+    }
+    Ok(out)
+}
 
 /// The prediction file of a frame under `pdir`.
 pub fn prediction_path(pdir: &Path, seq: &str, name: &str) -> PathBuf {
     pdir.join(seq).join(name)
+}
+
+/// The rows directory of a `--predictions` argument: mode B's output
+/// directory `ODIR` holds its rows under `ODIR/pred`, so `ODIR` is accepted
+/// as well as `ODIR/pred`.
+pub fn resolve_prediction_dir(pdir: &Path) -> PathBuf {
+    let inner = pdir.join("pred");
+    if inner.is_dir() && pdir.join("eval.json").is_file() {
+        inner
+    } else {
+        pdir.to_path_buf()
+    }
 }
 
 /// The ground truth of the frames, in order.
