@@ -16,13 +16,13 @@ use indicatif::{ProgressBar, ProgressStyle};
 
 use spikingrtnh::data::layout::Layout;
 use spikingrtnh::data::roi::Roi;
-use spikingrtnh::eval::split::{load_eval_split, resolve_prediction_dir, GroundTruthRules};
 use spikingrtnh::engine::{EngineKind, RunOptions};
 use spikingrtnh::eval::report::{format_energy, format_table, write_json, EvalReport, EvalSetup};
 use spikingrtnh::eval::runner::{
     energy_summary, engine_name, FrameSource, RunSettings, SplitRunner,
 };
 use spikingrtnh::eval::split::{ground_truth, read_split_predictions};
+use spikingrtnh::eval::split::{load_eval_split, resolve_prediction_dir, GroundTruthRules};
 use spikingrtnh::eval::{evaluate, EvalConfig, Matching, Protocol, RecallPoints};
 use spikingrtnh::pipeline::{FrameOptions, Plan};
 
@@ -210,10 +210,13 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             }
             (None, None) => (Roi::WIDE, "wide"),
         };
-        let frames = load_eval_split(&layout, &args.split, &roi, GroundTruthRules::of(cfg.protocol))
-            .with_context(|| {
-                format!("reading split `{}` of {}", args.split, args.data.display())
-            })?;
+        let frames = load_eval_split(
+            &layout,
+            &args.split,
+            &roi,
+            GroundTruthRules::of(cfg.protocol),
+        )
+        .with_context(|| format!("reading split `{}` of {}", args.split, args.data.display()))?;
         let gt = ground_truth(&frames);
         let dt = read_split_predictions(&resolve_prediction_dir(pdir), &frames, args.min_score)?;
         let mut setup = setup(&args, &cfg, &roi, source);
@@ -257,8 +260,13 @@ fn run_model(
     let roi = model_roi(&plan.topology.geometry);
     let decoder = plan.decoder()?;
     let engine_kind = super::run::pick_engine(args.engine, args.ann);
-    let frames = load_eval_split(layout, &args.split, &roi, GroundTruthRules::of(cfg.protocol))
-        .with_context(|| format!("reading split `{}` of {}", args.split, args.data.display()))?;
+    let frames = load_eval_split(
+        layout,
+        &args.split,
+        &roi,
+        GroundTruthRules::of(cfg.protocol),
+    )
+    .with_context(|| format!("reading split `{}` of {}", args.split, args.data.display()))?;
     let jobs = args
         .jobs
         .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))

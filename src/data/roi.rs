@@ -62,7 +62,7 @@ impl Roi {
     /// calibration): bounds inclusive, azimuth in degrees within [-53, 53].
     pub fn keep_object_kradar(&self, b: &Box3d) -> bool {
         let az = b.y.atan2(b.x) * (180.0 / std::f64::consts::PI);
-        if az < -AZIMUTH_FOV_DEG || az > AZIMUTH_FOV_DEG {
+        if !(-AZIMUTH_FOV_DEG..=AZIMUTH_FOV_DEG).contains(&az) {
             return false;
         }
         !(b.x < self.x[0]

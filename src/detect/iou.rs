@@ -323,7 +323,7 @@ pub fn kitti_bev_iou(gt: &Box3d, dt: &Box3d) -> f64 {
 pub fn kitti_3d_iou(gt: &Box3d, dt: &Box3d, z_center: f64) -> f64 {
     let rinc = kitti_bev_intersection(&kitti_rbox(gt), &kitti_rbox(dt));
     // The kernel leaves a non-positive (or NaN) intersection as it is.
-    if !(rinc > 0.0) {
+    if rinc <= 0.0 || rinc.is_nan() {
         return rinc as f64;
     }
     // boxes = detections, qboxes = ground truths in the kernel.

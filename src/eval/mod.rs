@@ -8,6 +8,5 @@ pub mod runner;
 pub mod split;
 
 pub use ap::{
-    evaluate, ApEntry, ApTable, EvalConfig, IouConvention, Matching, Metric, Protocol,
-    RecallPoints,
+    evaluate, ApEntry, ApTable, EvalConfig, IouConvention, Matching, Metric, Protocol, RecallPoints,
 };

@@ -1,5 +1,7 @@
 //! K-Radar evaluation: AP by hand for the 41-point, R40 and R11 rules, the
-//! KITTI threshold sampling, matching, and the KITTI-style rows.
+//! KITTI threshold sampling, matching, and the KITTI-style rows (on the exact
+//! geometry); then every rule of the K-Radar protocols by hand and against
+//! K-Radar's own code (`protocols`).
 
 use spikingrtnh::boxes::{Box3d, ObjClass};
 use spikingrtnh::detect::Detection;
@@ -8,7 +10,9 @@ use spikingrtnh::eval::kitti_rows::{
     gt_row, pred_row, read_ground_truth, read_predictions, write_ground_truth, write_predictions,
     DUMMY_ROW,
 };
-use spikingrtnh::eval::{evaluate, EvalConfig, IouConvention, Matching, Metric, RecallPoints};
+use spikingrtnh::eval::{
+    evaluate, EvalConfig, IouConvention, Matching, Metric, Protocol, RecallPoints,
+};
 use spikingrtnh::Error;
 
 fn car(x: f64, y: f64) -> Box3d {
@@ -32,11 +36,13 @@ fn close(a: f64, b: f64) -> bool {
     (a - b).abs() < 1e-9
 }
 
+/// The exact protocol: true geometry, so hand-computed IoUs hold.
+fn exact() -> EvalConfig {
+    Protocol::Exact.config()
+}
+
 fn cfg(recall: RecallPoints) -> EvalConfig {
-    EvalConfig {
-        recall,
-        ..EvalConfig::default()
-    }
+    EvalConfig { recall, ..exact() }
 }
 
 #[test]
@@ -68,7 +74,7 @@ fn perfect_predictions_give_100() {
 fn no_predictions_give_0() {
     let gt: Vec<Vec<Box3d>> = (0..5).map(|_| vec![car(10.0, 0.0)]).collect();
     let dt: Vec<Vec<Detection>> = vec![Vec::new(); 5];
-    let t = evaluate(&gt, &dt, &EvalConfig::default()).unwrap();
+    let t = evaluate(&gt, &dt, &exact()).unwrap();
     assert_eq!(t.get(ObjClass::Sedan, Metric::ThreeD, 0.3), Some(0.0));
     // Predictions of the wrong class or far away count for nothing too.
     let mut wrong = car(10.0, 0.0);
@@ -76,7 +82,7 @@ fn no_predictions_give_0() {
     let dt: Vec<Vec<Detection>> = (0..5)
         .map(|_| vec![det(wrong, 0.9), det(car(40.0, 5.0), 0.8)])
         .collect();
-    let t = evaluate(&gt, &dt, &EvalConfig::default()).unwrap();
+    let t = evaluate(&gt, &dt, &exact()).unwrap();
     assert_eq!(t.get(ObjClass::Sedan, Metric::Bev, 0.3), Some(0.0));
 }
 
@@ -126,7 +132,7 @@ fn hand_example_41_point_r40_r11() {
             let c = EvalConfig {
                 recall: points,
                 matching,
-                ..EvalConfig::default()
+                ..exact()
             };
             let t = evaluate(&gt, &dt, &c).unwrap();
             let ap = t.get(ObjClass::Sedan, Metric::Bev, 0.5).unwrap();
@@ -200,7 +206,7 @@ fn iou_threshold_is_strict_and_per_metric() {
     let mut p = car(12.0, 0.0);
     p.z = 1.0;
     let dt: Vec<Vec<Detection>> = (0..41).map(|_| vec![det(p, 0.8)]).collect();
-    let t = evaluate(&gt, &dt, &EvalConfig::default()).unwrap();
+    let t = evaluate(&gt, &dt, &exact()).unwrap();
     assert!(close(
         t.get(ObjClass::Sedan, Metric::Bev, 0.3).unwrap(),
         100.0
@@ -210,61 +216,11 @@ fn iou_threshold_is_strict_and_per_metric() {
 }
 
 #[test]
-fn kradar_rows_convention_swaps_length_and_width() {
-    // Shifted 2 m along the car: exact BEV IoU 1/3. KITTI's code on K-Radar
-    // rows sees the footprint turned by 90 degrees (2 m along x, 4 m along
-    // y), so the same shift leaves no overlap.
-    let a = car(10.0, 0.0);
-    let b = car(12.0, 0.0);
-    assert!(close(
-        IouConvention::Exact.iou(Metric::Bev, &a, &b),
-        1.0 / 3.0
-    ));
-    assert_eq!(IouConvention::KRadarRows.iou(Metric::Bev, &a, &b), 0.0);
-    // Sideways by 1 m: exact 4 x 1 = 4 of 12; rows convention 2 x 3 = 6 of
-    // 10, since the 4 m side now runs along y.
-    let c = car(10.0, 1.0);
-    assert!(close(
-        IouConvention::Exact.iou(Metric::Bev, &a, &c),
-        1.0 / 3.0
-    ));
-    assert!(close(
-        IouConvention::KRadarRows.iou(Metric::Bev, &a, &c),
-        6.0 / 10.0
-    ));
-    // Heights 2 and 4 with the same z = 0: exact extents [-1, 1] and
-    // [-2, 2], rows convention ([z - h, z]) [-2, 0] and [-4, 0]; both
-    // overlap by 2, so both give 16 / (16 + 32 - 16) = 1/2.
-    let mut tall = a;
-    tall.h = 4.0;
-    assert!(close(
-        IouConvention::Exact.iou(Metric::ThreeD, &a, &tall),
-        0.5
-    ));
-    assert!(close(
-        IouConvention::KRadarRows.iou(Metric::ThreeD, &a, &tall),
-        0.5
-    ));
-    // Tall box raised by 1: exact [-1, 3] vs [-1, 1] = 2 -> 1/2; rows
-    // [-3, 1] vs [-2, 0] = 2 -> 1/2; raised by 2: exact [0, 4] vs [-1, 1] = 1
-    // -> 8 / 40 = 1/5, rows [-2, 2] vs [-2, 0] = 2 -> 1/2.
-    tall.z = 2.0;
-    assert!(close(
-        IouConvention::Exact.iou(Metric::ThreeD, &a, &tall),
-        0.2
-    ));
-    assert!(close(
-        IouConvention::KRadarRows.iou(Metric::ThreeD, &a, &tall),
-        0.5
-    ));
-}
-
-#[test]
 fn evaluate_rejects_mismatched_frames_and_bad_scores() {
     let gt = vec![vec![car(10.0, 0.0)]];
-    assert!(evaluate(&gt, &[], &EvalConfig::default()).is_err());
+    assert!(evaluate(&gt, &[], &exact()).is_err());
     let dt = vec![vec![det(car(10.0, 0.0), f64::NAN)]];
-    assert!(evaluate(&gt, &dt, &EvalConfig::default()).is_err());
+    assert!(evaluate(&gt, &dt, &exact()).is_err());
 }
 
 #[test]
@@ -356,6 +312,7 @@ fn row_errors_name_file_and_line() {
 }
 
 mod split_runs {
+    use super::exact;
     use super::{car, det};
     use spikingrtnh::boxes::Box3d;
     use spikingrtnh::data::calib::{write_calib, Calib};
@@ -367,7 +324,7 @@ mod split_runs {
     use spikingrtnh::eval::kitti_rows::write_predictions;
     use spikingrtnh::eval::runner::{energy_summary, FrameSource, RunSettings, SplitRunner};
     use spikingrtnh::eval::split::{ground_truth, read_split_predictions};
-    use spikingrtnh::eval::{evaluate, EvalConfig, Metric};
+    use spikingrtnh::eval::{evaluate, Metric};
     use spikingrtnh::ledger::energy::CostTable;
     use spikingrtnh::model::init::random_tensors;
     use spikingrtnh::model::topology::Topology;
@@ -440,7 +397,7 @@ mod split_runs {
         // min_score is strict.
         let none = read_split_predictions(&pdir, &frames, Some(0.9)).unwrap();
         assert!(none.iter().all(Vec::is_empty));
-        let t = evaluate(&ground_truth(&frames), &dt, &EvalConfig::default()).unwrap();
+        let t = evaluate(&ground_truth(&frames), &dt, &exact()).unwrap();
         let e = t
             .entries
             .iter()
@@ -559,5 +516,464 @@ mod split_runs {
         let e = energy_summary(&serial);
         assert_eq!(e.frames, 3);
         assert!((e.joules_total - serial.iter().map(|r| r.joules).sum::<f64>()).abs() < 1e-15);
+    }
+}
+
+/// The K-Radar protocols rule by rule, by hand and against K-Radar's own
+/// code. The fixtures under `tests/data/kradar_eval/` were made by
+/// `tools/kradar_eval/make_fixtures.sh`, which runs K-Radar's
+/// `get_official_eval_result_revised` / `get_official_eval_result` (on numba's
+/// CUDA simulator) on the same rows.
+mod protocols {
+    use super::{car, det, exact};
+    use serde_json::Value;
+    use spikingrtnh::boxes::{Box3d, ObjClass};
+    use spikingrtnh::data::labels::Visibility;
+    use spikingrtnh::data::layout::Layout;
+    use spikingrtnh::data::roi::{ObjectFilter, Roi};
+    use spikingrtnh::detect::iou::{bev_iou, iou_3d, kitti_3d_iou, kitti_bev_iou};
+    use spikingrtnh::detect::Detection;
+    use spikingrtnh::eval::kitti_rows::read_ground_truth;
+    use spikingrtnh::eval::split::{
+        ground_truth, load_eval_split, read_split_predictions, round_2dp, GroundTruthRules,
+    };
+    use spikingrtnh::eval::{evaluate, ApTable, IouConvention, Metric, Protocol};
+    use std::path::{Path, PathBuf};
+
+    fn fixtures() -> PathBuf {
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/kradar_eval")
+    }
+
+    fn json(p: &Path) -> Value {
+        serde_json::from_str(&std::fs::read_to_string(p).unwrap()).unwrap()
+    }
+
+    fn box7(v: &Value) -> Box3d {
+        let f: Vec<f64> = v
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|x| x.as_f64().unwrap())
+            .collect();
+        Box3d {
+            class: ObjClass::Sedan,
+            x: f[0],
+            y: f[1],
+            z: f[2],
+            l: f[3],
+            w: f[4],
+            h: f[5],
+            yaw: f[6],
+        }
+    }
+
+    fn near(a: f64, b: f64, tol: f64) -> bool {
+        (a - b).abs() <= tol
+    }
+
+    #[test]
+    fn kradar_iou_equals_kradar_code_bit_for_bit() {
+        let cases = json(&fixtures().join("iou_cases.json"));
+        let cases = cases["cases"].as_array().unwrap();
+        assert_eq!(cases.len(), 200);
+        for (i, c) in cases.iter().enumerate() {
+            let (gt, dt) = (box7(&c["gt"]), box7(&c["dt"]));
+            let want = |k: &str| c[k].as_f64().unwrap();
+            assert_eq!(kitti_bev_iou(&gt, &dt), want("bev"), "case {i} BEV");
+            assert_eq!(
+                kitti_3d_iou(&gt, &dt, 0.5),
+                want("3d_revised"),
+                "case {i} 3D"
+            );
+            assert_eq!(
+                kitti_3d_iou(&gt, &dt, 1.0),
+                want("3d_legacy"),
+                "case {i} 3D legacy"
+            );
+        }
+    }
+
+    #[test]
+    fn identical_boxes_hit_the_upstream_tolerance_bug() {
+        // Every fourth case is a detection bit-identical to its ground truth.
+        // K-Radar's f32 point-in-box test (tolerance 1e-6, below the f32
+        // rounding of corners near 50 m) gives 0 or 1/3 for many of them;
+        // the exact geometry gives 1. The compatibility IoU reproduces it.
+        let cases = json(&fixtures().join("iou_cases.json"));
+        let (mut zero, mut third, mut one) = (0, 0, 0);
+        for c in cases["cases"].as_array().unwrap().iter().step_by(4) {
+            let (gt, dt) = (box7(&c["gt"]), box7(&c["dt"]));
+            assert_eq!(gt, dt);
+            assert!(near(bev_iou(&gt, &dt), 1.0, 1e-9));
+            let k = kitti_bev_iou(&gt, &dt);
+            assert_eq!(k, c["bev"].as_f64().unwrap());
+            if k == 0.0 {
+                zero += 1;
+            } else if near(k, 1.0 / 3.0, 1e-5) {
+                third += 1;
+            } else if near(k, 1.0, 1e-5) {
+                one += 1;
+            }
+        }
+        assert_eq!(zero + third + one, 50);
+        assert!(zero > 0 && third > 0 && one > 0, "{zero} {third} {one}");
+    }
+
+    #[test]
+    fn offset_box_scored_under_each_protocol() {
+        // A 4 x 2 x 2 m car, the detection 0.5 m further along x.
+        let gt = car(10.0, 0.0);
+        let dt = car(10.5, 0.0);
+        // Exact: 3.5 x 2 = 7 of 16 + 16 - 7 = 9 in BEV; same in 3D.
+        assert!(near(bev_iou(&gt, &dt), 7.0 / 9.0, 1e-12));
+        assert!(near(iou_3d(&gt, &dt), 7.0 / 9.0, 1e-12));
+        // K-Radar's rows turn the footprint by 90 degrees: the 2 m side runs
+        // along x, 1.5 x 4 = 6 of 10.
+        for conv in [IouConvention::KRadarRevised, IouConvention::KRadarLegacy] {
+            assert!(near(conv.iou(Metric::Bev, &gt, &dt), 0.6, 1e-7));
+            assert!(near(conv.iou(Metric::ThreeD, &gt, &dt), 0.6, 1e-7));
+        }
+        // Vertical extent: a 1 m tall detection at z = 0.5 over the 2 m car
+        // at z = 0. z_center 0.5: [0, 1] in [-1, 1], 8 / 16 = 1/2 (exact
+        // too); z_center 1.0 ([z - h, z]): [-0.5, 0.5] vs [-2, 0], 4 / 20.
+        let low = Box3d {
+            z: 0.5,
+            h: 1.0,
+            ..gt
+        };
+        assert!(near(iou_3d(&gt, &low), 0.5, 1e-12));
+        assert!(near(
+            IouConvention::KRadarRevised.iou(Metric::ThreeD, &gt, &low),
+            0.5,
+            1e-7
+        ));
+        assert!(near(
+            IouConvention::KRadarLegacy.iou(Metric::ThreeD, &gt, &low),
+            0.2,
+            1e-7
+        ));
+        // As AP: 41 frames with the offset detection. At IoU 0.7 exact
+        // finds every car (7/9), the K-Radar protocols none (0.6); at 0.5
+        // all find them: 100 (41 points) and 100 (11 points, legacy).
+        let gts: Vec<Vec<Box3d>> = (0..41).map(|_| vec![gt]).collect();
+        let dts: Vec<Vec<Detection>> = (0..41).map(|_| vec![det(dt, 0.9)]).collect();
+        let ap = |p: Protocol, m: Metric, iou: f64| {
+            evaluate(&gts, &dts, &p.config())
+                .unwrap()
+                .get(ObjClass::Sedan, m, iou)
+                .unwrap()
+        };
+        for m in [Metric::Bev, Metric::ThreeD] {
+            assert!(near(ap(Protocol::Exact, m, 0.7), 100.0, 1e-9));
+            assert_eq!(ap(Protocol::KRadarRevised, m, 0.7), 0.0);
+            assert_eq!(ap(Protocol::KRadarLegacy, m, 0.7), 0.0);
+            assert!(near(ap(Protocol::KRadarRevised, m, 0.5), 100.0, 1e-9));
+            assert!(near(ap(Protocol::KRadarLegacy, m, 0.5), 100.0, 1e-9));
+        }
+    }
+
+    #[test]
+    fn ground_truth_rounds_like_numpy() {
+        // np.round(v, 2) = rint(v * 100) / 100, ties to even, on the
+        // rounded product: 2.675 * 100 is exactly 267.5 in f64, so numpy gives
+        // 2.68 where Python's decimal-exact round() gives 2.67. 0.125 is a
+        // tie. (Values checked against numpy 2.4.)
+        assert_eq!(round_2dp(2.675), 2.68);
+        assert_eq!(round_2dp(0.285), 0.28);
+        assert_eq!(round_2dp(0.125), 0.12);
+        assert_eq!(round_2dp(0.375), 0.38);
+        assert_eq!(round_2dp(-1.005), -1.0);
+        assert_eq!(round_2dp(20.123456), 20.12);
+        assert_eq!(round_2dp(11.115), 11.12);
+        assert_eq!(round_2dp(std::f64::consts::FRAC_PI_2), 1.57);
+    }
+
+    fn rules_data() -> Layout {
+        Layout::synth(fixtures().join("rules/data"))
+    }
+
+    fn kradar_rows(dir: &Path, frames: &[spikingrtnh::data::layout::FrameRef]) -> Vec<Vec<Box3d>> {
+        frames
+            .iter()
+            .map(|f| read_ground_truth(&dir.join(&f.seq).join(&f.name)).unwrap())
+            .collect()
+    }
+
+    #[test]
+    fn ground_truth_equals_kradar_rows_with_tags_bounds_and_rounding() {
+        let rules = GroundTruthRules::of(Protocol::KRadarRevised);
+        let frames = load_eval_split(&rules_data(), "test", &Roi::WIDE, rules).unwrap();
+        // 18 frames, of which the 3 copies of the azimuth/pedestrian frame
+        // have no evaluated object.
+        assert_eq!(frames.len(), 15);
+        let want = kradar_rows(&fixtures().join("rules/gt_rows"), &frames);
+        assert_eq!(ground_truth(&frames), want);
+        // Frame 1 keeps the L1-tagged sedan; frame 2 keeps the sedan on
+        // x = 72 and the L-tagged bus on y = 16, and drops x = 72.25.
+        assert_eq!(frames[0].boxes.len(), 2);
+        assert_eq!(frames[1].boxes.len(), 2);
+        assert_eq!(frames[1].boxes[0].x, 72.0);
+        assert_eq!(frames[1].boxes[1].y, 16.0);
+        // The rounding shows: 20.123456 + 2 m of calibration -> 20.12.
+        assert_eq!(frames[0].boxes[0].x, 20.12);
+        // Unrounded under exact.
+        let ex = load_eval_split(
+            &rules_data(),
+            "test",
+            &Roi::WIDE,
+            GroundTruthRules::of(Protocol::Exact),
+        )
+        .unwrap();
+        assert!(near(ex[0].boxes[0].x, 20.123456, 1e-9));
+        assert_ne!(ex[0].boxes[0].x, 20.12);
+    }
+
+    #[test]
+    fn l1_tagged_object_is_evaluated_only_without_only_r() {
+        let all = GroundTruthRules::of(Protocol::KRadarRevised);
+        assert_eq!(all.visibility, Visibility::All);
+        let only_r = GroundTruthRules {
+            visibility: Visibility::RadarOnly,
+            ..all
+        };
+        let a = load_eval_split(&rules_data(), "test", &Roi::WIDE, all).unwrap();
+        let r = load_eval_split(&rules_data(), "test", &Roi::WIDE, only_r).unwrap();
+        // Frame 1: the L1 sedan goes; frame 2: the L bus goes; frame 5 (a
+        // lone L1 bus) is left without objects and skipped.
+        assert_eq!(a[0].boxes.len(), 2);
+        assert_eq!(r[0].boxes.len(), 1);
+        assert_eq!(r[1].boxes.len(), 1);
+        assert_eq!(a.len(), 15);
+        assert_eq!(r.len(), 12);
+    }
+
+    #[test]
+    fn object_on_the_roi_bound_is_kept_point_on_the_bound_is_cropped() {
+        let roi = Roi::WIDE;
+        let on = |x: f64, y: f64, z: f64| Box3d {
+            x,
+            y,
+            z,
+            ..car(0.0, 0.0)
+        };
+        for b in [
+            on(72.0, 0.0, 0.0),
+            on(40.0, 16.0, 0.0),
+            on(40.0, -16.0, 7.6),
+        ] {
+            assert!(roi.keep_object(&b, ObjectFilter::KRadar), "{b:?}");
+            assert!(!roi.keep_object(&b, ObjectFilter::Strict), "{b:?}");
+            // The input crop stays strict.
+            assert!(!roi.contains(b.x, b.y, b.z));
+        }
+        assert!(!roi.keep_object(&on(72.25, 0.0, 0.0), ObjectFilter::KRadar));
+        // Azimuth: 52.9 degrees kept, 53.1 dropped, by both rules.
+        for (deg, keep) in [
+            (52.9f64, true),
+            (53.1, false),
+            (-52.9, true),
+            (-53.1, false),
+        ] {
+            let (s, c) = deg.to_radians().sin_cos();
+            let b = on(10.0 * c, 10.0 * s, 0.0);
+            assert_eq!(roi.keep_object(&b, ObjectFilter::KRadar), keep, "{deg}");
+            assert_eq!(roi.keep_object(&b, ObjectFilter::Strict), keep, "{deg}");
+        }
+    }
+
+    #[test]
+    fn empty_class_scores_zero_under_kradar_and_none_under_exact() {
+        let gt: Vec<Vec<Box3d>> = (0..3).map(|_| vec![car(10.0, 0.0)]).collect();
+        let mut bus = car(20.0, 3.0);
+        bus.class = ObjClass::BusOrTruck;
+        let dt: Vec<Vec<Detection>> = (0..3).map(|_| vec![det(bus, 0.8)]).collect();
+        for p in [Protocol::KRadarRevised, Protocol::KRadarLegacy] {
+            let t = evaluate(&gt, &dt, &p.config()).unwrap();
+            assert_eq!(t.get(ObjClass::BusOrTruck, Metric::Bev, 0.3), Some(0.0));
+            assert_eq!(t.get(ObjClass::BusOrTruck, Metric::ThreeD, 0.7), Some(0.0));
+        }
+        let t = evaluate(&gt, &dt, &exact()).unwrap();
+        assert_eq!(t.get(ObjClass::BusOrTruck, Metric::Bev, 0.3), None);
+    }
+
+    /// Compares a table with K-Radar's AP values; returns the largest gap.
+    fn compare(t: &ApTable, want: &Value, what: &str) -> f64 {
+        let mut worst: f64 = 0.0;
+        for (kw, class) in [("sed", ObjClass::Sedan), ("bus", ObjClass::BusOrTruck)] {
+            let w = &want[kw];
+            let ious: Vec<f64> = w["iou"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|v| v.as_f64().unwrap())
+                .collect();
+            for (key, m) in [("bev", Metric::Bev), ("3d", Metric::ThreeD)] {
+                for (k, &iou) in ious.iter().enumerate() {
+                    let kr = w[key][k].as_f64().unwrap();
+                    let ours = t.get(class, m, iou).unwrap();
+                    let gap = (ours - kr).abs();
+                    assert!(
+                        gap <= 0.01,
+                        "{what} {kw} {key} @{iou}: ours {ours}, K-Radar {kr}"
+                    );
+                    worst = worst.max(gap);
+                }
+            }
+        }
+        worst
+    }
+
+    #[test]
+    fn rule_cases_equal_kradar_code() {
+        let want = json(&fixtures().join("rules/kradar.json"));
+        for (p, key) in [
+            (Protocol::KRadarRevised, "kradar-revised"),
+            (Protocol::KRadarLegacy, "kradar-legacy"),
+        ] {
+            let frames =
+                load_eval_split(&rules_data(), "test", &Roi::WIDE, GroundTruthRules::of(p))
+                    .unwrap();
+            assert_eq!(frames.len() as u64, want["frames"].as_u64().unwrap());
+            let dt = read_split_predictions(&fixtures().join("rules/pred"), &frames, None).unwrap();
+            let t = evaluate(&ground_truth(&frames), &dt, &p.config()).unwrap();
+            compare(&t, &want[key], key);
+        }
+    }
+
+    #[test]
+    fn synthetic_predictions_of_the_tiny_models_equal_kradar_code() {
+        // The tiny model's ROI (x to 64 m), 100 test frames, the shipped SNN
+        // and ANN's mode-B rows; K-Radar's numbers in kradar-{snn,ann}.json.
+        let tiny = Roi {
+            x: [0.0, 64.0],
+            ..Roi::WIDE
+        };
+        let data = Layout::synth(fixtures().join("synth/data"));
+        for net in ["snn", "ann"] {
+            let want = json(&fixtures().join(format!("synth/kradar-{net}.json")));
+            for (p, key) in [
+                (Protocol::KRadarRevised, "kradar-revised"),
+                (Protocol::KRadarLegacy, "kradar-legacy"),
+            ] {
+                let frames =
+                    load_eval_split(&data, "test", &tiny, GroundTruthRules::of(p)).unwrap();
+                assert_eq!(frames.len() as u64, want["frames"].as_u64().unwrap());
+                let gt = ground_truth(&frames);
+                assert_eq!(gt, kradar_rows(&fixtures().join("synth/gt_rows"), &frames));
+                let pdir = fixtures().join(format!("synth/pred-{net}"));
+                let dt = read_split_predictions(&pdir, &frames, None).unwrap();
+                let t = evaluate(&gt, &dt, &p.config()).unwrap();
+                let worst = compare(&t, &want[key], &format!("{net} {key}"));
+                // Measured: equal to the last bit on these rows.
+                assert!(worst < 1e-9, "{net} {key}: largest gap {worst}");
+            }
+        }
+    }
+}
+
+/// Mode B's output directory read back by mode A gives the same table.
+mod round_trip {
+    use std::path::Path;
+    use std::process::Command;
+
+    fn bin() -> Command {
+        Command::new(env!("CARGO_BIN_EXE_spikingrtnh"))
+    }
+
+    fn ok(c: &mut Command) -> String {
+        let o = c.output().unwrap();
+        assert!(
+            o.status.success(),
+            "{:?}: {}",
+            c,
+            String::from_utf8_lossy(&o.stderr)
+        );
+        String::from_utf8_lossy(&o.stdout).into_owned()
+    }
+
+    fn table(p: &Path) -> serde_json::Value {
+        let v: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(p).unwrap()).unwrap();
+        v["table"].clone()
+    }
+
+    #[test]
+    fn mode_b_output_round_trips_through_mode_a() {
+        let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+        let dir = tempfile::tempdir().unwrap();
+        let data = dir.path().join("data");
+        let out_b = dir.path().join("b");
+        let model = root.join("models/spikingrtnh-tiny.toml");
+        ok(bin()
+            .args([
+                "synth",
+                "--frames",
+                "6",
+                "--seed",
+                "5",
+                "--test-fraction",
+                "1",
+            ])
+            .arg("--out")
+            .arg(&data));
+        let b = ok(bin()
+            .arg("eval")
+            .arg("--model")
+            .arg(&model)
+            .arg("--weights")
+            .arg(root.join("models/spikingrtnh-tiny-snn.safetensors"))
+            .arg("--data")
+            .arg(&data)
+            .args(["--jobs", "1", "--out"])
+            .arg(&out_b));
+        assert!(b.contains("protocol kradar-revised"), "{b}");
+        for (pdir, out) in [(out_b.clone(), "a1"), (out_b.join("pred"), "a2")] {
+            let out_a = dir.path().join(out);
+            ok(bin()
+                .arg("eval")
+                .arg("--predictions")
+                .arg(&pdir)
+                .arg("--model")
+                .arg(&model)
+                .arg("--data")
+                .arg(&data)
+                .arg("--out")
+                .arg(&out_a));
+            assert_eq!(
+                table(&out_a.join("eval.json")),
+                table(&out_b.join("eval.json"))
+            );
+            let v: serde_json::Value =
+                serde_json::from_str(&std::fs::read_to_string(out_a.join("eval.json")).unwrap())
+                    .unwrap();
+            assert_eq!(v["setup"]["roi_source"], "model");
+            assert_eq!(v["setup"]["roi"][3], 64.0);
+        }
+        // eval.json of mode B records the whole run.
+        let v: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(out_b.join("eval.json")).unwrap())
+                .unwrap();
+        let s = &v["setup"];
+        assert_eq!(s["protocol"], "kradar-revised");
+        assert_eq!(s["mode"], "B");
+        assert_eq!(s["run"]["steps"], 1);
+        assert_eq!(s["run"]["engine"], "event");
+        assert!(s["run"]["weights"]
+            .as_str()
+            .unwrap()
+            .ends_with("tiny-snn.safetensors"));
+        assert_eq!(s["ground_truth"]["round_2dp"], true);
+        // --roi is checked and named in the error.
+        let o = bin()
+            .arg("eval")
+            .arg("--predictions")
+            .arg(&out_b)
+            .arg("--data")
+            .arg(&data)
+            .args(["--roi", "0,-16,-2,64,16"])
+            .output()
+            .unwrap();
+        assert!(!o.status.success());
+        assert!(String::from_utf8_lossy(&o.stderr).contains("--roi"));
     }
 }

@@ -100,11 +100,12 @@ def import_kitti_eval(kradar):
 
 
 def kradar_commit(kradar):
+    """The checkout's commit, or $KRADAR_COMMIT for an exported tree."""
     try:
         return subprocess.run(["git", "-C", kradar, "rev-parse", "HEAD"], capture_output=True,
                               text=True, check=True).stdout.strip()
     except Exception:
-        return None
+        return os.environ.get("KRADAR_COMMIT")
 
 
 def read_split(path):
