@@ -390,3 +390,31 @@ pub fn describe(g: &SynapticGraph, t: &crate::model::topology::Topology) -> Stri
     );
     s
 }
+
+impl SynapticGraph {
+    /// The head output of the readout populations: `sums` holds, per readout
+    /// population (in `readouts()` order), its values summed over `steps`
+    /// time steps; each map is their mean (the authors' code averages). The
+    /// engines and the trainer (steps = 1) read out through this one rule.
+    pub fn head_output(
+        &self,
+        sums: &[(usize, Vec<f32>)],
+        steps: usize,
+    ) -> crate::output::HeadOutput {
+        let mut maps = Vec::new();
+        let (mut y, mut x) = (0, 0);
+        let t = steps as f32;
+        for (p, sum) in sums {
+            let pop = &self.pops[*p];
+            debug_assert_eq!(pop.kind, PopKind::Readout);
+            y = pop.grid.y;
+            x = pop.grid.x;
+            maps.push(crate::output::ReadoutMap {
+                name: pop.name.clone(),
+                channels: pop.channels,
+                data: sum.iter().map(|v| v / t).collect(),
+            });
+        }
+        crate::output::HeadOutput { y, x, maps }
+    }
+}

@@ -19,7 +19,7 @@
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use super::network::Network;
+use super::network::{bn_scale, Network};
 use super::topology::Topology;
 use super::weights::{expected_tensors, Tensor, TensorMap};
 use crate::engine::{self, ChannelStats};
@@ -115,9 +115,9 @@ pub fn calibrate(
                 }
             })
             .collect();
-        let scale = var
-            .iter()
-            .map(|v| (GAMMA as f64 / (*v as f64 + eps).sqrt()) as f32)
+        let scale = bn_scale(&vec![GAMMA; var.len()], &var, eps)
+            .into_iter()
+            .map(|s| s as f32)
             .collect();
         found.push((p, var));
         Some((scale, vec![BETA; stats.len()]))

@@ -1,5 +1,8 @@
 //! Stage 2 of the pipeline: a topology with its weights bound and every
-//! BatchNorm folded into the conv before it.
+//! BatchNorm folded into the conv before it. This file owns two rules that
+//! training shares: the PyTorch <-> delivery weight layouts of each op
+//! (`to_delivery`, `to_torch`) and the BatchNorm fold (`bn_scale`,
+//! `fold_bn`).
 //!
 //! Shape contract: for each weighted layer, `weight` in the delivery layout
 //! `[kz][ky][kx][c_in][c_out]` and `bias` `(c_out)`, with
@@ -36,6 +39,91 @@ fn get<'a>(map: &'a TensorMap, name: &str) -> Result<&'a [f32]> {
         })
 }
 
+/// The flat PyTorch offset of weight `(co, ci, kz, ky, kx)` of an op.
+fn torch_index(
+    op: OpName,
+    c_in: usize,
+    c_out: usize,
+    k: [usize; 3],
+) -> Box<dyn Fn(usize, usize, usize, usize, usize) -> usize> {
+    match op {
+        OpName::Conv3d | OpName::ToBev => Box::new(ops::conv3d::torch_index(c_in, k)),
+        OpName::ConvTranspose2d => Box::new(ops::conv_transpose2d::torch_index(c_out, k)),
+        OpName::Conv2d => Box::new(ops::conv2d::torch_index(c_in, k)),
+        OpName::Concat => unreachable!("concat has no kernel"),
+    }
+}
+
+/// A PyTorch weight tensor of `op` in the delivery layout.
+pub fn to_delivery(
+    op: OpName,
+    torch: &[f32],
+    c_in: usize,
+    c_out: usize,
+    k: [usize; 3],
+) -> Vec<f32> {
+    ops::to_delivery_layout(torch, c_in, c_out, k, torch_index(op, c_in, c_out, k))
+}
+
+/// The inverse of `to_delivery`: delivery layout back to PyTorch's.
+pub fn to_torch(
+    op: OpName,
+    delivery: &[f32],
+    c_in: usize,
+    c_out: usize,
+    k: [usize; 3],
+) -> Vec<f32> {
+    let index = torch_index(op, c_in, c_out, k);
+    let [kz, ky, kx] = k;
+    let mut out = vec![0.0f32; delivery.len()];
+    for z in 0..kz {
+        for y in 0..ky {
+            for x in 0..kx {
+                let kk = (z * ky + y) * kx + x;
+                for ci in 0..c_in {
+                    for co in 0..c_out {
+                        out[index(co, ci, z, y, x)] = delivery[(kk * c_in + ci) * c_out + co];
+                    }
+                }
+            }
+        }
+    }
+    out
+}
+
+/// Per channel, `gamma / sqrt(var + eps)` in f64: the factor BatchNorm
+/// (evaluation mode) multiplies a channel by.
+pub fn bn_scale(gamma: &[f32], var: &[f32], eps: f64) -> Vec<f64> {
+    gamma
+        .iter()
+        .zip(var)
+        .map(|(&g, &v)| g as f64 / (v as f64 + eps).sqrt())
+        .collect()
+}
+
+/// Folds an evaluation-mode BatchNorm into the conv before it, in place:
+/// `weight` in the delivery layout (`c_out` fastest), `bias` `(c_out)`.
+pub fn fold_bn(
+    weight: &mut [f32],
+    bias: &mut [f32],
+    gamma: &[f32],
+    beta: &[f32],
+    mean: &[f32],
+    var: &[f32],
+    eps: f64,
+) {
+    let co = bias.len();
+    let scale = bn_scale(gamma, var, eps);
+    for row in weight.chunks_exact_mut(co) {
+        for (v, s) in row.iter_mut().zip(&scale) {
+            *v = (*v as f64 * s) as f32;
+        }
+    }
+    for c in 0..co {
+        bias[c] = ((bias[c] as f64 - mean[c] as f64) * scale[c] + beta[c] as f64) as f32;
+    }
+}
+
 impl Network {
     /// Binds checkpoint tensors (already checked by `weights::load`, or made
     /// by `init`) to the topology and folds BatchNorm.
@@ -55,30 +143,7 @@ impl Network {
                     msg: format!("has {} values; layer `{}` needs {expect}", wt.len(), l.name),
                 });
             }
-            let mut weight = match l.op {
-                OpName::Conv3d | OpName::ToBev => ops::to_delivery_layout(
-                    wt,
-                    ci,
-                    co,
-                    k.size,
-                    ops::conv3d::torch_index(ci, k.size),
-                ),
-                OpName::ConvTranspose2d => ops::to_delivery_layout(
-                    wt,
-                    ci,
-                    co,
-                    k.size,
-                    ops::conv_transpose2d::torch_index(co, k.size),
-                ),
-                OpName::Conv2d => ops::to_delivery_layout(
-                    wt,
-                    ci,
-                    co,
-                    k.size,
-                    ops::conv2d::torch_index(ci, k.size),
-                ),
-                OpName::Concat => unreachable!("concat has no kernel"),
-            };
+            let mut weight = to_delivery(l.op, wt, ci, co, k.size);
             let b = get(map, &format!("{w}.bias"))?;
             let mut bias: Vec<f32> = b.to_vec();
             if let Some(bn) = &l.bn {
@@ -92,17 +157,15 @@ impl Network {
                         msg: format!("channel {c} is negative ({})", var[c]),
                     });
                 }
-                let scale: Vec<f64> = (0..co)
-                    .map(|c| gamma[c] as f64 / (var[c] as f64 + topology.bn_eps).sqrt())
-                    .collect();
-                for row in weight.chunks_exact_mut(co) {
-                    for (v, s) in row.iter_mut().zip(&scale) {
-                        *v = (*v as f64 * s) as f32;
-                    }
-                }
-                for c in 0..co {
-                    bias[c] = ((b[c] as f64 - mean[c] as f64) * scale[c] + beta[c] as f64) as f32;
-                }
+                fold_bn(
+                    &mut weight,
+                    &mut bias,
+                    gamma,
+                    beta,
+                    mean,
+                    var,
+                    topology.bn_eps,
+                );
             }
             layers.push(Some(BoundLayer { weight, bias }));
         }

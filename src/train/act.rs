@@ -1,8 +1,9 @@
 //! Activations at T = 1 and their training derivatives.
 //!
 //! Shape contract: element-wise on the BatchNorm output `x` (the membrane
-//! input). LIF at T = 1 with u0 = 0 is `u = x`, `s = (u > threshold)`; the
-//! reset does not matter for a single step. The backward pass replaces the
+//! input). LIF at T = 1 is the simulator's `LifParams::step` from u0 = 0:
+//! `u = x`, `s = (u > threshold)`; the reset does not matter for a single
+//! step. The backward pass replaces the
 //! step's derivative by a surrogate:
 //!
 //! * `ClampTanh` (authors' code): derivative of
@@ -15,7 +16,7 @@
 //!
 //! ReLU: `max(x, 0)`, derivative 1 for `x > 0`.
 
-use crate::neuron::Activation;
+use crate::neuron::{Activation, LifParams};
 
 /// The surrogate derivative of the spike function.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -51,15 +52,31 @@ impl Surrogate {
     /// `d value / d u`.
     #[inline]
     pub fn grad(&self, u: f32, threshold: f32) -> f32 {
-        match *self {
-            Surrogate::ClampTanh { temp, v_th } => {
+        self.grad_fn(threshold)(u)
+    }
+
+    /// `d value / d u` as a function of `u`, its constants computed once
+    /// (the surrogate runs on every neuron of every step).
+    pub fn grad_fn(&self, threshold: f32) -> impl Fn(f32) -> f32 {
+        let (kind, sharp, v_th) = match *self {
+            Surrogate::ClampTanh { temp, v_th } => (0u8, temp, v_th),
+            Surrogate::Tanh { beta } => (1u8, beta, threshold),
+        };
+        let norm = if kind == 0 {
+            sharp / (2.0 * (sharp / 2.0).tanh() * v_th)
+        } else {
+            0.5 * sharp
+        };
+        move |u: f32| {
+            if kind == 0 {
                 let x = u / v_th;
                 if !(0.0..=1.0).contains(&x) {
                     return 0.0;
                 }
-                temp * sech2(temp * (x - 0.5)) / (2.0 * (temp / 2.0).tanh() * v_th)
+                norm * sech2(sharp * (x - 0.5))
+            } else {
+                norm * sech2(sharp * (u - v_th))
             }
-            Surrogate::Tanh { beta } => 0.5 * beta * sech2(beta * (u - threshold)),
         }
     }
 }
@@ -72,12 +89,14 @@ fn sech2(y: f32) -> f32 {
     4.0 * e / ((e + 1.0) * (e + 1.0))
 }
 
-/// One element's forward value.
+/// One element's forward value: for LIF, the simulator's rule
+/// (`LifParams::step`) applied once from u0 = 0.
 #[inline]
-pub fn forward(act: Activation, x: f32, threshold: f32) -> f32 {
+pub fn forward(act: Activation, x: f32, lif: &LifParams) -> f32 {
     match act {
         Activation::Lif => {
-            if x > threshold {
+            let mut u = 0.0;
+            if lif.step(&mut u, x) {
                 1.0
             } else {
                 0.0
@@ -87,11 +106,11 @@ pub fn forward(act: Activation, x: f32, threshold: f32) -> f32 {
     }
 }
 
-/// One element's training derivative `d out / d x`.
-#[inline]
-pub fn grad(act: Activation, x: f32, threshold: f32, s: &Surrogate) -> f32 {
-    match act {
-        Activation::Lif => s.grad(x, threshold),
+/// The training derivative `d out / d x` of `act` as a function of `x`.
+pub fn grad_fn(act: Activation, threshold: f32, s: Surrogate) -> impl Fn(f32) -> f32 {
+    let sur = s.grad_fn(threshold);
+    move |x: f32| match act {
+        Activation::Lif => sur(x),
         Activation::Relu => {
             if x > 0.0 {
                 1.0
@@ -100,4 +119,10 @@ pub fn grad(act: Activation, x: f32, threshold: f32, s: &Surrogate) -> f32 {
             }
         }
     }
+}
+
+/// One element's training derivative `d out / d x`.
+#[inline]
+pub fn grad(act: Activation, x: f32, threshold: f32, s: &Surrogate) -> f32 {
+    grad_fn(act, threshold, *s)(x)
 }

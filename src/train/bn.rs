@@ -5,8 +5,10 @@
 //! batch mean and biased variance and updates the running statistics with
 //! momentum `m`: `running = (1 - m) * running + m * stat`, the variance
 //! unbiased (`n / (n - 1)`), as `torch.nn.BatchNorm*d`. Eval mode uses the
-//! running statistics. Statistics are summed in f64, sample by sample in
+//! running statistics, folded into the conv by the simulator's fold. Statistics are summed in f64, sample by sample in
 //! batch order, so results do not depend on the thread count.
+
+use crate::model::network::fold_bn;
 
 /// Learnable parameters and running statistics of one BatchNorm.
 #[derive(Debug, Clone, PartialEq)]
@@ -107,25 +109,28 @@ pub fn forward_train(
     )
 }
 
-/// Eval-mode forward of one sample with the running statistics.
-pub fn forward_eval(
-    x: &[f32],
-    c: usize,
+/// Eval mode: the BatchNorm with its running statistics folded into the
+/// conv before it (`weight` in the delivery layout, `bias` `(c_out)`) by the
+/// simulator's own rule, `model::network::fold_bn`.
+pub fn fold_eval(
+    weight: &[f32],
+    bias: &[f32],
     gamma: &[f32],
     beta: &[f32],
-    eps: f64,
     state: &BnState,
-) -> Vec<f32> {
-    let scale: Vec<f32> = (0..c)
-        .map(|ch| (gamma[ch] as f64 / (state.running_var[ch] as f64 + eps).sqrt()) as f32)
-        .collect();
-    let mut y = vec![0.0f32; x.len()];
-    for (r, o) in x.chunks_exact(c).zip(y.chunks_exact_mut(c)) {
-        for ch in 0..c {
-            o[ch] = (r[ch] - state.running_mean[ch]) * scale[ch] + beta[ch];
-        }
-    }
-    y
+    eps: f64,
+) -> (Vec<f32>, Vec<f32>) {
+    let (mut w, mut b) = (weight.to_vec(), bias.to_vec());
+    fold_bn(
+        &mut w,
+        &mut b,
+        gamma,
+        beta,
+        &state.running_mean,
+        &state.running_var,
+        eps,
+    );
+    (w, b)
 }
 
 /// Training-mode backward. `gs[b]` is `dL/dy`; returns `dL/dx` per sample

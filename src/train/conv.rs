@@ -1,351 +1,402 @@
 //! Forward and backward passes of every weighted op (conv3d of any stride,
-//! the (Z,1,1) toBEV conv, ConvTranspose2d, 1x1 conv2d), all expressed, as
-//! in `ops`, as a (possibly transposed) 3D convolution over a `Grid`.
+//! the (Z,1,1) toBEV conv, ConvTranspose2d, 1x1 conv2d) over one synaptic
+//! `Projection`: the simulator's own per-axis connection tables, so training
+//! and simulation share one definition of who connects to whom.
 //!
 //! Shape contract: feature maps are one sample, channels-last,
-//! `x[site * c + ch]` with `site` in raster order. Weights are in the
-//! delivery layout `[kz][ky][kx][c_in][c_out]` (flat kernel index
-//! `k = (kz * Ky + ky) * Kx + kx`), biases `(c_out)`. `active[site]` marks
-//! input rows holding a non-zero value; rows not marked are skipped, which
-//! is exact (they add nothing), and makes spike and empty-voxel inputs cheap.
+//! `x[site * c + ch]` with `site` in raster order. Weights are the
+//! projection's slice in the delivery layout `[kz][ky][kx][c_in][c_out]`
+//! (flat kernel index `k = (kz * Ky + ky) * Kx + kx`). `forward_add` *adds*
+//! the synaptic sums into `acc` (the caller adds the bias afterwards, as the
+//! engines do); the backward functions add into their outputs. `active[site]`
+//! marks input rows holding a non-zero value; rows not marked are skipped,
+//! which is exact (they add nothing).
+//!
+//! Every pass is a gather followed by a GEMM (faer, sequential): a block of
+//! destination sites is gathered into a row-major matrix, one row per site,
+//! one column block of `c` channels per kernel tap, and multiplied by the
+//! taps' weights stacked into a `taps * c_in x c_out` matrix (`backward_input`
+//! gathers output-gradient rows over the forward table and multiplies by the
+//! transposed weights). Destination sites are grouped into *classes* that
+//! use the same kernel taps: one class for a plain convolution's forward
+//! pass, `stride` classes per axis for a transposed convolution (and for a
+//! strided convolution's input gradient), so no column is spent on taps a
+//! site can never use. A site whose gathered row is all zero is skipped.
+//! The blocking depends only on the data, never on the thread count, so
+//! results are identical on every run.
 
-use crate::ops::{AxisTable, Grid, Kernel};
+use faer::linalg::matmul::matmul;
+use faer::{Accum, MatMut, MatRef, Par};
 
-/// The connection tables of one op between its input and output grids.
+use crate::graph::Projection;
+use crate::ops::AxisTable;
+
+/// Target size of one gathered block, in f32 values (256 KiB: L2-resident).
+const BLOCK_VALUES: usize = 65536;
+
+/// The coordinates of one axis grouped by the kernel taps they use.
 #[derive(Debug, Clone)]
-pub struct ConvGeom {
-    pub c_in: usize,
-    pub c_out: usize,
-    pub in_grid: Grid,
-    pub out_grid: Grid,
-    pub ksize: [usize; 3],
-    fwd: [AxisTable; 3],
-    inv: [AxisTable; 3],
+struct AxisClasses {
+    /// Per class, its kernel indices (ascending).
+    taps: Vec<Vec<u32>>,
+    /// Per class, `pos[k]`: the column of tap `k` in the class, or `u32::MAX`.
+    pos: Vec<Vec<u32>>,
+    /// Class of every coordinate.
+    of: Vec<usize>,
 }
 
-impl ConvGeom {
-    /// Builds the per-axis link tables (padding excluded).
-    pub fn new(kernel: &Kernel, c_in: usize, c_out: usize, in_grid: Grid, out_grid: Grid) -> Self {
-        let i = in_grid.dims();
-        let o = out_grid.dims();
-        let (f0, i0) = kernel.axis_tables(0, i[0], o[0]);
-        let (f1, i1) = kernel.axis_tables(1, i[1], o[1]);
-        let (f2, i2) = kernel.axis_tables(2, i[2], o[2]);
-        ConvGeom {
-            c_in,
-            c_out,
-            in_grid,
-            out_grid,
-            ksize: kernel.size,
-            fwd: [f0, f1, f2],
-            inv: [i0, i1, i2],
+impl AxisClasses {
+    /// Groups the coordinates of `table` by their tap lists; a list contained
+    /// in a longer one joins that one's class (its missing taps gather zeros,
+    /// as padding does), so a convolution has one class and a stride-s
+    /// transposed convolution s.
+    fn new(table: &AxisTable, k: usize) -> Self {
+        let lists: Vec<Vec<u32>> = (0..table.len())
+            .map(|a| {
+                let mut l: Vec<u32> = table.of(a).iter().map(|&(_, kk)| kk).collect();
+                l.sort_unstable();
+                l.dedup();
+                l
+            })
+            .collect();
+        let subset = |a: &[u32], b: &[u32]| a.iter().all(|x| b.contains(x));
+        let mut maximal: Vec<Vec<u32>> = Vec::new();
+        for l in &lists {
+            let dominated = lists.iter().any(|m| m.len() > l.len() && subset(l, m));
+            if !dominated && !maximal.contains(l) {
+                maximal.push(l.clone());
+            }
+        }
+        let of = lists
+            .iter()
+            .map(|l| {
+                maximal
+                    .iter()
+                    .position(|m| subset(l, m))
+                    .expect("every list is contained in a maximal one")
+            })
+            .collect();
+        let pos = maximal
+            .iter()
+            .map(|m| {
+                let mut p = vec![u32::MAX; k];
+                for (j, &kk) in m.iter().enumerate() {
+                    p[kk as usize] = j as u32;
+                }
+                p
+            })
+            .collect();
+        AxisClasses {
+            taps: maximal,
+            pos,
+            of,
+        }
+    }
+}
+
+/// Destination sites sharing one tap list per axis.
+#[derive(Debug, Clone)]
+struct Class {
+    /// Class index per axis.
+    axis: [usize; 3],
+    /// Flat kernel index of every column block, in (kz, ky, kx) nested order.
+    taps: Vec<usize>,
+    /// Destination sites, raster order.
+    sites: Vec<u32>,
+}
+
+/// How one direction of a projection is gathered: over the inverse tables
+/// (destination = output sites; forward and weight gradient) or the forward
+/// tables (destination = input sites; input gradient).
+#[derive(Debug, Clone)]
+struct GatherPlan {
+    axes: [AxisClasses; 3],
+    classes: Vec<Class>,
+}
+
+impl GatherPlan {
+    fn new(
+        tables: &[AxisTable; 3],
+        ksize: [usize; 3],
+        kx_index: impl Fn(u32, u32, u32) -> usize,
+    ) -> Self {
+        let axes = [0, 1, 2].map(|a| AxisClasses::new(&tables[a], ksize[a]));
+        let n = [tables[0].len(), tables[1].len(), tables[2].len()];
+        let ny = axes[1].taps.len();
+        let nx = axes[2].taps.len();
+        let mut classes: Vec<Class> = Vec::new();
+        for cz in 0..axes[0].taps.len() {
+            for cy in 0..ny {
+                for cx in 0..nx {
+                    let mut taps = Vec::new();
+                    for &kz in &axes[0].taps[cz] {
+                        for &ky in &axes[1].taps[cy] {
+                            for &kx in &axes[2].taps[cx] {
+                                taps.push(kx_index(kz, ky, kx));
+                            }
+                        }
+                    }
+                    classes.push(Class {
+                        axis: [cz, cy, cx],
+                        taps,
+                        sites: Vec::new(),
+                    });
+                }
+            }
+        }
+        for z in 0..n[0] {
+            for y in 0..n[1] {
+                for x in 0..n[2] {
+                    let c = (axes[0].of[z] * ny + axes[1].of[y]) * nx + axes[2].of[x];
+                    classes[c].sites.push(((z * n[1] + y) * n[2] + x) as u32);
+                }
+            }
+        }
+        classes.retain(|c| !c.sites.is_empty());
+        GatherPlan { axes, classes }
+    }
+
+    /// Gathers destination `site`'s row (`row.len() == taps * c`) from the
+    /// source rows `src[s * c..]` reached through `tables`; returns false when
+    /// no live source row was reached (the row is then garbage).
+    #[allow(clippy::too_many_arguments)]
+    #[inline]
+    fn gather(
+        &self,
+        class: &Class,
+        tables: &[AxisTable; 3],
+        dst_dims: [usize; 3],
+        src_dims: [usize; 3],
+        site: usize,
+        src: &[f32],
+        live: &[bool],
+        c: usize,
+        row: &mut [f32],
+    ) -> bool {
+        row.fill(0.0);
+        let x = site % dst_dims[2];
+        let r = site / dst_dims[2];
+        let (z, y) = (r / dst_dims[1], r % dst_dims[1]);
+        let [pz, py, px] = [0, 1, 2].map(|a| &self.axes[a].pos[class.axis[a]]);
+        let nty = self.axes[1].taps[class.axis[1]].len();
+        let ntx = self.axes[2].taps[class.axis[2]].len();
+        let mut any = false;
+        for &(sz, kz) in tables[0].of(z) {
+            let jz = pz[kz as usize] as usize;
+            for &(sy, ky) in tables[1].of(y) {
+                let jy = py[ky as usize] as usize;
+                let base = (sz as usize * src_dims[1] + sy as usize) * src_dims[2];
+                for &(sx, kx) in tables[2].of(x) {
+                    let s = base + sx as usize;
+                    if !live[s] {
+                        continue;
+                    }
+                    let j = (jz * nty + jy) * ntx + px[kx as usize] as usize;
+                    row[j * c..(j + 1) * c].copy_from_slice(&src[s * c..(s + 1) * c]);
+                    any = true;
+                }
+            }
+        }
+        any
+    }
+}
+
+/// One projection's gather plans (built once; the tables stay in the
+/// `Projection`).
+#[derive(Debug, Clone)]
+pub struct ConvPlan {
+    pub c_in: usize,
+    pub c_out: usize,
+    ksize: [usize; 3],
+    inv: GatherPlan,
+    fwd: GatherPlan,
+}
+
+/// `c = a * b` (`Replace`) or `c += a * b` (`Add`), row-major slices.
+#[allow(clippy::too_many_arguments)]
+fn gemm(
+    c: &mut [f32],
+    acc: Accum,
+    a: &[f32],
+    m: usize,
+    k: usize,
+    b: &[f32],
+    n: usize,
+    a_transposed: bool,
+) {
+    let bm = MatRef::from_row_major_slice(b, k, n);
+    let cm = MatMut::from_row_major_slice_mut(c, m, n);
+    if a_transposed {
+        // `a` is stored k x m.
+        let am = MatRef::from_row_major_slice(a, k, m).transpose();
+        matmul(cm, acc, am, bm, 1.0f32, Par::Seq);
+    } else {
+        let am = MatRef::from_row_major_slice(a, m, k);
+        matmul(cm, acc, am, bm, 1.0f32, Par::Seq);
+    }
+}
+
+impl ConvPlan {
+    pub fn new(p: &Projection) -> Self {
+        let k = |kz: u32, ky: u32, kx: u32| p.k_index(kz, ky, kx);
+        ConvPlan {
+            c_in: p.c_in,
+            c_out: p.c_out,
+            ksize: p.kernel.size,
+            inv: GatherPlan::new(&p.inv, p.kernel.size, k),
+            fwd: GatherPlan::new(&p.fwd, p.kernel.size, k),
         }
     }
 
-    /// Weights in the delivery layout.
+    /// Values of the projection's weights, `[k][c_in][c_out]`.
     pub fn weight_len(&self) -> usize {
         self.ksize.iter().product::<usize>() * self.c_in * self.c_out
     }
 
-    #[inline]
-    fn k(&self, kz: u32, ky: u32, kx: u32) -> usize {
-        (kz as usize * self.ksize[1] + ky as usize) * self.ksize[2] + kx as usize
-    }
-
-    /// `out = conv(x) + bias` (gathered per output site, inputs in ascending
-    /// site and channel order).
-    pub fn forward(&self, x: &[f32], active: &[bool], w: &[f32], bias: &[f32]) -> Vec<f32> {
-        let mut out = vec![0.0f32; self.out_grid.sites() * self.c_out];
-        #[cfg(target_arch = "x86_64")]
-        if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
-            // SAFETY: the CPU supports the enabled features.
-            unsafe { self.forward_avx2(x, active, w, bias, &mut out) };
-            return out;
+    /// Stacks the blocks `w[k]` (each `rows x cols`) of `taps` into one
+    /// matrix; borrows `w` when the taps are all of them in order.
+    fn stack<'w>(w: &'w [f32], taps: &[usize], block: usize, buf: &'w mut Vec<f32>) -> &'w [f32] {
+        if taps.len() * block == w.len() && taps.iter().enumerate().all(|(i, &t)| i == t) {
+            return w;
         }
-        self.forward_dispatch(x, active, w, bias, &mut out);
-        out
+        buf.clear();
+        for &t in taps {
+            buf.extend_from_slice(&w[t * block..(t + 1) * block]);
+        }
+        buf
     }
 
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2,fma")]
-    unsafe fn forward_avx2(
+    fn block_rows(cols: usize) -> usize {
+        (BLOCK_VALUES / cols.max(1)).clamp(16, 1024)
+    }
+
+    /// `acc += conv(x)` over the projection (no bias).
+    pub fn forward_add(
         &self,
+        p: &Projection,
         x: &[f32],
         active: &[bool],
         w: &[f32],
-        bias: &[f32],
-        out: &mut [f32],
-    ) {
-        self.forward_dispatch(x, active, w, bias, out)
-    }
-
-    #[inline(always)]
-    fn forward_dispatch(
-        &self,
-        x: &[f32],
-        active: &[bool],
-        w: &[f32],
-        bias: &[f32],
-        out: &mut [f32],
-    ) {
-        // Sparse inputs (spikes, voxels) are cheaper pushed from the few
-        // active sites; dense ones are gathered with the row in registers.
-        let n_active = active.iter().filter(|&&a| a).count();
-        let scatter = 2 * n_active < active.len();
-        macro_rules! fixed {
-            ($($co:literal);*) => {
-                match self.c_out {
-                    $($co if scatter => self.forward_scatter::<$co>(x, active, w, bias, out),)*
-                    $($co => self.forward_fixed::<$co>(x, active, w, bias, out),)*
-                    _ => self.forward_generic(x, active, w, bias, out),
-                }
-            };
-        }
-        fixed!(3; 4; 5; 6; 8; 16; 28; 32; 64)
-    }
-
-    /// Pushes every active input site's contributions to its outputs.
-    #[inline(always)]
-    fn forward_scatter<const CO: usize>(
-        &self,
-        x: &[f32],
-        active: &[bool],
-        w: &[f32],
-        bias: &[f32],
-        out: &mut [f32],
-    ) {
-        let ci = self.c_in;
-        for row in out.chunks_exact_mut(CO) {
-            row.copy_from_slice(bias);
-        }
-        for (s, &on) in active.iter().enumerate() {
-            if !on {
-                continue;
-            }
-            let row = &x[s * ci..(s + 1) * ci];
-            let [iz, iy, ix] = self.in_grid.coords(s);
-            for &(oz, kz) in self.fwd[0].of(iz) {
-                for &(oy, ky) in self.fwd[1].of(iy) {
-                    for &(ox, kx) in self.fwd[2].of(ix) {
-                        let o = self.out_grid.site(oz as usize, oy as usize, ox as usize);
-                        let k = self.k(kz, ky, kx);
-                        let wk = &w[k * ci * CO..(k + 1) * ci * CO];
-                        let acc: &mut [f32; CO] = (&mut out[o * CO..(o + 1) * CO])
-                            .try_into()
-                            .expect("CO lanes");
-                        for (c, &v) in row.iter().enumerate() {
-                            if v != 0.0 {
-                                let wr: &[f32; CO] =
-                                    wk[c * CO..(c + 1) * CO].try_into().expect("CO lanes");
-                                for l in 0..CO {
-                                    acc[l] += v * wr[l];
-                                }
-                            }
-                        }
-                    }
-                }
-            }
-        }
-    }
-
-    /// The output row stays in registers over all links of a site.
-    #[inline(always)]
-    fn forward_fixed<const CO: usize>(
-        &self,
-        x: &[f32],
-        active: &[bool],
-        w: &[f32],
-        bias: &[f32],
-        out: &mut [f32],
-    ) {
-        let ci = self.c_in;
-        for (o, accs) in out.chunks_exact_mut(CO).enumerate() {
-            let mut acc = [0.0f32; CO];
-            acc.copy_from_slice(bias);
-            let [oz, oy, ox] = self.out_grid.coords(o);
-            for &(iz, kz) in self.inv[0].of(oz) {
-                for &(iy, ky) in self.inv[1].of(oy) {
-                    for &(ix, kx) in self.inv[2].of(ox) {
-                        let s = self.in_grid.site(iz as usize, iy as usize, ix as usize);
-                        if !active[s] {
-                            continue;
-                        }
-                        let k = self.k(kz, ky, kx);
-                        let row = &x[s * ci..(s + 1) * ci];
-                        let wk = &w[k * ci * CO..(k + 1) * ci * CO];
-                        for (c, &v) in row.iter().enumerate() {
-                            if v != 0.0 {
-                                let wr: &[f32; CO] =
-                                    wk[c * CO..(c + 1) * CO].try_into().expect("CO lanes");
-                                for l in 0..CO {
-                                    acc[l] += v * wr[l];
-                                }
-                            }
-                        }
-                    }
-                }
-            }
-            accs.copy_from_slice(&acc);
-        }
-    }
-
-    fn forward_generic(
-        &self,
-        x: &[f32],
-        active: &[bool],
-        w: &[f32],
-        bias: &[f32],
-        out: &mut [f32],
+        acc: &mut [f32],
     ) {
         let (ci, co) = (self.c_in, self.c_out);
-        for (o, acc) in out.chunks_exact_mut(co).enumerate() {
-            acc.copy_from_slice(bias);
-            let [oz, oy, ox] = self.out_grid.coords(o);
-            for &(iz, kz) in self.inv[0].of(oz) {
-                for &(iy, ky) in self.inv[1].of(oy) {
-                    for &(ix, kx) in self.inv[2].of(ox) {
-                        let s = self.in_grid.site(iz as usize, iy as usize, ix as usize);
-                        if !active[s] {
-                            continue;
-                        }
-                        let k = self.k(kz, ky, kx);
-                        let row = &x[s * ci..(s + 1) * ci];
-                        let wk = &w[k * ci * co..(k + 1) * ci * co];
-                        for (c, &v) in row.iter().enumerate() {
-                            if v != 0.0 {
-                                axpy(acc, v, &wk[c * co..(c + 1) * co]);
-                            }
-                        }
+        let dd = p.dst_grid.dims();
+        let sd = p.src_grid.dims();
+        let mut wbuf = Vec::new();
+        for class in &self.inv.classes {
+            let kdim = class.taps.len() * ci;
+            let wm = Self::stack(w, &class.taps, ci * co, &mut wbuf);
+            let rows = Self::block_rows(kdim);
+            let mut cols = vec![0.0f32; rows * kdim];
+            let mut out = vec![0.0f32; rows * co];
+            let mut dst: Vec<u32> = Vec::with_capacity(rows);
+            let mut flush = |dst: &mut Vec<u32>, cols: &[f32], out: &mut [f32]| {
+                let m = dst.len();
+                if m == 0 {
+                    return;
+                }
+                gemm(
+                    &mut out[..m * co],
+                    Accum::Replace,
+                    &cols[..m * kdim],
+                    m,
+                    kdim,
+                    wm,
+                    co,
+                    false,
+                );
+                for (i, &o) in dst.iter().enumerate() {
+                    let o = o as usize;
+                    for (a, v) in acc[o * co..(o + 1) * co]
+                        .iter_mut()
+                        .zip(&out[i * co..(i + 1) * co])
+                    {
+                        *a += v;
                     }
                 }
-            }
-        }
-    }
-
-    /// Adds `dL/dw` and `dL/dbias` of one sample to `dw`, `db`, given
-    /// `g = dL/dout`.
-    pub fn backward_weight(
-        &self,
-        x: &[f32],
-        active: &[bool],
-        g: &[f32],
-        dw: &mut [f32],
-        db: &mut [f32],
-    ) {
-        #[cfg(target_arch = "x86_64")]
-        if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
-            // SAFETY: the CPU supports the enabled features.
-            return unsafe { self.backward_weight_avx2(x, active, g, dw, db) };
-        }
-        self.backward_weight_body(x, active, g, dw, db)
-    }
-
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2,fma")]
-    unsafe fn backward_weight_avx2(
-        &self,
-        x: &[f32],
-        active: &[bool],
-        g: &[f32],
-        dw: &mut [f32],
-        db: &mut [f32],
-    ) {
-        self.backward_weight_body(x, active, g, dw, db)
-    }
-
-    #[inline(always)]
-    fn backward_weight_body(
-        &self,
-        x: &[f32],
-        active: &[bool],
-        g: &[f32],
-        dw: &mut [f32],
-        db: &mut [f32],
-    ) {
-        macro_rules! fixed {
-            ($($co:literal);*) => {
-                match self.c_out {
-                    $($co => self.backward_weight_fixed::<$co>(x, active, g, dw),)*
-                    _ => self.backward_weight_generic(x, active, g, dw),
-                }
+                dst.clear();
             };
-        }
-        fixed!(3; 4; 5; 6; 8; 16; 28; 32; 64);
-        for go in g.chunks_exact(self.c_out) {
-            for (d, v) in db.iter_mut().zip(go) {
-                *d += v;
-            }
-        }
-    }
-
-    /// Walks the active input sites only; the output-gradient row of a link
-    /// is read once for all of the site's non-zero channels.
-    #[inline(always)]
-    fn backward_weight_fixed<const CO: usize>(
-        &self,
-        x: &[f32],
-        active: &[bool],
-        g: &[f32],
-        dw: &mut [f32],
-    ) {
-        let ci = self.c_in;
-        for (s, &on) in active.iter().enumerate() {
-            if !on {
-                continue;
-            }
-            let row = &x[s * ci..(s + 1) * ci];
-            let [iz, iy, ix] = self.in_grid.coords(s);
-            for &(oz, kz) in self.fwd[0].of(iz) {
-                for &(oy, ky) in self.fwd[1].of(iy) {
-                    for &(ox, kx) in self.fwd[2].of(ix) {
-                        let o = self.out_grid.site(oz as usize, oy as usize, ox as usize);
-                        let go: &[f32; CO] = g[o * CO..(o + 1) * CO].try_into().expect("CO lanes");
-                        let k = self.k(kz, ky, kx);
-                        let dwk = &mut dw[k * ci * CO..(k + 1) * ci * CO];
-                        for (c, &v) in row.iter().enumerate() {
-                            if v != 0.0 {
-                                let d: &mut [f32; CO] = (&mut dwk[c * CO..(c + 1) * CO])
-                                    .try_into()
-                                    .expect("CO lanes");
-                                for l in 0..CO {
-                                    d[l] += v * go[l];
-                                }
-                            }
-                        }
+            for &o in &class.sites {
+                let i = dst.len();
+                let row = &mut cols[i * kdim..(i + 1) * kdim];
+                if self
+                    .inv
+                    .gather(class, &p.inv, dd, sd, o as usize, x, active, ci, row)
+                {
+                    dst.push(o);
+                    if dst.len() == rows {
+                        flush(&mut dst, &cols, &mut out);
                     }
                 }
             }
+            flush(&mut dst, &cols, &mut out);
         }
     }
 
-    fn backward_weight_generic(&self, x: &[f32], active: &[bool], g: &[f32], dw: &mut [f32]) {
+    /// `dw += dL/dw` of one sample (`[k][c_in][c_out]`), given the input `x`
+    /// and `g = dL/d(out)`; `g_live[o]` marks non-zero rows of `g`.
+    #[allow(clippy::too_many_arguments)]
+    pub fn backward_weight_add(
+        &self,
+        p: &Projection,
+        x: &[f32],
+        active: &[bool],
+        g: &[f32],
+        g_live: &[bool],
+        dw: &mut [f32],
+    ) {
         let (ci, co) = (self.c_in, self.c_out);
-        for (s, &on) in active.iter().enumerate() {
-            if !on {
+        let dd = p.dst_grid.dims();
+        let sd = p.src_grid.dims();
+        for class in &self.inv.classes {
+            let kdim = class.taps.len() * ci;
+            let rows = Self::block_rows(kdim);
+            let mut cols = vec![0.0f32; rows * kdim];
+            let mut grows = vec![0.0f32; rows * co];
+            let mut dwc = vec![0.0f32; kdim * co];
+            let mut m = 0;
+            let mut any = false;
+            for &o in &class.sites {
+                let o = o as usize;
+                if !g_live[o] {
+                    continue;
+                }
+                let row = &mut cols[m * kdim..(m + 1) * kdim];
+                if self
+                    .inv
+                    .gather(class, &p.inv, dd, sd, o, x, active, ci, row)
+                {
+                    grows[m * co..(m + 1) * co].copy_from_slice(&g[o * co..(o + 1) * co]);
+                    m += 1;
+                    if m == rows {
+                        // dW (kdim x co) += cols^T (kdim x m) * grows (m x co).
+                        gemm_at(&mut dwc, &cols[..m * kdim], m, kdim, &grows[..m * co], co);
+                        m = 0;
+                        any = true;
+                    }
+                }
+            }
+            if m > 0 {
+                gemm_at(&mut dwc, &cols[..m * kdim], m, kdim, &grows[..m * co], co);
+                any = true;
+            }
+            if !any {
                 continue;
             }
-            let row = &x[s * ci..(s + 1) * ci];
-            let [iz, iy, ix] = self.in_grid.coords(s);
-            for &(oz, kz) in self.fwd[0].of(iz) {
-                for &(oy, ky) in self.fwd[1].of(iy) {
-                    for &(ox, kx) in self.fwd[2].of(ix) {
-                        let o = self.out_grid.site(oz as usize, oy as usize, ox as usize);
-                        let go = &g[o * co..(o + 1) * co];
-                        let k = self.k(kz, ky, kx);
-                        let dwk = &mut dw[k * ci * co..(k + 1) * ci * co];
-                        for (c, &v) in row.iter().enumerate() {
-                            if v != 0.0 {
-                                axpy(&mut dwk[c * co..(c + 1) * co], v, go);
-                            }
-                        }
-                    }
+            let block = ci * co;
+            for (j, &t) in class.taps.iter().enumerate() {
+                for (d, v) in dw[t * block..(t + 1) * block]
+                    .iter_mut()
+                    .zip(&dwc[j * block..(j + 1) * block])
+                {
+                    *d += v;
                 }
             }
         }
     }
 
     /// The weights transposed to `[k][c_out][c_in]`, the layout
-    /// `backward_input` reads.
+    /// `backward_input_add` reads.
     pub fn transpose_weight(&self, w: &[f32]) -> Vec<f32> {
         let (ci, co) = (self.c_in, self.c_out);
         let mut t = vec![0.0f32; w.len()];
@@ -359,106 +410,79 @@ impl ConvGeom {
         t
     }
 
-    /// Adds `dL/dx` to `dx` at the input sites marked in `need` (the others
-    /// are left untouched: their gradient is not used downstream). `wt` is
-    /// `transpose_weight(w)`.
-    pub fn backward_input(&self, g: &[f32], wt: &[f32], need: &[bool], dx: &mut [f32]) {
-        #[cfg(target_arch = "x86_64")]
-        if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
-            // SAFETY: the CPU supports the enabled features.
-            return unsafe { self.backward_input_avx2(g, wt, need, dx) };
-        }
-        self.backward_input_dispatch(g, wt, need, dx)
-    }
-
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2,fma")]
-    unsafe fn backward_input_avx2(&self, g: &[f32], wt: &[f32], need: &[bool], dx: &mut [f32]) {
-        self.backward_input_dispatch(g, wt, need, dx)
-    }
-
-    #[inline(always)]
-    fn backward_input_dispatch(&self, g: &[f32], wt: &[f32], need: &[bool], dx: &mut [f32]) {
-        macro_rules! fixed {
-            ($($ci:literal);*) => {
-                match self.c_in {
-                    $($ci => self.backward_input_fixed::<$ci>(g, wt, need, dx),)*
-                    _ => self.backward_input_generic(g, wt, need, dx),
-                }
-            };
-        }
-        fixed!(2; 3; 4; 6; 8; 16; 32; 64)
-    }
-
-    /// The input-gradient row stays in registers over all links of a site.
-    #[inline(always)]
-    fn backward_input_fixed<const CI: usize>(
+    /// `dx += dL/dx` at the input sites marked in `need` (the others are left
+    /// untouched: their gradient is not used downstream). `wt` is
+    /// `transpose_weight(w)`; `g_live[o]` marks non-zero rows of `g`.
+    pub fn backward_input_add(
         &self,
+        p: &Projection,
         g: &[f32],
+        g_live: &[bool],
         wt: &[f32],
         need: &[bool],
         dx: &mut [f32],
     ) {
-        let co = self.c_out;
-        for (s, ds) in dx.chunks_exact_mut(CI).enumerate() {
-            if !need[s] {
-                continue;
-            }
-            let mut d = [0.0f32; CI];
-            d.copy_from_slice(ds);
-            let [iz, iy, ix] = self.in_grid.coords(s);
-            for &(oz, kz) in self.fwd[0].of(iz) {
-                for &(oy, ky) in self.fwd[1].of(iy) {
-                    for &(ox, kx) in self.fwd[2].of(ix) {
-                        let o = self.out_grid.site(oz as usize, oy as usize, ox as usize);
-                        let go = &g[o * co..(o + 1) * co];
-                        let k = self.k(kz, ky, kx);
-                        let wk = &wt[k * CI * co..(k + 1) * CI * co];
-                        for (oc, &gv) in go.iter().enumerate() {
-                            let wr: &[f32; CI] =
-                                wk[oc * CI..(oc + 1) * CI].try_into().expect("CI lanes");
-                            for l in 0..CI {
-                                d[l] += gv * wr[l];
-                            }
-                        }
-                    }
-                }
-            }
-            ds.copy_from_slice(&d);
-        }
-    }
-
-    fn backward_input_generic(&self, g: &[f32], wt: &[f32], need: &[bool], dx: &mut [f32]) {
         let (ci, co) = (self.c_in, self.c_out);
-        for (s, d) in dx.chunks_exact_mut(ci).enumerate() {
-            if !need[s] {
-                continue;
-            }
-            let [iz, iy, ix] = self.in_grid.coords(s);
-            for &(oz, kz) in self.fwd[0].of(iz) {
-                for &(oy, ky) in self.fwd[1].of(iy) {
-                    for &(ox, kx) in self.fwd[2].of(ix) {
-                        let o = self.out_grid.site(oz as usize, oy as usize, ox as usize);
-                        let go = &g[o * co..(o + 1) * co];
-                        let k = self.k(kz, ky, kx);
-                        let wk = &wt[k * ci * co..(k + 1) * ci * co];
-                        for (oc, &gv) in go.iter().enumerate() {
-                            if gv != 0.0 {
-                                axpy(d, gv, &wk[oc * ci..(oc + 1) * ci]);
-                            }
-                        }
+        let sd = p.src_grid.dims();
+        let dd = p.dst_grid.dims();
+        let mut wbuf = Vec::new();
+        for class in &self.fwd.classes {
+            let kdim = class.taps.len() * co;
+            let wm = Self::stack(wt, &class.taps, ci * co, &mut wbuf);
+            let rows = Self::block_rows(kdim);
+            let mut cols = vec![0.0f32; rows * kdim];
+            let mut out = vec![0.0f32; rows * ci];
+            let mut dst: Vec<u32> = Vec::with_capacity(rows);
+            let mut flush = |dst: &mut Vec<u32>, cols: &[f32], out: &mut [f32]| {
+                let m = dst.len();
+                if m == 0 {
+                    return;
+                }
+                gemm(
+                    &mut out[..m * ci],
+                    Accum::Replace,
+                    &cols[..m * kdim],
+                    m,
+                    kdim,
+                    wm,
+                    ci,
+                    false,
+                );
+                for (i, &s) in dst.iter().enumerate() {
+                    let s = s as usize;
+                    for (d, v) in dx[s * ci..(s + 1) * ci]
+                        .iter_mut()
+                        .zip(&out[i * ci..(i + 1) * ci])
+                    {
+                        *d += v;
+                    }
+                }
+                dst.clear();
+            };
+            for &s in &class.sites {
+                if !need[s as usize] {
+                    continue;
+                }
+                let i = dst.len();
+                let row = &mut cols[i * kdim..(i + 1) * kdim];
+                if self
+                    .fwd
+                    .gather(class, &p.fwd, sd, dd, s as usize, g, g_live, co, row)
+                {
+                    dst.push(s);
+                    if dst.len() == rows {
+                        flush(&mut dst, &cols, &mut out);
                     }
                 }
             }
+            flush(&mut dst, &cols, &mut out);
         }
     }
 }
 
-#[inline(always)]
-fn axpy(y: &mut [f32], a: f32, x: &[f32]) {
-    for (y, x) in y.iter_mut().zip(x) {
-        *y += a * x;
-    }
+/// `c += a^T * b` with `a` stored `m x k` row-major, `b` `m x n`.
+fn gemm_at(c: &mut [f32], a: &[f32], m: usize, k: usize, b: &[f32], n: usize) {
+    gemm(c, Accum::Add, a, k, m, b, n, true)
 }
 
 /// Rows of `x` (`c` channels) holding a non-zero value.
@@ -466,29 +490,4 @@ pub fn active_rows(x: &[f32], c: usize) -> Vec<bool> {
     x.chunks_exact(c)
         .map(|r| r.iter().any(|&v| v != 0.0))
         .collect()
-}
-
-/// Inverse of `ops::to_delivery_layout`: delivery layout back to PyTorch.
-pub fn from_delivery_layout(
-    delivery: &[f32],
-    c_in: usize,
-    c_out: usize,
-    kernel: [usize; 3],
-    index: impl Fn(usize, usize, usize, usize, usize) -> usize,
-) -> Vec<f32> {
-    let [kz, ky, kx] = kernel;
-    let mut out = vec![0.0f32; delivery.len()];
-    for z in 0..kz {
-        for y in 0..ky {
-            for x in 0..kx {
-                let k = (z * ky + y) * kx + x;
-                for ci in 0..c_in {
-                    for co in 0..c_out {
-                        out[index(co, ci, z, y, x)] = delivery[(k * c_in + ci) * c_out + co];
-                    }
-                }
-            }
-        }
-    }
-    out
 }

@@ -10,18 +10,28 @@
 //! `{bn}.weight`, `{bn}.bias`); conv weights are held in the delivery layout
 //! `[kz][ky][kx][c_in][c_out]` and converted to PyTorch's only in
 //! `to_tensors`. Gradients come back in the same shapes as `params`.
+//!
+//! The wiring is the simulator's: the network is compiled once into a
+//! `SynapticGraph`, and every layer sums its incoming `Projection`s in the
+//! graph's order (a concat is compiled away into one projection per input,
+//! each reading its slice of the consumer's weights), then adds its bias
+//! last, as both engines do. In eval mode BatchNorm is folded into the conv
+//! by `model::network::fold_bn`, the simulator's own fold, so the eval-mode
+//! forward computes the engines' currents up to the order of f32 additions.
 
 use super::act::{self, Surrogate};
 use super::bn::{self, BnCache, BnState};
-use super::conv::{active_rows, from_delivery_layout, ConvGeom};
+use super::conv::{active_rows, ConvPlan};
 use super::par::par_map;
 use crate::error::{Error, Result};
+use crate::graph::SynapticGraph;
 use crate::input::VoxelFrame;
+use crate::model::network::{to_delivery, to_torch, Network};
 use crate::model::topology::{OpName, Topology};
 use crate::model::weights::{Tensor, TensorMap};
 use crate::neuron::{Activation, InitMode};
 use crate::ops;
-use crate::output::{HeadOutput, ReadoutMap};
+use crate::output::HeadOutput;
 
 /// BatchNorm momentum (PyTorch's default).
 pub const BN_MOMENTUM: f64 = 0.1;
@@ -33,9 +43,22 @@ pub enum Mode {
     Eval,
 }
 
+/// One incoming projection of a weighted layer.
+#[derive(Debug, Clone)]
+struct Link {
+    /// Index into `SynapticGraph::projs`.
+    proj: usize,
+    /// Topology node the projection reads.
+    src: usize,
+    /// First input channel of the layer's weights that it reads.
+    offset: usize,
+    plan: ConvPlan,
+}
+
 #[derive(Debug, Clone)]
 struct Slot {
-    geom: ConvGeom,
+    /// Incoming projections in the graph's accumulation order.
+    links: Vec<Link>,
     weight: usize,
     bias: usize,
     /// (gamma, beta) parameter indices.
@@ -52,10 +75,14 @@ pub struct TrainNet {
     pub param_names: Vec<String>,
     /// Per node, the running statistics of its BatchNorm.
     pub bn_state: Vec<Option<BnState>>,
+    /// The compiled wiring (its weights are those of the initial tensors and
+    /// are not used: training reads `params`).
+    graph: SynapticGraph,
     slots: Vec<Option<Slot>>,
 }
 
-/// Cached values of one node for every sample of a batch.
+/// Cached values of one node for every sample of a batch (empty for a
+/// concat, which the graph compiles away).
 #[derive(Debug, Clone, Default)]
 pub struct NodeCache {
     /// The node's output (activation, or readout value).
@@ -82,17 +109,50 @@ fn get<'a>(map: &'a TensorMap, name: &str) -> Result<&'a Tensor> {
     })
 }
 
-fn torch_index(
-    op: OpName,
-    ci: usize,
-    co: usize,
-    k: [usize; 3],
-) -> Box<dyn Fn(usize, usize, usize, usize, usize) -> usize> {
-    match op {
-        OpName::ConvTranspose2d => Box::new(ops::conv_transpose2d::torch_index(co, k)),
-        OpName::Conv2d => Box::new(ops::conv2d::torch_index(ci, k)),
-        _ => Box::new(ops::conv3d::torch_index(ci, k)),
+/// The incoming projections of node `li`, with the source node and channel
+/// offset of each (`ops::concat::offsets` for a concat input).
+fn links_of(t: &Topology, g: &SynapticGraph, li: usize, pop: usize) -> Result<Vec<Link>> {
+    let l = &t.nodes[li];
+    let input = &t.nodes[l.inputs[0]];
+    let concat: Option<(Vec<usize>, Vec<usize>)> = (l.inputs[0] > 0 && input.op == OpName::Concat)
+        .then(|| {
+            let chans: Vec<usize> = input
+                .inputs
+                .iter()
+                .map(|&j| t.nodes[j].out_channels)
+                .collect();
+            (input.inputs.clone(), ops::concat::offsets(&chans).0)
+        });
+    let mut used = vec![false; input.inputs.len()];
+    let mut links = Vec::new();
+    for &j in &g.pops[pop].incoming {
+        let p = &g.projs[j];
+        let name = &g.pops[p.src].name;
+        let src = t.node(name).ok_or_else(|| Error::Model {
+            at: format!("{}: layer `{}`", t.source, l.name),
+            msg: format!("input population `{name}` is not a layer"),
+        })?;
+        let offset = match &concat {
+            Some((inputs, offs)) => {
+                let k = (0..inputs.len())
+                    .find(|&k| inputs[k] == src && !used[k])
+                    .ok_or_else(|| Error::Model {
+                        at: format!("{}: layer `{}`", t.source, l.name),
+                        msg: format!("projection from `{name}` is not one of its concat inputs"),
+                    })?;
+                used[k] = true;
+                offs[k]
+            }
+            None => 0,
+        };
+        links.push(Link {
+            proj: j,
+            src,
+            offset,
+            plan: ConvPlan::new(p),
+        });
     }
+    Ok(links)
 }
 
 impl TrainNet {
@@ -113,35 +173,28 @@ impl TrainNet {
         }
         let mut params = Vec::new();
         let mut names = Vec::new();
-        let mut slots = Vec::new();
         let mut bn_state = Vec::new();
+        let mut unbound = Vec::new();
         for l in &topology.nodes {
             let (Some(k), Some(w)) = (l.kernel, &l.weight) else {
-                slots.push(None);
+                unbound.push(None);
                 bn_state.push(None);
                 continue;
             };
             let (ci, co) = (l.in_channels, l.out_channels);
-            let geom = ConvGeom::new(&k, ci, co, l.in_grid, l.out_grid);
             let wt = get(map, &format!("{w}.weight"))?;
-            if wt.data.len() != geom.weight_len() {
+            let want = ci * co * k.volume();
+            if wt.data.len() != want {
                 return Err(Error::Tensor {
                     name: format!("{w}.weight"),
                     msg: format!(
-                        "has {} values; layer `{}` needs {}",
+                        "has {} values; layer `{}` needs {want}",
                         wt.data.len(),
-                        l.name,
-                        geom.weight_len()
+                        l.name
                     ),
                 });
             }
-            let delivery = ops::to_delivery_layout(
-                &wt.data,
-                ci,
-                co,
-                k.size,
-                torch_index(l.op, ci, co, k.size),
-            );
+            let delivery = to_delivery(l.op, &wt.data, ci, co, k.size);
             let vec_of = |name: String| -> Result<Vec<f32>> {
                 let t = get(map, &name)?;
                 if t.data.len() != co {
@@ -175,8 +228,22 @@ impl TrainNet {
                     None
                 }
             };
+            unbound.push(Some((wi, bn)));
+        }
+        let graph = SynapticGraph::compile(&Network::new(topology.clone(), map)?)?;
+        let mut slots = Vec::with_capacity(unbound.len());
+        for (li, u) in unbound.into_iter().enumerate() {
+            let Some((wi, bn)) = u else {
+                slots.push(None);
+                continue;
+            };
+            let name = &topology.nodes[li].name;
+            let pop = graph.pop(name).ok_or_else(|| Error::Model {
+                at: format!("{}: layer `{name}`", topology.source),
+                msg: "has no population in the compiled graph".into(),
+            })?;
             slots.push(Some(Slot {
-                geom,
+                links: links_of(&topology, &graph, li, pop)?,
                 weight: wi,
                 bias: wi + 1,
                 bn,
@@ -189,6 +256,7 @@ impl TrainNet {
             params,
             param_names: names,
             bn_state,
+            graph,
             slots,
         })
     }
@@ -204,13 +272,7 @@ impl TrainNet {
             };
             let (ci, co) = (l.in_channels, l.out_channels);
             let wname = &self.param_names[slot.weight];
-            let torch = from_delivery_layout(
-                &self.params[slot.weight],
-                ci,
-                co,
-                k.size,
-                torch_index(l.op, ci, co, k.size),
-            );
+            let torch = to_torch(l.op, &self.params[slot.weight], ci, co, k.size);
             let shape = shape_of(wname).unwrap_or_else(|| vec![torch.len()]);
             map.insert(wname.clone(), Tensor::new(shape, torch));
             map.insert(
@@ -244,8 +306,21 @@ impl TrainNet {
         self.params.iter().map(|p| vec![0.0; p.len()]).collect()
     }
 
-    fn threshold(&self) -> f32 {
-        self.topology.lif.threshold
+    /// The weights projection `link` of node `li` reads: its slice of the
+    /// layer's `[k][c_in][c_out]` weights (borrowed when it reads them all).
+    fn link_weight<'w>(&self, li: usize, link: &Link, w: &'w [f32]) -> std::borrow::Cow<'w, [f32]> {
+        let l = &self.topology.nodes[li];
+        let (c_all, co, ci) = (l.in_channels, l.out_channels, link.plan.c_in);
+        if link.offset == 0 && ci == c_all {
+            return std::borrow::Cow::Borrowed(w);
+        }
+        let kvol = w.len() / (c_all * co);
+        let mut s = Vec::with_capacity(kvol * ci * co);
+        for k in 0..kvol {
+            let base = (k * c_all + link.offset) * co;
+            s.extend_from_slice(&w[base..base + ci * co]);
+        }
+        std::borrow::Cow::Owned(s)
     }
 
     /// Runs a batch of voxel inputs (one per sample) through the network.
@@ -279,96 +354,111 @@ impl TrainNet {
             input.active.push(act);
         }
         nodes.push(input);
-        let thr = self.threshold();
+        let lif = self.topology.lif;
         let eps = self.topology.bn_eps;
         for li in 1..self.topology.nodes.len() {
-            let l = self.topology.nodes[li].clone();
-            if l.op == OpName::Concat {
-                let mut cache = NodeCache::default();
-                let chans: Vec<usize> = l
-                    .inputs
-                    .iter()
-                    .map(|&j| self.topology.nodes[j].out_channels)
-                    .collect();
-                let sites = l.out_grid.sites();
-                for b in 0..batch {
-                    let mut out = Vec::with_capacity(sites * l.out_channels);
-                    for s in 0..sites {
-                        for (&j, &c) in l.inputs.iter().zip(&chans) {
-                            out.extend_from_slice(&nodes[j].out[b][s * c..(s + 1) * c]);
-                        }
-                    }
-                    cache.active.push(active_rows(&out, l.out_channels));
-                    cache.out.push(out);
-                }
-                nodes.push(cache);
+            let Some(slot) = self.slots[li].as_ref() else {
+                // A concat: its consumers read its inputs through their projections.
+                nodes.push(NodeCache::default());
                 continue;
-            }
-            let slot = self.slots[li].as_ref().expect("weighted layer has a slot");
-            let src = &nodes[l.inputs[0]];
-            let (w, bias) = (&self.params[slot.weight], &self.params[slot.bias]);
-            let pre: Vec<Vec<f32>> = par_map(self.threads, batch, |b| {
-                slot.geom.forward(&src.out[b], &src.active[b], w, bias)
-            });
-            let c = l.out_channels;
-            let mut cache = NodeCache::default();
-            let x = match (slot.bn, self.bn_state[li].as_mut()) {
-                (Some((gi, bi)), Some(state)) => {
-                    let (gamma, beta) = (&self.params[gi], &self.params[bi]);
-                    match mode {
-                        Mode::Train => {
-                            let refs: Vec<&[f32]> = pre.iter().map(|v| v.as_slice()).collect();
-                            let (ys, bc) =
-                                bn::forward_train(&refs, c, gamma, beta, eps, BN_MOMENTUM, state);
-                            cache.bn = Some(bc);
-                            ys
-                        }
-                        Mode::Eval => pre
-                            .iter()
-                            .map(|p| bn::forward_eval(p, c, gamma, beta, eps, state))
-                            .collect(),
-                    }
-                }
-                _ => pre,
             };
-            match l.activation {
-                Some(a) => {
-                    for xb in &x {
-                        let out: Vec<f32> = xb.iter().map(|&v| act::forward(a, v, thr)).collect();
-                        cache.active.push(active_rows(&out, c));
-                        cache.out.push(out);
-                    }
-                    cache.x = x;
+            let l = &self.topology.nodes[li];
+            let c = l.out_channels;
+            let (mut w, mut bias) = (
+                std::borrow::Cow::Borrowed(self.params[slot.weight].as_slice()),
+                std::borrow::Cow::Borrowed(self.params[slot.bias].as_slice()),
+            );
+            let bn_train = match (slot.bn, self.bn_state[li].as_ref(), mode) {
+                (Some((gi, bi)), Some(st), Mode::Eval) => {
+                    let (fw, fb) =
+                        bn::fold_eval(&w, &bias, &self.params[gi], &self.params[bi], st, eps);
+                    (w, bias) = (fw.into(), fb.into());
+                    false
                 }
-                None => {
-                    for xb in x {
-                        cache.active.push(active_rows(&xb, c));
-                        cache.out.push(xb);
+                (Some(_), Some(_), Mode::Train) => true,
+                _ => false,
+            };
+            let wl: Vec<_> = slot
+                .links
+                .iter()
+                .map(|k| self.link_weight(li, k, &w))
+                .collect();
+            let sites = l.out_grid.sites();
+            let activation = if bn_train { None } else { l.activation };
+            let graph = &self.graph;
+            let per: Vec<(Vec<f32>, Option<Vec<f32>>)> = par_map(self.threads, batch, |b| {
+                let mut acc = vec![0.0f32; sites * c];
+                for (link, wk) in slot.links.iter().zip(&wl) {
+                    let src = &nodes[link.src];
+                    link.plan.forward_add(
+                        &graph.projs[link.proj],
+                        &src.out[b],
+                        &src.active[b],
+                        wk,
+                        &mut acc,
+                    );
+                }
+                // The bias last, as the engines add it.
+                for row in acc.chunks_exact_mut(c) {
+                    for (a, b) in row.iter_mut().zip(bias.iter()) {
+                        *a += b;
+                    }
+                }
+                match activation {
+                    Some(a) => {
+                        let out = acc.iter().map(|&v| act::forward(a, v, &lif)).collect();
+                        (out, Some(acc))
+                    }
+                    None => (acc, None),
+                }
+            });
+            drop(wl);
+            let mut cache = NodeCache::default();
+            if bn_train {
+                let (gi, bi) = slot.bn.expect("bn layer");
+                let state = self.bn_state[li].as_mut().expect("bn layer");
+                let refs: Vec<&[f32]> = per.iter().map(|(v, _)| v.as_slice()).collect();
+                let (gamma, beta) = (&self.params[gi], &self.params[bi]);
+                let (ys, bc) = bn::forward_train(&refs, c, gamma, beta, eps, BN_MOMENTUM, state);
+                drop(per);
+                cache.bn = Some(bc);
+                match l.activation {
+                    Some(a) => {
+                        let outs: Vec<Vec<f32>> = par_map(self.threads, batch, |b| {
+                            ys[b].iter().map(|&v| act::forward(a, v, &lif)).collect()
+                        });
+                        cache.out = outs;
+                        cache.x = ys;
+                    }
+                    None => cache.out = ys,
+                }
+            } else {
+                for (o, x) in per {
+                    cache.out.push(o);
+                    if let Some(x) = x {
+                        cache.x.push(x);
                     }
                 }
             }
+            cache.active = par_map(self.threads, batch, |b| active_rows(&cache.out[b], c));
             nodes.push(cache);
         }
         Ok(Forward { mode, batch, nodes })
     }
 
-    /// The readout maps of sample `b`, as the simulator reports them.
+    /// The readout maps of sample `b`, through the simulator's readout rule
+    /// (`SynapticGraph::head_output`, one time step).
     pub fn head_output(&self, fwd: &Forward, b: usize) -> HeadOutput {
-        let mut maps = Vec::new();
-        let (mut y, mut x) = (0, 0);
-        for (li, l) in self.topology.nodes.iter().enumerate() {
-            if !l.is_readout() {
-                continue;
-            }
-            y = l.out_grid.y;
-            x = l.out_grid.x;
-            maps.push(ReadoutMap {
-                name: l.name.clone(),
-                channels: l.out_channels,
-                data: fwd.nodes[li].out[b].clone(),
-            });
-        }
-        HeadOutput { y, x, maps }
+        let sums: Vec<(usize, Vec<f32>)> = self
+            .graph
+            .readouts()
+            .into_iter()
+            .filter_map(|p| {
+                let li = self.topology.node(&self.graph.pops[p].name)?;
+                Some((p, fwd.nodes[li].out[b].clone()))
+            })
+            .collect();
+        self.graph.head_output(&sums, 1)
     }
 
     /// Back-propagates `readout_grads` (per readout node index, per sample,
@@ -396,29 +486,10 @@ impl TrainNet {
         let mut derivs: Vec<Option<Vec<Vec<f32>>>> = vec![None; n];
         for li in (1..n).rev() {
             let Some(g) = dout[li].take() else { continue };
-            let l = &self.topology.nodes[li];
-            if l.op == OpName::Concat {
-                let chans: Vec<usize> = l
-                    .inputs
-                    .iter()
-                    .map(|&j| self.topology.nodes[j].out_channels)
-                    .collect();
-                for (k, &j) in l.inputs.iter().enumerate() {
-                    let off: usize = chans[..k].iter().sum();
-                    let c = chans[k];
-                    let parts: Vec<Vec<f32>> = g
-                        .iter()
-                        .map(|gb| {
-                            gb.chunks_exact(l.out_channels)
-                                .flat_map(|r| r[off..off + c].iter().copied())
-                                .collect()
-                        })
-                        .collect();
-                    accumulate(&mut dout[j], parts);
-                }
+            let Some(slot) = self.slots[li].as_ref() else {
                 continue;
-            }
-            let slot = self.slots[li].as_ref().expect("weighted layer has a slot");
+            };
+            let l = &self.topology.nodes[li];
             let cache = &fwd.nodes[li];
             let c = l.out_channels;
             // Through the activation (surrogate for LIF).
@@ -427,10 +498,9 @@ impl TrainNet {
                     let dv = derivs[li]
                         .take()
                         .unwrap_or_else(|| self.derivative(fwd, li));
-                    g.iter()
-                        .zip(&dv)
-                        .map(|(gb, db)| gb.iter().zip(db).map(|(&d, &v)| d * v).collect())
-                        .collect()
+                    par_map(self.threads, batch, |b| {
+                        g[b].iter().zip(&dv[b]).map(|(&d, &v)| d * v).collect()
+                    })
                 }
                 None => g,
             };
@@ -446,52 +516,102 @@ impl TrainNet {
                 }
                 _ => gx,
             };
-            // Through the conv: weight gradients per sample, summed in order.
-            let j = l.inputs[0];
-            let src = &fwd.nodes[j];
-            let need_input = j != 0;
-            let need: Option<Vec<Vec<bool>>> = need_input.then(|| {
-                let lj = &self.topology.nodes[j];
-                if lj.activation.is_some() {
-                    let dv = derivs[j].get_or_insert_with(|| self.derivative(fwd, j));
-                    let m: Vec<Vec<bool>> = dv
-                        .iter()
-                        .map(|db| active_rows(db, lj.out_channels))
-                        .collect();
-                    m
-                } else {
-                    vec![vec![true; lj.out_grid.sites()]; batch]
-                }
-            });
-            let w = &self.params[slot.weight];
-            let geom = &slot.geom;
-            let wlen = w.len();
-            let wt = if need_input {
-                geom.transpose_weight(w)
-            } else {
-                Vec::new()
-            };
-            let per: Vec<SampleGrads> = par_map(self.threads, batch, |b| {
-                let mut dw = vec![0.0f32; wlen];
-                let mut db = vec![0.0f32; c];
-                geom.backward_weight(&src.out[b], &src.active[b], &gpre[b], &mut dw, &mut db);
-                let dx = need.as_ref().map(|nd| {
-                    let mut dx = vec![0.0f32; src.out[b].len()];
-                    geom.backward_input(&gpre[b], &wt, &nd[b], &mut dx);
-                    dx
-                });
-                (dw, db, dx)
-            });
-            let mut dxs = Vec::with_capacity(batch);
-            for (dw, db, dx) in per {
-                add(&mut grads[slot.weight], &dw);
-                add(&mut grads[slot.bias], &db);
-                if let Some(d) = dx {
-                    dxs.push(d);
+            // Input-gradient masks of the sources: where a source's
+            // activation derivative is zero its gradient reaches nothing.
+            for link in &slot.links {
+                let j = link.src;
+                if j != 0 && self.topology.nodes[j].activation.is_some() && derivs[j].is_none() {
+                    derivs[j] = Some(self.derivative(fwd, j));
                 }
             }
-            if need_input {
-                accumulate(&mut dout[j], dxs);
+            let needs: Vec<Option<Vec<Vec<bool>>>> = slot
+                .links
+                .iter()
+                .map(|link| {
+                    let j = link.src;
+                    (j != 0).then(|| {
+                        let lj = &self.topology.nodes[j];
+                        match &derivs[j] {
+                            Some(dv) => par_map(self.threads, batch, |b| {
+                                active_rows(&dv[b], lj.out_channels)
+                            }),
+                            None => vec![vec![true; lj.out_grid.sites()]; batch],
+                        }
+                    })
+                })
+                .collect();
+            let w = &self.params[slot.weight];
+            let wl: Vec<_> = slot
+                .links
+                .iter()
+                .map(|k| self.link_weight(li, k, w))
+                .collect();
+            let wts: Vec<Option<Vec<f32>>> = slot
+                .links
+                .iter()
+                .zip(&wl)
+                .map(|(k, wk)| (k.src != 0).then(|| k.plan.transpose_weight(wk)))
+                .collect();
+            let graph = &self.graph;
+            let per: Vec<SampleGrads> = par_map(self.threads, batch, |b| {
+                let gb = &gpre[b];
+                let live = active_rows(gb, c);
+                let mut db = vec![0.0f32; c];
+                for row in gb.chunks_exact(c) {
+                    for (d, v) in db.iter_mut().zip(row) {
+                        *d += v;
+                    }
+                }
+                let mut parts = Vec::with_capacity(slot.links.len());
+                for (k, link) in slot.links.iter().enumerate() {
+                    let p = &graph.projs[link.proj];
+                    let src = &fwd.nodes[link.src];
+                    let mut dw = vec![0.0f32; link.plan.weight_len()];
+                    link.plan.backward_weight_add(
+                        p,
+                        &src.out[b],
+                        &src.active[b],
+                        gb,
+                        &live,
+                        &mut dw,
+                    );
+                    let dx = match (&needs[k], &wts[k]) {
+                        (Some(nd), Some(wt)) => {
+                            let mut dx = vec![0.0f32; src.out[b].len()];
+                            link.plan
+                                .backward_input_add(p, gb, &live, wt, &nd[b], &mut dx);
+                            Some(dx)
+                        }
+                        _ => None,
+                    };
+                    parts.push((dw, dx));
+                }
+                (db, parts)
+            });
+            // Reduced in sample order, so the thread count does not matter.
+            let (c_all, kvol) = (l.in_channels, w.len() / (l.in_channels * c));
+            let mut dxs: Vec<Vec<Vec<f32>>> = vec![Vec::with_capacity(batch); slot.links.len()];
+            for (db, parts) in per {
+                add(&mut grads[slot.bias], &db);
+                for (k, (link, (dw, dx))) in slot.links.iter().zip(parts).enumerate() {
+                    let ci = link.plan.c_in;
+                    let full = &mut grads[slot.weight];
+                    for t in 0..kvol {
+                        let base = (t * c_all + link.offset) * c;
+                        add(
+                            &mut full[base..base + ci * c],
+                            &dw[t * ci * c..(t + 1) * ci * c],
+                        );
+                    }
+                    if let Some(d) = dx {
+                        dxs[k].push(d);
+                    }
+                }
+            }
+            for (link, d) in slot.links.iter().zip(dxs) {
+                if link.src != 0 {
+                    accumulate(&mut dout[link.src], d);
+                }
             }
         }
         Ok(grads)
@@ -503,19 +623,16 @@ impl TrainNet {
         let a = self.topology.nodes[j]
             .activation
             .unwrap_or(Activation::Relu);
-        let thr = self.threshold();
-        let sur = self.surrogate;
+        let d = act::grad_fn(a, self.topology.lif.threshold, self.surrogate);
         par_map(self.threads, fwd.batch, |b| {
-            fwd.nodes[j].x[b]
-                .iter()
-                .map(|&v| act::grad(a, v, thr, &sur))
-                .collect()
+            fwd.nodes[j].x[b].iter().map(|&v| d(v)).collect()
         })
     }
 }
 
-/// One sample's (weight, bias, input) gradients of a layer.
-type SampleGrads = (Vec<f32>, Vec<f32>, Option<Vec<f32>>);
+/// One sample's bias gradient and, per incoming projection, its weight
+/// gradient and input gradient.
+type SampleGrads = (Vec<f32>, Vec<(Vec<f32>, Option<Vec<f32>>)>);
 
 fn add(acc: &mut [f32], v: &[f32]) {
     for (a, b) in acc.iter_mut().zip(v) {

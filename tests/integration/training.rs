@@ -15,15 +15,17 @@ use spikingrtnh::data::points::Points;
 use spikingrtnh::detect::anchors::generate_anchors;
 use spikingrtnh::detect::coder::encode;
 use spikingrtnh::engine::{self, EngineKind, RunOptions};
+use spikingrtnh::graph::{Projection, SynapticGraph};
 use spikingrtnh::model::head_spec::HeadSpec;
-use spikingrtnh::model::topology::Topology;
+use spikingrtnh::model::network::{BoundLayer, Network};
+use spikingrtnh::model::topology::{Layer, OpName, Topology};
 use spikingrtnh::model::weights;
 use spikingrtnh::neuron::Activation;
 use spikingrtnh::ops::{self, Grid, Kernel};
 use spikingrtnh::pipeline::Plan;
 use spikingrtnh::train::assign::{Assigner, Targets};
 use spikingrtnh::train::bn::{self, BnState};
-use spikingrtnh::train::conv::{active_rows, ConvGeom};
+use spikingrtnh::train::conv::{active_rows, ConvPlan};
 use spikingrtnh::train::data::{make_sample, Sample};
 use spikingrtnh::train::loss::{dir_target, head_loss, HeadMaps, LossConfig};
 use spikingrtnh::train::optim::AdamW;
@@ -51,10 +53,68 @@ fn check(name: &str, analytic: f64, numeric: f64, tol: f64) {
     );
 }
 
-/// A conv of `kernel` on `in_grid`, checked on L = sum(out * R).
-fn conv_gradcheck(kernel: Kernel, ci: usize, co: usize, in_grid: Grid, sparse: bool, seed: u64) {
+/// The compiled projection of a one-layer network: `op` with `kernel` from
+/// `ci` channels on `in_grid` to `co` channels (the simulator's own tables).
+fn projection(op: OpName, kernel: Kernel, ci: usize, co: usize, in_grid: Grid) -> Projection {
     let out_grid = kernel.out_grid(in_grid).expect("valid geometry");
-    let g = ConvGeom::new(&kernel, ci, co, in_grid, out_grid);
+    let mut t = test_topology(false);
+    let mut input = t.nodes[0].clone();
+    input.out_grid = in_grid;
+    input.in_grid = in_grid;
+    input.out_channels = ci;
+    let layer = Layer {
+        name: "layer".into(),
+        op,
+        inputs: vec![0],
+        in_channels: ci,
+        out_channels: co,
+        in_grid,
+        out_grid,
+        kernel: Some(kernel),
+        weight: Some("w".into()),
+        bn: None,
+        activation: None,
+    };
+    t.nodes = vec![input, layer];
+    let net = Network {
+        topology: t,
+        layers: vec![
+            None,
+            Some(BoundLayer {
+                weight: vec![0.0; kernel.volume() * ci * co],
+                bias: vec![0.0; co],
+            }),
+        ],
+    };
+    SynapticGraph::compile(&net).unwrap().projs.remove(0)
+}
+
+/// `conv(x) + b`, the bias added last.
+fn conv_out(plan: &ConvPlan, p: &Projection, x: &[f32], w: &[f32], b: &[f32]) -> Vec<f32> {
+    let co = b.len();
+    let mut acc = vec![0.0f32; p.dst_grid.sites() * co];
+    plan.forward_add(p, x, &active_rows(x, p.c_in), w, &mut acc);
+    for row in acc.chunks_exact_mut(co) {
+        for (a, b) in row.iter_mut().zip(b) {
+            *a += b;
+        }
+    }
+    acc
+}
+
+/// A conv of `kernel` on `in_grid`, checked on L = sum(out * R).
+fn conv_gradcheck(
+    op: OpName,
+    kernel: Kernel,
+    ci: usize,
+    co: usize,
+    in_grid: Grid,
+    sparse: bool,
+    seed: u64,
+) {
+    let p = projection(op, kernel, ci, co, in_grid);
+    let g = ConvPlan::new(&p);
+    let out_grid = p.dst_grid;
     let mut r = rng(seed);
     let mut x = randv(&mut r, in_grid.sites() * ci);
     if sparse {
@@ -64,17 +124,22 @@ fn conv_gradcheck(kernel: Kernel, ci: usize, co: usize, in_grid: Grid, sparse: b
         }
     }
     let mut w = randv(&mut r, g.weight_len());
-    let mut b = randv(&mut r, co);
-    let rr = randv(&mut r, out_grid.sites() * co);
+    let b = randv(&mut r, co);
+    let mut rr = randv(&mut r, out_grid.sites() * co);
+    // Some output-gradient rows exactly zero, as after a silent neuron.
+    for row in rr.chunks_exact_mut(co).step_by(3) {
+        row.fill(0.0);
+    }
     let act = active_rows(&x, ci);
-    let loss =
-        |x: &[f32], w: &[f32], b: &[f32]| dot64(&g.forward(x, &active_rows(x, ci), w, b), &rr);
+    let live = active_rows(&rr, co);
+    let loss = |x: &[f32], w: &[f32]| dot64(&conv_out(&g, &p, x, w, &b), &rr);
     let mut dw = vec![0.0f32; w.len()];
-    let mut db = vec![0.0f32; co];
-    g.backward_weight(&x, &act, &rr, &mut dw, &mut db);
+    g.backward_weight_add(&p, &x, &act, &rr, &live, &mut dw);
     let mut dx = vec![0.0f32; x.len()];
-    g.backward_input(
+    g.backward_input_add(
+        &p,
         &rr,
+        &live,
         &g.transpose_weight(&w),
         &vec![true; in_grid.sites()],
         &mut dx,
@@ -84,9 +149,9 @@ fn conv_gradcheck(kernel: Kernel, ci: usize, co: usize, in_grid: Grid, sparse: b
     for i in (0..w.len()).step_by((w.len() / 40).max(1)) {
         let o = w[i];
         w[i] = o + eps;
-        let lp = loss(&x, &w, &b);
+        let lp = loss(&x, &w);
         w[i] = o - eps;
-        let lm = loss(&x, &w, &b);
+        let lm = loss(&x, &w);
         w[i] = o;
         check(
             &format!("dw[{i}]"),
@@ -95,26 +160,12 @@ fn conv_gradcheck(kernel: Kernel, ci: usize, co: usize, in_grid: Grid, sparse: b
             1e-3,
         );
     }
-    for i in 0..co {
-        let o = b[i];
-        b[i] = o + eps;
-        let lp = loss(&x, &w, &b);
-        b[i] = o - eps;
-        let lm = loss(&x, &w, &b);
-        b[i] = o;
-        check(
-            &format!("db[{i}]"),
-            db[i] as f64,
-            (lp - lm) / (2.0 * eps as f64),
-            1e-3,
-        );
-    }
     for i in (0..x.len()).step_by((x.len() / 40).max(1)) {
         let o = x[i];
         x[i] = o + eps;
-        let lp = loss(&x, &w, &b);
+        let lp = loss(&x, &w);
         x[i] = o - eps;
-        let lm = loss(&x, &w, &b);
+        let lm = loss(&x, &w);
         x[i] = o;
         check(
             &format!("dx[{i}]"),
@@ -128,6 +179,7 @@ fn conv_gradcheck(kernel: Kernel, ci: usize, co: usize, in_grid: Grid, sparse: b
 #[test]
 fn conv3d_backward_matches_finite_differences() {
     conv_gradcheck(
+        OpName::Conv3d,
         ops::conv3d::kernel(3, 1, 1),
         3,
         5,
@@ -140,6 +192,7 @@ fn conv3d_backward_matches_finite_differences() {
 #[test]
 fn conv3d_stride2_backward_matches_finite_differences() {
     conv_gradcheck(
+        OpName::Conv3d,
         ops::conv3d::kernel(3, 2, 1),
         4,
         3,
@@ -148,6 +201,7 @@ fn conv3d_stride2_backward_matches_finite_differences() {
         2,
     );
     conv_gradcheck(
+        OpName::Conv3d,
         ops::conv3d::kernel(3, 2, 1),
         4,
         3,
@@ -159,12 +213,21 @@ fn conv3d_stride2_backward_matches_finite_differences() {
 
 #[test]
 fn to_bev_backward_matches_finite_differences() {
-    conv_gradcheck(ops::to_bev::kernel(4), 3, 3, Grid::new(4, 3, 5), false, 4);
+    conv_gradcheck(
+        OpName::ToBev,
+        ops::to_bev::kernel(4),
+        3,
+        3,
+        Grid::new(4, 3, 5),
+        false,
+        4,
+    );
 }
 
 #[test]
 fn conv_transpose2d_backward_matches_finite_differences() {
     conv_gradcheck(
+        OpName::ConvTranspose2d,
         ops::conv_transpose2d::kernel(3, 1, 1),
         3,
         4,
@@ -173,6 +236,7 @@ fn conv_transpose2d_backward_matches_finite_differences() {
         5,
     );
     conv_gradcheck(
+        OpName::ConvTranspose2d,
         ops::conv_transpose2d::kernel(6, 2, 2),
         3,
         4,
@@ -181,6 +245,7 @@ fn conv_transpose2d_backward_matches_finite_differences() {
         6,
     );
     conv_gradcheck(
+        OpName::ConvTranspose2d,
         ops::conv_transpose2d::kernel(12, 4, 4),
         2,
         3,
@@ -193,6 +258,7 @@ fn conv_transpose2d_backward_matches_finite_differences() {
 #[test]
 fn conv2d_1x1_backward_matches_finite_differences() {
     conv_gradcheck(
+        OpName::Conv2d,
         ops::conv2d::kernel(1, 1, 0),
         6,
         5,
@@ -208,13 +274,14 @@ fn conv_forward_matches_a_direct_loop() {
     let (ci, co) = (2, 3);
     let gi = Grid::new(3, 4, 5);
     let k = ops::conv3d::kernel(3, 2, 1);
-    let go = k.out_grid(gi).unwrap();
-    let g = ConvGeom::new(&k, ci, co, gi, go);
+    let p = projection(OpName::Conv3d, k, ci, co, gi);
+    let go = p.dst_grid;
+    let g = ConvPlan::new(&p);
     let mut r = rng(9);
     let x = randv(&mut r, gi.sites() * ci);
     let w = randv(&mut r, g.weight_len());
     let b = randv(&mut r, co);
-    let out = g.forward(&x, &active_rows(&x, ci), &w, &b);
+    let out = conv_out(&g, &p, &x, &w, &b);
     for o in 0..go.sites() {
         let [oz, oy, ox] = go.coords(o);
         for c in 0..co {
@@ -243,6 +310,49 @@ fn conv_forward_matches_a_direct_loop() {
                 "site {o} channel {c}"
             );
         }
+    }
+}
+
+#[test]
+fn conv_transpose_forward_matches_a_direct_loop() {
+    // ConvTranspose2d k6 s2 p2 (the tiny model's convtrans2d_1) against
+    // PyTorch's definition: out[o] += x[i] * w[k] where o = i * s - p + k.
+    let (ci, co) = (3, 4);
+    let gi = Grid::new(1, 3, 4);
+    let k = ops::conv_transpose2d::kernel(6, 2, 2);
+    let p = projection(OpName::ConvTranspose2d, k, ci, co, gi);
+    let go = p.dst_grid;
+    assert_eq!((go.y, go.x), (6, 8));
+    let g = ConvPlan::new(&p);
+    let mut r = rng(19);
+    let x = randv(&mut r, gi.sites() * ci);
+    let w = randv(&mut r, g.weight_len());
+    let b = randv(&mut r, co);
+    let out = conv_out(&g, &p, &x, &w, &b);
+    let mut want: Vec<f64> = (0..go.sites() * co).map(|i| b[i % co] as f64).collect();
+    for iy in 0..gi.y {
+        for ix in 0..gi.x {
+            for ky in 0..6 {
+                for kx in 0..6 {
+                    let (oy, ox) = ((iy * 2 + ky) as i64 - 2, (ix * 2 + kx) as i64 - 2);
+                    if oy < 0 || ox < 0 || oy >= go.y as i64 || ox >= go.x as i64 {
+                        continue;
+                    }
+                    let o = go.site(0, oy as usize, ox as usize);
+                    let s = gi.site(0, iy, ix);
+                    let kk = ky * 6 + kx;
+                    for d in 0..ci {
+                        for c in 0..co {
+                            want[o * co + c] +=
+                                x[s * ci + d] as f64 * w[(kk * ci + d) * co + c] as f64;
+                        }
+                    }
+                }
+            }
+        }
+    }
+    for (i, (a, e)) in out.iter().zip(&want).enumerate() {
+        assert!((*a as f64 - e).abs() < 1e-5, "value {i}: {a} vs {e}");
     }
 }
 
