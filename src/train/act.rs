@@ -56,37 +56,66 @@ impl Surrogate {
     }
 
     /// `d value / d u` as a function of `u`, its constants computed once
-    /// (the surrogate runs on every neuron of every step).
+    /// and its body branch-free, so that a loop over a map vectorises (the
+    /// surrogate runs on every neuron of every step).
     pub fn grad_fn(&self, threshold: f32) -> impl Fn(f32) -> f32 {
-        let (kind, sharp, v_th) = match *self {
-            Surrogate::ClampTanh { temp, v_th } => (0u8, temp, v_th),
-            Surrogate::Tanh { beta } => (1u8, beta, threshold),
-        };
-        let norm = if kind == 0 {
-            sharp / (2.0 * (sharp / 2.0).tanh() * v_th)
-        } else {
-            0.5 * sharp
+        // Both are `norm * sech2(sharp * (u / v_th - centre))`; clamp-tanh is
+        // zero outside 0 <= u / v_th <= 1.
+        let (sharp, v_th, centre, norm, clamp) = match *self {
+            Surrogate::ClampTanh { temp, v_th } => (
+                temp,
+                v_th,
+                0.5,
+                temp / (2.0 * (temp / 2.0).tanh() * v_th),
+                true,
+            ),
+            Surrogate::Tanh { beta } => (beta, 1.0, threshold, 0.5 * beta, false),
         };
         move |u: f32| {
-            if kind == 0 {
-                let x = u / v_th;
-                if !(0.0..=1.0).contains(&x) {
-                    return 0.0;
-                }
-                norm * sech2(sharp * (x - 0.5))
+            let x = u / v_th;
+            let v = norm * sech2(sharp * (x - centre));
+            if clamp && !(0.0..=1.0).contains(&x) {
+                0.0
             } else {
-                norm * sech2(sharp * (u - v_th))
+                v
             }
         }
     }
 }
 
 /// `1 - tanh(y)^2 = 4 e^{2y} / (e^{2y} + 1)^2`, one `exp` instead of a
-/// `tanh` (the surrogate runs on every neuron of every step).
-#[inline]
+/// `tanh`.
+#[inline(always)]
 fn sech2(y: f32) -> f32 {
-    let e = (2.0 * y.clamp(-20.0, 20.0)).exp();
+    let e = exp(2.0 * y.clamp(-20.0, 20.0));
     4.0 * e / ((e + 1.0) * (e + 1.0))
+}
+
+/// `e^x` for |x| <= 40 to about 2e-7 relative, inline and branch-free
+/// (libm's `expf` is a call per element and does not vectorise): `x = n ln2
+/// + r` with |r| <= ln2 / 2, `e^r` by its Taylor series to r^7 (truncation
+/// below 1e-8), `2^n` through the exponent bits.
+#[inline(always)]
+fn exp(x: f32) -> f32 {
+    // ln 2 in two parts (Cephes), the first exact in a few bits, so that
+    // `n * LN2_HI` is exact.
+    const LN2_HI: f32 = 0.693_359_4;
+    const LN2_LO: f32 = -2.121_944_4e-4;
+    let n = (x * std::f32::consts::LOG2_E).round();
+    let r = x - n * LN2_HI - n * LN2_LO;
+    let mut p = 1.0 / 5040.0;
+    for c in [
+        1.0 / 720.0,
+        1.0 / 120.0,
+        1.0 / 24.0,
+        1.0 / 6.0,
+        0.5,
+        1.0,
+        1.0,
+    ] {
+        p = p * r + c;
+    }
+    p * f32::from_bits(((n as i32 + 127) << 23) as u32)
 }
 
 /// One element's forward value: for LIF, the simulator's rule

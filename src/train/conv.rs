@@ -157,8 +157,9 @@ impl GatherPlan {
     }
 
     /// Gathers destination `site`'s row (`row.len() == taps * c`) from the
-    /// source rows `src[s * c..]` reached through `tables`; returns false when
-    /// no live source row was reached (the row is then garbage).
+    /// source rows `src[s * c..]` reached through `tables`; returns false,
+    /// leaving the row as it was, when no live source row is reached. A row
+    /// not marked live is all zeros, so it is copied like any other.
     #[allow(clippy::too_many_arguments)]
     #[inline]
     fn gather(
@@ -173,31 +174,74 @@ impl GatherPlan {
         c: usize,
         row: &mut [f32],
     ) -> bool {
-        row.fill(0.0);
+        match c {
+            4 => self.gather_c::<4>(class, tables, dst_dims, src_dims, site, src, live, c, row),
+            8 => self.gather_c::<8>(class, tables, dst_dims, src_dims, site, src, live, c, row),
+            16 => self.gather_c::<16>(class, tables, dst_dims, src_dims, site, src, live, c, row),
+            32 => self.gather_c::<32>(class, tables, dst_dims, src_dims, site, src, live, c, row),
+            64 => self.gather_c::<64>(class, tables, dst_dims, src_dims, site, src, live, c, row),
+            _ => self.gather_c::<0>(class, tables, dst_dims, src_dims, site, src, live, c, row),
+        }
+    }
+
+    /// `gather` with the channel count fixed at compile time (`C > 0`), so
+    /// row copies are inline moves rather than `memcpy` calls.
+    #[allow(clippy::too_many_arguments)]
+    #[inline(always)]
+    fn gather_c<const C: usize>(
+        &self,
+        class: &Class,
+        tables: &[AxisTable; 3],
+        dst_dims: [usize; 3],
+        src_dims: [usize; 3],
+        site: usize,
+        src: &[f32],
+        live: &[bool],
+        c: usize,
+        row: &mut [f32],
+    ) -> bool {
+        let c = if C > 0 { C } else { c };
         let x = site % dst_dims[2];
         let r = site / dst_dims[2];
         let (z, y) = (r / dst_dims[1], r % dst_dims[1]);
+        let (lz, ly, lx) = (tables[0].of(z), tables[1].of(y), tables[2].of(x));
+        let base = |sz: u32, sy: u32| (sz as usize * src_dims[1] + sy as usize) * src_dims[2];
+        let any = lz.iter().any(|&(sz, _)| {
+            ly.iter().any(|&(sy, _)| {
+                let b = base(sz, sy);
+                lx.iter().any(|&(sx, _)| live[b + sx as usize])
+            })
+        });
+        if !any {
+            return false;
+        }
         let [pz, py, px] = [0, 1, 2].map(|a| &self.axes[a].pos[class.axis[a]]);
         let nty = self.axes[1].taps[class.axis[1]].len();
         let ntx = self.axes[2].taps[class.axis[2]].len();
-        let mut any = false;
-        for &(sz, kz) in tables[0].of(z) {
+        if lz.len() * ly.len() * lx.len() < class.taps.len() {
+            // Taps out of range (padding) read zeros.
+            row.fill(0.0);
+        }
+        for &(sz, kz) in lz {
             let jz = pz[kz as usize] as usize;
-            for &(sy, ky) in tables[1].of(y) {
+            for &(sy, ky) in ly {
                 let jy = py[ky as usize] as usize;
-                let base = (sz as usize * src_dims[1] + sy as usize) * src_dims[2];
-                for &(sx, kx) in tables[2].of(x) {
-                    let s = base + sx as usize;
-                    if !live[s] {
-                        continue;
-                    }
+                let b = base(sz, sy);
+                for &(sx, kx) in lx {
+                    let s = b + sx as usize;
                     let j = (jz * nty + jy) * ntx + px[kx as usize] as usize;
-                    row[j * c..(j + 1) * c].copy_from_slice(&src[s * c..(s + 1) * c]);
-                    any = true;
+                    let (d, v) = (&mut row[j * c..(j + 1) * c], &src[s * c..(s + 1) * c]);
+                    if C > 0 {
+                        let d: &mut [f32; C] = d.try_into().expect("C lanes");
+                        let v: &[f32; C] = v.try_into().expect("C lanes");
+                        *d = *v;
+                    } else {
+                        d.copy_from_slice(v);
+                    }
                 }
             }
         }
-        any
+        true
     }
 }
 
@@ -234,6 +278,26 @@ fn gemm(
         let am = MatRef::from_row_major_slice(a, m, k);
         matmul(cm, acc, am, bm, 1.0f32, Par::Seq);
     }
+    clear_upper_state();
+}
+
+/// faer's assembly micro-kernels return with the upper halves of the vector
+/// registers dirty; until a `vzeroupper`, every SSE instruction afterwards
+/// (libm's `expf` in the surrogate, for one) pays a transition penalty,
+/// which was measured to make `expf` about 30x slower.
+#[inline]
+fn clear_upper_state() {
+    #[cfg(target_arch = "x86_64")]
+    if std::is_x86_feature_detected!("avx") {
+        // SAFETY: the CPU supports AVX.
+        unsafe { zero_upper() }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx")]
+unsafe fn zero_upper() {
+    std::arch::x86_64::_mm256_zeroupper()
 }
 
 impl ConvPlan {
