@@ -572,6 +572,46 @@ mod protocols {
     }
 
     #[test]
+    fn each_protocol_fixes_its_rules_together() {
+        use spikingrtnh::eval::RecallPoints;
+        let rows = [
+            (
+                Protocol::KRadarRevised,
+                IouConvention::KRadarRevised,
+                RecallPoints::K41,
+                true,
+            ),
+            (
+                Protocol::KRadarLegacy,
+                IouConvention::KRadarLegacy,
+                RecallPoints::R11,
+                true,
+            ),
+            (
+                Protocol::Exact,
+                IouConvention::Exact,
+                RecallPoints::K41,
+                false,
+            ),
+        ];
+        for (p, conv, recall, kradar) in rows {
+            let c = p.config();
+            assert_eq!((c.protocol, c.convention, c.recall), (p, conv, recall));
+            assert_eq!(c.empty_class_zero, kradar);
+            assert!(c.is_pure_protocol());
+            let g = GroundTruthRules::of(p);
+            assert_eq!(g.round_2dp, kradar);
+            assert_eq!(g.visibility, Visibility::All);
+            assert_eq!(g.filter, ObjectFilter::KRadar);
+        }
+        // The default is K-Radar's revised protocol.
+        assert_eq!(
+            spikingrtnh::eval::EvalConfig::default(),
+            Protocol::KRadarRevised.config()
+        );
+    }
+
+    #[test]
     fn kradar_iou_equals_kradar_code_bit_for_bit() {
         let cases = json(&fixtures().join("iou_cases.json"));
         let cases = cases["cases"].as_array().unwrap();
