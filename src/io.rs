@@ -152,10 +152,12 @@ fn is_temp_name(name: &str) -> bool {
     name.starts_with(TMP_PREFIX) && name.ends_with(TMP_SUFFIX) && name.len() > 9
 }
 
-/// Deletes every temp file of this module under `dir` (recursively, not
-/// following symlinks); returns how many. Call it only while holding the
-/// directory's [`OutputLock`], so no live writer owns them.
-pub fn remove_stale_temps(dir: &Path) -> Result<usize> {
+/// Deletes every temp file of this module in `dir` and in its
+/// subdirectories down to `depth` levels (symlinks are not followed);
+/// returns how many. Call it only while holding the directory's
+/// [`OutputLock`], so no live writer owns them. The depth keeps a careless
+/// `--out` (a home directory) from being walked whole.
+pub fn remove_stale_temps(dir: &Path, depth: usize) -> Result<usize> {
     let mut n = 0;
     let entries = match std::fs::read_dir(dir) {
         Ok(e) => e,
@@ -167,7 +169,9 @@ pub fn remove_stale_temps(dir: &Path) -> Result<usize> {
         let ft = entry.file_type().map_err(|e| Error::io(entry.path(), e))?;
         let name = entry.file_name().to_string_lossy().into_owned();
         if ft.is_dir() {
-            n += remove_stale_temps(&entry.path())?;
+            if depth > 0 {
+                n += remove_stale_temps(&entry.path(), depth - 1)?;
+            }
         } else if ft.is_file() && is_temp_name(&name) {
             std::fs::remove_file(entry.path()).map_err(|e| Error::io(entry.path(), e))?;
             n += 1;

@@ -285,7 +285,8 @@ pub fn write_dataset(
         )));
     }
     let _lock = OutputLock::dir(&opts.out)?;
-    crate::io::remove_stale_temps(&opts.out)?;
+    // `{seq}/info_*/{file}` and `rdr_sparse/{seq}/{file}`: two levels.
+    crate::io::remove_stale_temps(&opts.out, 2)?;
     check_manifest(&opts.out, &SynthManifest::of(cfg, opts))?;
     let layout = Layout::synth(&opts.out);
     let fps = opts.frames_per_seq;

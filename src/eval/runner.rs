@@ -208,7 +208,8 @@ impl SplitRunner<'_> {
     /// the run lasts.
     pub fn open(&self) -> Result<OutputLock> {
         let lock = OutputLock::dir(&self.out_dir)?;
-        crate::io::remove_stale_temps(&self.out_dir)?;
+        // `pred/{seq}/{file}`: two levels below `out`.
+        crate::io::remove_stale_temps(&self.out_dir, 2)?;
         let mpath = Self::manifest_path(&self.out_dir);
         match std::fs::read_to_string(&mpath) {
             Ok(text) => {

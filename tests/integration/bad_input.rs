@@ -850,8 +850,12 @@ mod issue13 {
         std::fs::create_dir_all(out.join("pred/1")).unwrap();
         std::fs::write(out.join("pred/1/.tmp-00001.txt.AbC123.tmp"), b"half").unwrap();
         std::fs::write(out.join("pred/1/00001.txt"), b"done").unwrap();
-        assert_eq!(io::remove_stale_temps(&out).unwrap(), 1);
+        // Deeper than the given depth is left alone.
+        std::fs::create_dir_all(out.join("a/b/c")).unwrap();
+        std::fs::write(out.join("a/b/c/.tmp-x.txt.QwErTy.tmp"), b"").unwrap();
+        assert_eq!(io::remove_stale_temps(&out, 2).unwrap(), 1);
         assert!(out.join("pred/1/00001.txt").exists());
+        assert!(out.join("a/b/c/.tmp-x.txt.QwErTy.tmp").exists());
         // Per file: only the temps of that file.
         let ck = dir.path().join("w.safetensors");
         std::fs::write(dir.path().join(".tmp-w.safetensors.Zz9Yy8.tmp"), b"").unwrap();
