@@ -1141,3 +1141,105 @@ mod issue13 {
         assert!(!err.contains("panicked"), "{err}");
     }
 }
+
+/// The binary end to end: `eval` keys reuse by the bytes of the weights and
+/// the model file (a file replaced in place is refused), prices a rerun
+/// under another cost table, and `train --resume` refuses a checkpoint that
+/// was not written with its optimiser state.
+#[test]
+fn cli_eval_and_train_reuse_is_keyed_by_file_content() {
+    let f = cli_files();
+    let dir = tempfile::tempdir().unwrap();
+    let os = |p: &Path| p.as_os_str().to_owned();
+    let data = dir.path().join("data");
+    let (ok, err) = cli(&[
+        "synth".into(),
+        "--out".into(),
+        os(&data),
+        "--frames".into(),
+        "3".into(),
+        "--seed".into(),
+        "2".into(),
+        "--test-fraction".into(),
+        "1".into(),
+        "--threads".into(),
+        "1".into(),
+    ]);
+    assert!(ok, "{err}");
+    let out = dir.path().join("ev");
+    let eval = |extra: &[&str]| {
+        let mut v: Vec<OsString> = vec![
+            "eval".into(),
+            "--model".into(),
+            os(&f.model),
+            "--weights".into(),
+            os(&f.weights),
+            "--data".into(),
+            os(&data),
+            "--out".into(),
+            os(&out),
+            "--jobs".into(),
+            "1".into(),
+        ];
+        v.extend(extra.iter().map(OsString::from));
+        cli(&v)
+    };
+    let (ok, err) = eval(&[]);
+    assert!(ok, "{err}");
+    let joules = || -> f64 {
+        let v: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(out.join("eval.json")).unwrap()).unwrap();
+        v["energy"]["joules_total"].as_f64().unwrap()
+    };
+    let j45 = joules();
+    let loihi = Path::new(env!("CARGO_MANIFEST_DIR")).join("models/energy-loihi.toml");
+    let (ok, err) = eval(&["--costs", loihi.to_str().unwrap()]);
+    assert!(ok, "{err}");
+    assert!(joules() > j45, "Loihi also prices neuron updates");
+    // The weights replaced in place (as train does every epoch).
+    let t = tiny();
+    weights::save(&f.weights, &t, &init::random_tensors(&t, 99)).unwrap();
+    let (ok, err) = eval(&[]);
+    assert!(!ok);
+    assert_mentions(&err, &["weights_sha256", "--out"]);
+    // Back to the first weights, then the model file edited.
+    weights::save(&f.weights, &t, &init::random_tensors(&t, 2)).unwrap();
+    assert!(eval(&[]).0);
+    std::fs::write(&f.model, format!("{TINY}\n# edited\n")).unwrap();
+    let (ok, err) = eval(&[]);
+    assert!(!ok);
+    assert_mentions(&err, &["model_sha256"]);
+    std::fs::write(&f.model, TINY).unwrap();
+    // train: one epoch, then the checkpoint replaced as a kill between the
+    // two renames would leave it.
+    let ck = dir.path().join("w.safetensors");
+    let train = |epochs: &str, extra: &[&str]| {
+        let mut v: Vec<OsString> = vec![
+            "train".into(),
+            "--model".into(),
+            os(&f.model),
+            "--data".into(),
+            os(&data),
+            "--split".into(),
+            "test".into(),
+            "--epochs".into(),
+            epochs.into(),
+            "--batch".into(),
+            "3".into(),
+            "--threads".into(),
+            "1".into(),
+            "--out".into(),
+            os(&ck),
+        ];
+        v.extend(extra.iter().map(OsString::from));
+        cli(&v)
+    };
+    let (ok, err) = train("1", &[]);
+    assert!(ok, "{err}");
+    let (ok, err) = train("2", &["--resume", ck.to_str().unwrap()]);
+    assert!(ok, "a matching pair resumes: {err}");
+    weights::save(&ck, &t, &init::random_tensors(&t, 5)).unwrap();
+    let (ok, err) = train("3", &["--resume", ck.to_str().unwrap()]);
+    assert!(!ok);
+    assert_mentions(&err, &["w.safetensors", "not written together"]);
+}
