@@ -191,6 +191,9 @@ pub fn finish(
         println!("report written to {}", p.display());
     }
     if let (Some(dir), Some(rec)) = (dump, &res.spikes) {
+        // Two runs dumping into one directory would mix their files.
+        let _lock = spikingrtnh::io::OutputLock::dir(dir)?;
+        spikingrtnh::io::remove_stale_temps(dir, 0)?;
         spikingrtnh::spikes::dump(dir, &plan.graph, rec)?;
         println!("spikes written to {}", dir.display());
     }
