@@ -297,7 +297,7 @@ fn build(f: ModelFile, source: &str) -> Result<Topology> {
         roi[2 - axis] = [lo, hi];
     }
     let sites = dims.iter().try_fold(1usize, |a, &d| a.checked_mul(d));
-    if sites.map_or(true, |s| s > MAX_SITES) {
+    if sites.is_none_or(|s| s > MAX_SITES) {
         return Err(geo_err(
             "voxel_size",
             format!(
