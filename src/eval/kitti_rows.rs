@@ -1,6 +1,6 @@
 //! K-Radar's KITTI-style text rows (one object a line, space separated).
 //!
-//! Shape contract (REFERENCE.md), boxes in the radar frame with the axes
+//! Shape contract (docs/evaluation.md), boxes in the radar frame with the axes
 //! permuted as KITTI's camera frame expects, yaw in radians:
 //! - ground truth (15 fields): `{kw} 0.00 0 0 50 50 150 150 {h} {w} {l} {y} {z} {x} {yaw}`
 //! - prediction (16 fields): `{kw} -1 -1 0 50 50 150 150 {h} {w} {l} {y} {z} {x} {yaw} {score}`

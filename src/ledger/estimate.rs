@@ -14,7 +14,7 @@
 //!   graph's tables.
 //!
 //! The paper's tables print 10x the product of their op counts and the
-//! per-op energies (REFERENCE.md); `paper_table_energy_j` reproduces that.
+//! per-op energies (docs/model.md); `paper_table_energy_j` reproduces that.
 
 use serde::Serialize;
 
@@ -68,7 +68,7 @@ pub fn estimate(graph: &SynapticGraph, ledger: &Ledger, costs: &CostTable) -> Es
         let bn = if pop.bn { 4 * out_elems } else { 0 };
         for &j in &pop.incoming {
             let pr = &graph.projs[j];
-            let ops = out_elems * (pr.c_in * pr.kernel.volume()) as u64;
+            let ops = crate::ops::thop_ops(out_elems, pr.c_in, &pr.kernel);
             thop += ops;
             dense += pr.synapses();
             if pr.src == 0 {

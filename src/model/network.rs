@@ -39,21 +39,6 @@ fn get<'a>(map: &'a TensorMap, name: &str) -> Result<&'a [f32]> {
         })
 }
 
-/// The flat PyTorch offset of weight `(co, ci, kz, ky, kx)` of an op.
-fn torch_index(
-    op: OpName,
-    c_in: usize,
-    c_out: usize,
-    k: [usize; 3],
-) -> Box<dyn Fn(usize, usize, usize, usize, usize) -> usize> {
-    match op {
-        OpName::Conv3d | OpName::ToBev => Box::new(ops::conv3d::torch_index(c_in, k)),
-        OpName::ConvTranspose2d => Box::new(ops::conv_transpose2d::torch_index(c_out, k)),
-        OpName::Conv2d => Box::new(ops::conv2d::torch_index(c_in, k)),
-        OpName::Concat => unreachable!("concat has no kernel"),
-    }
-}
-
 /// A PyTorch weight tensor of `op` in the delivery layout.
 pub fn to_delivery(
     op: OpName,
@@ -62,7 +47,7 @@ pub fn to_delivery(
     c_out: usize,
     k: [usize; 3],
 ) -> Vec<f32> {
-    ops::to_delivery_layout(torch, c_in, c_out, k, torch_index(op, c_in, c_out, k))
+    ops::to_delivery_layout(torch, c_in, c_out, k, op.torch_index(c_in, c_out, k))
 }
 
 /// The inverse of `to_delivery`: delivery layout back to PyTorch's.
@@ -73,7 +58,7 @@ pub fn to_torch(
     c_out: usize,
     k: [usize; 3],
 ) -> Vec<f32> {
-    let index = torch_index(op, c_in, c_out, k);
+    let index = op.torch_index(c_in, c_out, k);
     let [kz, ky, kx] = k;
     let mut out = vec![0.0f32; delivery.len()];
     for z in 0..kz {

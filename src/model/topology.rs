@@ -70,16 +70,7 @@ fn default_one() -> usize {
     1
 }
 
-/// The op of a layer as written in a model file.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Serialize)]
-#[serde(rename_all = "snake_case")]
-pub enum OpName {
-    Conv3d,
-    ToBev,
-    ConvTranspose2d,
-    Conv2d,
-    Concat,
-}
+pub use crate::ops::OpName;
 
 /// Per-layer activation override.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Serialize)]
@@ -165,7 +156,7 @@ pub struct Layer {
 impl Layer {
     /// True for a readout (non-spiking, real-valued) layer.
     pub fn is_readout(&self) -> bool {
-        self.activation.is_none() && self.op != OpName::Concat
+        self.activation.is_none() && self.op.is_weighted()
     }
 }
 
@@ -357,7 +348,7 @@ fn build(f: ModelFile, source: &str) -> Result<Topology> {
     };
     let mut nodes = vec![Layer {
         name: INPUT.to_string(),
-        op: OpName::Concat,
+        op: OpName::Input,
         inputs: vec![],
         in_channels: 0,
         out_channels: g.input_dim,
@@ -414,7 +405,7 @@ fn build(f: ModelFile, source: &str) -> Result<Topology> {
                         ),
                     ));
                 }
-                if nodes[i].op == OpName::Concat {
+                if matches!(nodes[i].op, OpName::Concat | OpName::Input) {
                     return Err(err(
                         source,
                         &l.name,
@@ -481,35 +472,14 @@ fn build(f: ModelFile, source: &str) -> Result<Topology> {
                 ));
             }
         }
-        let k = l.kernel.unwrap_or(0);
-        let two_d = matches!(l.op, OpName::ConvTranspose2d | OpName::Conv2d);
-        if two_d && in_grid.z != 1 {
-            return Err(err(
-                source,
-                &l.name,
-                format!(
-                    "a 2D op needs a 2D input (Z = 1), but `{}` is {}",
-                    first.name, in_grid
-                ),
-            ));
-        }
-        if l.op == OpName::ToBev && l.kernel.is_some() {
-            return Err(err(
-                source,
-                &l.name,
-                "to_bev takes no `kernel`: it is (Z, 1, 1) of its input",
-            ));
-        }
-        if l.op != OpName::ToBev && k == 0 {
-            return Err(err(source, &l.name, "needs a positive `kernel`"));
-        }
-        let kernel = match l.op {
-            OpName::Conv3d => ops::conv3d::kernel(k, l.stride, l.padding),
-            OpName::ToBev => ops::to_bev::kernel(in_grid.z),
-            OpName::ConvTranspose2d => ops::conv_transpose2d::kernel(k, l.stride, l.padding),
-            OpName::Conv2d => ops::conv2d::kernel(k, l.stride, l.padding),
-            OpName::Concat => unreachable!("handled above"),
+        let spec = ops::KernelSpec {
+            kernel: l.kernel,
+            stride: l.stride,
+            padding: l.padding,
         };
+        let kernel =
+            l.op.kernel(spec, in_grid, &first.name)
+                .map_err(|m| err(source, &l.name, m))?;
         let out_grid = kernel.out_grid(in_grid).ok_or_else(|| {
             err(
                 source,

@@ -18,9 +18,8 @@ use std::path::Path;
 
 use safetensors::{Dtype, SafeTensors};
 
-use super::topology::{OpName, Topology};
+use super::topology::Topology;
 use crate::error::{Error, Result};
-use crate::ops;
 
 /// A named f32 tensor.
 #[derive(Debug, Clone, PartialEq)]
@@ -58,18 +57,8 @@ pub fn expected_tensors(t: &Topology) -> Vec<Expected> {
         let (Some(k), Some(w)) = (l.kernel, &l.weight) else {
             continue;
         };
-        let shape = match l.op {
-            OpName::Conv3d | OpName::ToBev => {
-                ops::conv3d::torch_weight_shape(l.in_channels, l.out_channels, k.size)
-            }
-            OpName::ConvTranspose2d => {
-                ops::conv_transpose2d::torch_weight_shape(l.in_channels, l.out_channels, k.size)
-            }
-            OpName::Conv2d => {
-                ops::conv2d::torch_weight_shape(l.in_channels, l.out_channels, k.size)
-            }
-            OpName::Concat => unreachable!("concat has no kernel"),
-        };
+        let shape =
+            l.op.torch_weight_shape(l.in_channels, l.out_channels, k.size);
         let req = |name: String, shape: Vec<usize>| Expected {
             name,
             shape,

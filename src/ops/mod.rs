@@ -12,7 +12,96 @@ pub mod conv3d;
 pub mod conv_transpose2d;
 pub mod to_bev;
 
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
+
+/// The op of a layer. Every rule that depends on the op kind (its kernel from
+/// the model file's numbers, its output shape, its PyTorch weight layout and
+/// its thop cost) is answered here, by dispatching to the op's own file.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum OpName {
+    /// The voxel grid (node 0 of a topology); never written in a model file.
+    #[serde(skip)]
+    Input,
+    Conv3d,
+    ToBev,
+    ConvTranspose2d,
+    Conv2d,
+    Concat,
+}
+
+/// A weighted op's numbers as a model file gives them.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct KernelSpec {
+    pub kernel: Option<usize>,
+    pub stride: usize,
+    pub padding: usize,
+}
+
+/// The flat PyTorch offset of weight `(co, ci, kz, ky, kx)`.
+pub type TorchIndex = Box<dyn Fn(usize, usize, usize, usize, usize) -> usize>;
+
+impl OpName {
+    /// True for the ops that hold a kernel (not the input, not concat).
+    pub fn is_weighted(self) -> bool {
+        !matches!(self, OpName::Input | OpName::Concat)
+    }
+
+    /// The kernel of a weighted op on the grid of its input `input`,
+    /// validated against the op's shape contract; the error says what is
+    /// wrong (the caller adds the file and layer).
+    pub fn kernel(self, spec: KernelSpec, in_grid: Grid, input: &str) -> Result<Kernel, String> {
+        let k = spec.kernel.unwrap_or(0);
+        let (s, p) = (spec.stride, spec.padding);
+        let kernel = match self {
+            OpName::Conv3d => conv3d::kernel(k, s, p),
+            OpName::ToBev => to_bev::kernel(spec.kernel, in_grid)?,
+            OpName::ConvTranspose2d => conv_transpose2d::kernel(k, s, p),
+            OpName::Conv2d => conv2d::kernel(k, s, p),
+            OpName::Input | OpName::Concat => {
+                return Err(format!("{self:?} has no kernel"));
+            }
+        };
+        if matches!(self, OpName::ConvTranspose2d | OpName::Conv2d) && in_grid.z != 1 {
+            return Err(format!(
+                "a 2D op needs a 2D input (Z = 1), but `{input}` is {in_grid}"
+            ));
+        }
+        if self != OpName::ToBev && k == 0 {
+            return Err("needs a positive `kernel`".into());
+        }
+        Ok(kernel)
+    }
+
+    /// The PyTorch weight shape of a weighted op.
+    pub fn torch_weight_shape(self, c_in: usize, c_out: usize, size: [usize; 3]) -> Vec<usize> {
+        match self {
+            OpName::Conv3d | OpName::ToBev => conv3d::torch_weight_shape(c_in, c_out, size),
+            OpName::ConvTranspose2d => conv_transpose2d::torch_weight_shape(c_in, c_out, size),
+            OpName::Conv2d => conv2d::torch_weight_shape(c_in, c_out, size),
+            OpName::Input | OpName::Concat => Vec::new(),
+        }
+    }
+
+    /// The flat PyTorch offset function of a weighted op's weight tensor.
+    pub fn torch_index(self, c_in: usize, c_out: usize, size: [usize; 3]) -> TorchIndex {
+        match self {
+            OpName::Conv3d | OpName::ToBev => Box::new(conv3d::torch_index(c_in, size)),
+            OpName::ConvTranspose2d => Box::new(conv_transpose2d::torch_index(c_out, size)),
+            OpName::Conv2d => Box::new(conv2d::torch_index(c_in, size)),
+            // No tensor: every index is out of range.
+            OpName::Input | OpName::Concat => Box::new(|_, _, _, _, _| usize::MAX),
+        }
+    }
+}
+
+/// The thop library's cost of one weighted op, one step: output elements x
+/// c_in x kernel volume, padding included. For a ConvTranspose2d this counts
+/// every output pixel with the whole kernel, stride^2 more than the
+/// multiplies it does, which is how the paper's figures were made.
+pub fn thop_ops(out_elements: u64, c_in: usize, k: &Kernel) -> u64 {
+    out_elements * (c_in * k.volume()) as u64
+}
 
 /// A Z x Y x X grid of sites; site index `(z * Y + y) * X + x` (raster order).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize)]

@@ -215,7 +215,7 @@ fn conv3d_stride2_backward_matches_finite_differences() {
 fn to_bev_backward_matches_finite_differences() {
     conv_gradcheck(
         OpName::ToBev,
-        ops::to_bev::kernel(4),
+        ops::to_bev::kernel(None, ops::Grid::new(4, 1, 1)).unwrap(),
         3,
         3,
         Grid::new(4, 3, 5),
