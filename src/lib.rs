@@ -46,6 +46,7 @@ pub mod output;
 pub mod pipeline;
 pub mod report;
 pub mod spikes;
+pub mod study;
 pub mod train;
 pub mod viz;
 

@@ -33,6 +33,8 @@ enum Command {
     Eval(cli::eval::Args),
     /// Train SpikingRTNH (or with --ann its ANN) at T = 1 with surrogate gradients.
     Train(cli::train::Args),
+    /// Energy study: the paper's tables over a sweep of configurations, sharded and resumable.
+    Study(cli::study::Args),
 }
 
 fn main() {
@@ -54,5 +56,6 @@ fn dispatch(cli: Cli) -> anyhow::Result<()> {
         Command::Show(a) => cli::show::run(a),
         Command::Eval(a) => cli::eval::run(a),
         Command::Train(a) => cli::train::run(a),
+        Command::Study(a) => cli::study::run(a),
     }
 }

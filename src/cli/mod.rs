@@ -7,5 +7,6 @@ pub mod graph;
 pub mod init_weights;
 pub mod run;
 pub mod show;
+pub mod study;
 pub mod synth;
 pub mod train;

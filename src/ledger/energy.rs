@@ -80,3 +80,78 @@ impl CostTable {
         pj * 1e-12
     }
 }
+
+/// One priced quantity of an energy breakdown.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct EnergyItem {
+    /// The cost-table key's quantity: `mac`, `synaptic_ac`, ...,
+    /// `weight_reads`, `membrane_accesses`.
+    pub kind: &'static str,
+    /// How many (a count, or an estimate's real number).
+    pub ops: f64,
+    pub pj_per_op: f64,
+    pub joules: f64,
+}
+
+/// Op counts as reals, indexed by `OpKind as usize`.
+pub fn counts_f64(c: &OpCounts) -> [f64; 8] {
+    let mut v = [0.0; 8];
+    for k in OpKind::ALL {
+        v[k as usize] = c.get(k) as f64;
+    }
+    v
+}
+
+impl CostTable {
+    /// The energy by op kind of a set of counts: one item per priced
+    /// quantity, in the order of the table's keys. The items sum to
+    /// `joules(c)` (up to rounding).
+    pub fn breakdown(&self, c: &OpCounts) -> Vec<EnergyItem> {
+        self.breakdown_f64(&counts_f64(c))
+    }
+
+    /// `breakdown` of real-valued counts (an estimate), indexed by
+    /// `OpKind as usize`.
+    pub fn breakdown_f64(&self, c: &[f64; 8]) -> Vec<EnergyItem> {
+        let g = |k: OpKind| c[k as usize];
+        let item = |kind, ops: f64, pj: f64| EnergyItem {
+            kind,
+            ops,
+            pj_per_op: pj,
+            joules: ops * pj * 1e-12,
+        };
+        vec![
+            item("mac", g(OpKind::Mac), self.mac_pj),
+            item("synaptic_ac", g(OpKind::SynapticAc), self.ac_pj),
+            item(
+                "updates_with_input",
+                g(OpKind::UpdatesWithInput),
+                self.update_with_input_pj,
+            ),
+            item(
+                "updates_without_input",
+                g(OpKind::UpdatesWithoutInput),
+                self.update_without_input_pj,
+            ),
+            item("idle_neurons", g(OpKind::IdleNeurons), self.idle_neuron_pj),
+            item("bias_adds", g(OpKind::BiasAdds), self.bias_add_pj),
+            item("spikes_out", g(OpKind::SpikesOut), self.spike_out_pj),
+            item(
+                "weight_reads",
+                g(OpKind::Mac) + g(OpKind::SynapticAc),
+                self.weight_read_pj,
+            ),
+            item(
+                "membrane_accesses",
+                g(OpKind::UpdatesWithInput) + g(OpKind::UpdatesWithoutInput),
+                self.membrane_access_pj,
+            ),
+        ]
+    }
+
+    /// Joules of real-valued counts (an estimate), by the same prices as
+    /// `joules`.
+    pub fn joules_f64(&self, c: &[f64; 8]) -> f64 {
+        self.breakdown_f64(c).iter().map(|i| i.joules).sum()
+    }
+}
