@@ -337,7 +337,11 @@ pub fn run_study(
     let mine: Vec<usize> = (0..inputs.frames.len()).filter(|&i| shard.has(i)).collect();
     progress.start(&inputs.configurations, mine.len());
     let jobs = jobs.max(1).min(mine.len().max(1));
-    let threads = if jobs > 1 { 1 } else { 2 };
+    let threads = if jobs > 1 {
+        1
+    } else {
+        std::thread::available_parallelism().map_or(1, |n| n.get())
+    };
     let next = AtomicUsize::new(0);
     let failed = AtomicBool::new(false);
     let computed = AtomicUsize::new(0);

@@ -37,8 +37,11 @@ pub struct ConventionSummary {
     pub ac_per_frame: f64,
     /// `ac / exact synaptic_ac`.
     pub ac_ratio: f64,
-    /// `mac / exact mac` (the SNN's MACs are its first layer's).
+    /// `mac / exact mac` (the SNN's exact MACs are all its first layer's).
     pub mac_ratio: f64,
+    /// The first layer's MACs alone (a tool may count MACs elsewhere, as
+    /// syops does for BatchNorm and neurons), over the exact MACs.
+    pub first_layer_mac_ratio: f64,
 }
 
 /// Energy of one configuration under one cost table, per frame.
@@ -222,13 +225,20 @@ pub fn summarise(inputs: &StudyInputs, records: &[Vec<FrameRecord>]) -> Result<S
             Convention::ALL
                 .iter()
                 .enumerate()
-                .map(|(ki, &k)| ConventionSummary {
-                    convention: k,
-                    label: k.label(),
-                    mac_per_frame: conv_total[ki].mac / nf,
-                    ac_per_frame: conv_total[ki].ac / nf,
-                    ac_ratio: conv_total[ki].ac / exact_ac,
-                    mac_ratio: conv_total[ki].mac / exact_mac,
+                .map(|(ki, &k)| {
+                    let first: f64 = (1..n_layers)
+                        .filter(|&p| graph.pops[p].incoming.iter().any(|&j| graph.projs[j].src == 0))
+                        .map(|p| layer_conv[p].iter().map(|s| s[ki].mac).sum::<f64>())
+                        .sum();
+                    ConventionSummary {
+                        convention: k,
+                        label: k.label(),
+                        mac_per_frame: conv_total[ki].mac / nf,
+                        ac_per_frame: conv_total[ki].ac / nf,
+                        ac_ratio: conv_total[ki].ac / exact_ac,
+                        mac_ratio: conv_total[ki].mac / exact_mac,
+                        first_layer_mac_ratio: first / exact_mac,
+                    }
                 })
                 .collect()
         };
@@ -485,7 +495,7 @@ pub fn markdown(s: &StudySummary) -> String {
             joules(r.energy_j)
         );
     }
-    let _ = writeln!(m, "\n### Energy by op kind (exact, first configuration of each kind, per frame)\n");
+    let _ = writeln!(m, "\n### Energy by op kind (exact, per frame; kinds a table does not price are left out)\n");
     let _ = writeln!(m, "| configuration | table | op kind | ops | pJ/op | energy |");
     let _ = writeln!(m, "|---|---|---|---|---|---|");
     for c in &s.configurations {
@@ -499,13 +509,13 @@ pub fn markdown(s: &StudySummary) -> String {
     let _ = writeln!(m, "\n### What the tools would report for the same frames\n");
     let first = s.cost_tables.first().map_or("", |t| t.0.as_str()).to_string();
     let _ = writeln!(m, "MAC and AC per frame by each tool's documented rule, computed from the same runs; ratio to the exact count; energy of its MAC + AC under `{first}`.\n");
-    let _ = writeln!(m, "| configuration | tool | MAC | x exact MAC | AC | x exact AC | energy |");
-    let _ = writeln!(m, "|---|---|---|---|---|---|---|");
+    let _ = writeln!(m, "| configuration | tool | MAC | x exact MAC | first-layer MAC x exact | AC | x exact AC | energy |");
+    let _ = writeln!(m, "|---|---|---|---|---|---|---|---|");
     for c in s.configurations.iter().filter(|c| !c.configuration.ann) {
-        let _ = writeln!(m, "| {} | exact | {} | 1.00 | {} | 1.00 | {} |", c.configuration.label, eng(c.mac_per_frame), eng(c.ac_per_frame), c.energy.first().map_or("-".into(), |e| joules(e.exact_j)));
+        let _ = writeln!(m, "| {} | exact | {} | 1.00 | 1.00 | {} | 1.00 | {} |", c.configuration.label, eng(c.mac_per_frame), eng(c.ac_per_frame), c.energy.first().map_or("-".into(), |e| joules(e.exact_j)));
         for t in &c.conventions {
             let j = c.energy.first().and_then(|e| e.conventions.get(t.convention.key()).copied());
-            let _ = writeln!(m, "| {} | {} | {} | {:.2} | {} | {:.2} | {} |", c.configuration.label, t.label, eng(t.mac_per_frame), t.mac_ratio, eng(t.ac_per_frame), t.ac_ratio, opt_j(j));
+            let _ = writeln!(m, "| {} | {} | {} | {:.2} | {:.2} | {} | {:.2} | {} |", c.configuration.label, t.label, eng(t.mac_per_frame), t.mac_ratio, t.first_layer_mac_ratio, eng(t.ac_per_frame), t.ac_ratio, opt_j(j));
         }
     }
     // Table III.

@@ -9,4 +9,5 @@ mod labels;
 mod ledger;
 mod model_files;
 mod radar_data;
+mod study;
 mod training;
