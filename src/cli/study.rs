@@ -92,10 +92,9 @@ struct Bars {
 
 impl StudyProgress for Bars {
     fn start(&self, configurations: &[Configuration], frames: usize) {
-        let style = ProgressStyle::with_template(
-            "{prefix:>28} {bar:30} {pos}/{len} {per_sec} eta {eta}",
-        )
-        .unwrap_or_else(|_| ProgressStyle::default_bar());
+        let style =
+            ProgressStyle::with_template("{prefix:>28} {bar:30} {pos}/{len} {per_sec} eta {eta}")
+                .unwrap_or_else(|_| ProgressStyle::default_bar());
         let mut b = self.bars.lock().unwrap_or_else(|p| p.into_inner());
         for c in configurations {
             let bar = self.multi.add(ProgressBar::new(frames as u64));
@@ -133,16 +132,25 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     if !args.merge.is_empty() {
         let n = spikingrtnh::study::merge::merge(&args.merge, &args.out)
             .with_context(|| format!("merging into {}", args.out.display()))?;
-        println!("merged {} shard directories ({n} frames) into {}", args.merge.len(), args.out.display());
+        println!(
+            "merged {} shard directories ({n} frames) into {}",
+            args.merge.len(),
+            args.out.display()
+        );
         print_tables(&args.out)?;
         return write_timings(&args.out, start, None);
     }
-    let (Some(model), Some(weights), Some(data)) = (args.model.clone(), args.weights.clone(), args.data.clone()) else {
+    let (Some(model), Some(weights), Some(data)) =
+        (args.model.clone(), args.weights.clone(), args.data.clone())
+    else {
         bail!("give --model, --weights and --data (or --merge DIR...)");
     };
     let conditions = match (&args.conditions, args.synth_seed) {
         (Some(f), _) => ConditionSource::File(f.clone()),
-        (None, Some(seed)) => ConditionSource::Synth { seed, frames_per_seq: args.synth_frames_per_seq },
+        (None, Some(seed)) => ConditionSource::Synth {
+            seed,
+            frames_per_seq: args.synth_frames_per_seq,
+        },
         (None, None) => ConditionSource::Auto,
     };
     let mut readouts = Vec::new();
@@ -207,11 +215,18 @@ fn print_tables(out: &std::path::Path) -> anyhow::Result<()> {
     let p = out.join("study.md");
     let text = std::fs::read_to_string(&p).with_context(|| format!("reading {}", p.display()))?;
     print!("{text}");
-    println!("wrote {}/{{study.md, study.csv, layers.csv, study.json, *.png}}", out.display());
+    println!(
+        "wrote {}/{{study.md, study.csv, layers.csv, study.json, *.png}}",
+        out.display()
+    );
     Ok(())
 }
 
-fn write_timings(out: &std::path::Path, start: Instant, computed: Option<usize>) -> anyhow::Result<()> {
+fn write_timings(
+    out: &std::path::Path,
+    start: Instant,
+    computed: Option<usize>,
+) -> anyhow::Result<()> {
     let wall = start.elapsed().as_secs_f64();
     let cpu = cpu_seconds();
     let v = serde_json::json!({
@@ -220,7 +235,13 @@ fn write_timings(out: &std::path::Path, start: Instant, computed: Option<usize>)
         "runs_computed": computed,
         "load_average_at_end": load_average(),
     });
-    spikingrtnh::io::write_atomic(&out.join("timings.json"), serde_json::to_string_pretty(&v)?.as_bytes())?;
-    println!("wall {wall:.1} s, CPU (user+sys) {cpu:.1} s; load average {}", load_average().unwrap_or_default());
+    spikingrtnh::io::write_atomic(
+        &out.join("timings.json"),
+        serde_json::to_string_pretty(&v)?.as_bytes(),
+    )?;
+    println!(
+        "wall {wall:.1} s, CPU (user+sys) {cpu:.1} s; load average {}",
+        load_average().unwrap_or_default()
+    );
     Ok(())
 }

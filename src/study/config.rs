@@ -32,7 +32,8 @@ impl Shard {
 
     /// Parses `k/n` with 1 <= k <= n.
     pub fn parse(s: &str) -> Result<Shard> {
-        let bad = |why: &str| Error::Config(format!("--shard `{s}`: {why} (expected k/n, 1 <= k <= n)"));
+        let bad =
+            |why: &str| Error::Config(format!("--shard `{s}`: {why} (expected k/n, 1 <= k <= n)"));
         let (k, n) = s.split_once('/').ok_or_else(|| bad("no `/`"))?;
         let k: usize = k.trim().parse().map_err(|_| bad("k is not a number"))?;
         let n: usize = n.trim().parse().map_err(|_| bad("n is not a number"))?;
@@ -126,11 +127,17 @@ impl StudySpec {
         if self.steps.contains(&0) {
             return Err(Error::Config("--steps: every T must be at least 1".into()));
         }
-        if let Some(r) = self.ratios.iter().find(|r| !(r.is_finite() && **r > 0.0 && **r <= 1.0)) {
+        if let Some(r) = self
+            .ratios
+            .iter()
+            .find(|r| !(r.is_finite() && **r > 0.0 && **r <= 1.0))
+        {
             return Err(Error::Config(format!("--ratios: r = {r} is not in (0, 1]")));
         }
         if self.steps.iter().any(|&t| t > 1) && self.ratios.is_empty() {
-            return Err(Error::Config("--ratios: give at least one r for T > 1".into()));
+            return Err(Error::Config(
+                "--ratios: give at least one r for T > 1".into(),
+            ));
         }
         if self.readouts.is_empty() {
             return Err(Error::Config("--readout: give mean, last or both".into()));

@@ -13,7 +13,9 @@ use std::path::{Path, PathBuf};
 use crate::error::{Error, Result};
 use crate::study::config::Shard;
 use crate::study::record::{record_path, FrameRecord};
-use crate::study::runner::{check_or_write_manifest, frame_input_sha, Manifest, OutLock, StudyInputs};
+use crate::study::runner::{
+    check_or_write_manifest, frame_input_sha, Manifest, OutLock, StudyInputs,
+};
 
 /// Every configuration's records in frame order, `[configuration][frame]`,
 /// from the directories that own the frames.
@@ -21,17 +23,24 @@ pub fn load_records(
     inputs: &StudyInputs,
     dirs: &[(PathBuf, Shard)],
 ) -> Result<Vec<Vec<FrameRecord>>> {
-    let mut out: Vec<Vec<FrameRecord>> = vec![Vec::with_capacity(inputs.frames.len()); inputs.configurations.len()];
+    let mut out: Vec<Vec<FrameRecord>> =
+        vec![Vec::with_capacity(inputs.frames.len()); inputs.configurations.len()];
     for (i, f) in inputs.frames.iter().enumerate() {
         let Some((dir, _)) = dirs.iter().find(|(_, s)| s.has(i)) else {
-            return Err(Error::Config(format!("no shard holds frame {},{}", f.seq, f.name)));
+            return Err(Error::Config(format!(
+                "no shard holds frame {},{}",
+                f.seq, f.name
+            )));
         };
         let sha = frame_input_sha(f)?;
         for (ci, c) in inputs.configurations.iter().enumerate() {
             let path = record_path(dir, &c.key, &f.seq, &f.name);
             let r = FrameRecord::read(&path).ok_or_else(|| Error::Input {
                 at: path.display().to_string(),
-                msg: format!("frame {},{} of `{}` is missing or unreadable; rerun that shard", f.seq, f.name, c.key),
+                msg: format!(
+                    "frame {},{} of `{}` is missing or unreadable; rerun that shard",
+                    f.seq, f.name, c.key
+                ),
             })?;
             if r.record_key != inputs.record_keys[ci] || r.input_sha256 != sha {
                 return Err(Error::Input {
@@ -48,15 +57,21 @@ pub fn load_records(
 fn read_manifest(dir: &Path) -> Result<Manifest> {
     let path = dir.join("study-manifest.json");
     let text = std::fs::read_to_string(&path).map_err(|e| Error::io(&path, e))?;
-    serde_json::from_str(&text).map_err(|e| Error::format(&path, format!("not a study manifest: {e}")))
+    serde_json::from_str(&text)
+        .map_err(|e| Error::format(&path, format!("not a study manifest: {e}")))
 }
 
 /// Merges shard directories into `out`; returns the merged frame count.
 pub fn merge(dirs: &[PathBuf], out: &Path) -> Result<usize> {
     if dirs.is_empty() {
-        return Err(Error::Config("--merge needs at least one shard directory".into()));
+        return Err(Error::Config(
+            "--merge needs at least one shard directory".into(),
+        ));
     }
-    let manifests: Vec<Manifest> = dirs.iter().map(|d| read_manifest(d)).collect::<Result<_>>()?;
+    let manifests: Vec<Manifest> = dirs
+        .iter()
+        .map(|d| read_manifest(d))
+        .collect::<Result<_>>()?;
     let first = &manifests[0];
     let n = first.shard.n;
     for (d, m) in dirs.iter().zip(&manifests) {
@@ -97,7 +112,11 @@ pub fn merge(dirs: &[PathBuf], out: &Path) -> Result<usize> {
     }
     let _lock = OutLock::acquire(out)?;
     check_or_write_manifest(out, &inputs.manifest(Shard::ALL))?;
-    let owned: Vec<(PathBuf, Shard)> = dirs.iter().cloned().zip(manifests.iter().map(|m| m.shard)).collect();
+    let owned: Vec<(PathBuf, Shard)> = dirs
+        .iter()
+        .cloned()
+        .zip(manifests.iter().map(|m| m.shard))
+        .collect();
     let records = load_records(&inputs, &owned)?;
     crate::study::tables::write_outputs(&inputs, &records, out)?;
     Ok(inputs.frames.len())

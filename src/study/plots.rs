@@ -1,7 +1,8 @@
 //! The study's pictures (PNG, drawn with plotters' bitmap backend and a
 //! built-in 3 x 5 pixel font, since no system font is assumed):
 //! * `ap_energy.png`: Sedan AP_3D at IoU 0.3 against log10 exact J/frame
-//!   (first cost table) per configuration; the Pareto front (no other
+//!   (first cost table) per configuration, numbered in table order (ANN
+//!   black, T = 1 blue, 2 orange, 3 green); the Pareto front (no other
 //!   configuration has both less energy and more AP) joined in yellow;
 //! * `layers_energy.png`: per layer, log10 J/frame, exact (green) and the
 //!   paper convention (red) for the focus configuration;
@@ -105,8 +106,11 @@ fn text(a: &Area, s: &str, x: i32, y: i32, px: i32, c: &RGBColor, path: &Path) -
                 if bits & (4 >> col) != 0 {
                     let x0 = cx + col * px;
                     let y0 = y + row as i32 * px;
-                    a.draw(&Rectangle::new([(x0, y0), (x0 + px - 1, y0 + px - 1)], c.filled()))
-                        .map_err(|e| derr(path, e))?;
+                    a.draw(&Rectangle::new(
+                        [(x0, y0), (x0 + px - 1, y0 + px - 1)],
+                        c.filled(),
+                    ))
+                    .map_err(|e| derr(path, e))?;
                 }
             }
         }
@@ -132,7 +136,14 @@ struct Frame {
 impl Frame {
     fn new(x: (f64, f64), y: (f64, f64)) -> Frame {
         let pad = |(a, b): (f64, f64)| if b > a { (a, b) } else { (a - 0.5, a + 0.5) };
-        Frame { x: pad(x), y: pad(y), l: 80, r: W as i32 - 30, t: 50, b: H as i32 - 60 }
+        Frame {
+            x: pad(x),
+            y: pad(y),
+            l: 80,
+            r: W as i32 - 30,
+            t: 50,
+            b: H as i32 - 60,
+        }
     }
     fn px(&self, x: f64, y: f64) -> (i32, i32) {
         let fx = (x - self.x.0) / (self.x.1 - self.x.0);
@@ -150,17 +161,30 @@ impl Frame {
             let yv = self.y.0 + f * (self.y.1 - self.y.0);
             let (x, _) = self.px(xv, self.y.0);
             let (_, y) = self.px(self.x.0, yv);
-            a.draw(&PathElement::new(vec![(x, self.t), (x, self.b)], GRIDC)).map_err(|e| derr(path, e))?;
-            a.draw(&PathElement::new(vec![(self.l, y), (self.r, y)], GRIDC)).map_err(|e| derr(path, e))?;
+            a.draw(&PathElement::new(vec![(x, self.t), (x, self.b)], GRIDC))
+                .map_err(|e| derr(path, e))?;
+            a.draw(&PathElement::new(vec![(self.l, y), (self.r, y)], GRIDC))
+                .map_err(|e| derr(path, e))?;
             let xs = tick(xv);
             let ys = tick(yv);
             text(a, &xs, x - text_w(&xs, 2) / 2, self.b + 8, 2, &INK, path)?;
             text(a, &ys, self.l - 8 - text_w(&ys, 2), y - 5, 2, &INK, path)?;
         }
-        a.draw(&PathElement::new(vec![(self.l, self.t), (self.l, self.b), (self.r, self.b)], INK.stroke_width(2)))
-            .map_err(|e| derr(path, e))?;
+        a.draw(&PathElement::new(
+            vec![(self.l, self.t), (self.l, self.b), (self.r, self.b)],
+            INK.stroke_width(2),
+        ))
+        .map_err(|e| derr(path, e))?;
         text(a, title, self.l, 14, 3, &INK, path)?;
-        text(a, xl, (self.l + self.r) / 2 - text_w(xl, 2) / 2, self.b + 32, 2, &INK, path)?;
+        text(
+            a,
+            xl,
+            (self.l + self.r) / 2 - text_w(xl, 2) / 2,
+            self.b + 32,
+            2,
+            &INK,
+            path,
+        )?;
         text(a, yl, 6, self.t - 22, 2, &INK, path)?;
         Ok(())
     }
@@ -194,7 +218,9 @@ fn render(path: &Path, draw: impl FnOnce(&Area) -> Result<()>) -> Result<()> {
 
 fn range(v: impl Iterator<Item = f64>) -> (f64, f64) {
     v.filter(|x| x.is_finite())
-        .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), x| (a.min(x), b.max(x)))
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), x| {
+            (a.min(x), b.max(x))
+        })
 }
 
 /// The configuration the per-layer plots show.
@@ -228,31 +254,51 @@ fn ap_energy(s: &StudySummary, path: &Path) -> Result<()> {
         .iter()
         .map(|c| {
             let j = c.energy.first().map_or(f64::NAN, |e| e.exact_j);
-            let ap = c.ap.get(ObjClass::Sedan, Metric::ThreeD, 0.3).unwrap_or(0.0);
+            let ap =
+                c.ap.get(ObjClass::Sedan, Metric::ThreeD, 0.3)
+                    .unwrap_or(0.0);
             (j.log10(), ap)
         })
         .collect();
     let (x0, x1) = range(pts.iter().map(|p| p.0));
     let (y0, y1) = range(pts.iter().map(|p| p.1));
-    let fr = Frame::new((x0 - 0.1, x1 + 0.1), ((y0 - 5.0).max(0.0), (y1 + 5.0).min(100.0)));
+    let fr = Frame::new(
+        (x0 - 0.1, x1 + 0.1),
+        ((y0 - 5.0).max(0.0), (y1 + 5.0).min(100.0)),
+    );
     render(path, |a| {
-        fr.axes(a, "AP VS ENERGY (PARETO FRONT IN YELLOW)", "LOG10 J/FRAME (EXACT)", "SEDAN AP3D %", path)?;
+        fr.axes(
+            a,
+            "AP VS ENERGY (PARETO FRONT IN YELLOW)",
+            "LOG10 J/FRAME (EXACT)",
+            "SEDAN AP3D %",
+            path,
+        )?;
         let front = pareto(&pts);
         let line: Vec<(i32, i32)> = front.iter().map(|&i| fr.px(pts[i].0, pts[i].1)).collect();
-        a.draw(&PathElement::new(line, RGBColor(230, 190, 0).stroke_width(3))).map_err(|e| derr(path, e))?;
+        a.draw(&PathElement::new(
+            line,
+            RGBColor(230, 190, 0).stroke_width(3),
+        ))
+        .map_err(|e| derr(path, e))?;
         for (i, (p, c)) in pts.iter().zip(&s.configurations).enumerate() {
             let (x, y) = fr.px(p.0, p.1);
-            let col = if c.configuration.ann { SERIES[3] } else { SERIES[c.configuration.steps.min(5) % 6] };
-            a.draw(&Circle::new((x, y), 5, col.filled())).map_err(|e| derr(path, e))?;
+            let col = if c.configuration.ann {
+                INK
+            } else {
+                SERIES[(c.configuration.steps - 1) % SERIES.len()]
+            };
+            a.draw(&Circle::new((x, y), 5, col.filled()))
+                .map_err(|e| derr(path, e))?;
             let lab = format!("{}", i + 1);
             text(a, &lab, x + 7, y - 6, 2, &INK, path)?;
         }
         // Legend: number = configuration order in study.md.
-        let mut ly = fr.t + 4;
-        for (i, c) in s.configurations.iter().enumerate().take(24) {
+        let mut ly = fr.t + 6;
+        for (i, c) in s.configurations.iter().enumerate().take(32) {
             let lab = format!("{} {}", i + 1, c.configuration.key);
-            text(a, &lab, fr.r - text_w(&lab, 1) - 4, ly, 1, &INK, path)?;
-            ly += 7;
+            text(a, &lab, fr.r - text_w(&lab, 2) - 6, ly, 2, &INK, path)?;
+            ly += 13;
         }
         Ok(())
     })
@@ -260,13 +306,31 @@ fn ap_energy(s: &StudySummary, path: &Path) -> Result<()> {
 
 fn layers_energy(c: &ConfigSummary, path: &Path) -> Result<()> {
     let n = c.layers.len();
-    let table = c.energy.first().map(|e| e.table.clone()).unwrap_or_default();
+    let table = c
+        .energy
+        .first()
+        .map(|e| e.table.clone())
+        .unwrap_or_default();
     let nf = c.frames as f64;
     let mut exact = Vec::new();
     let mut est = Vec::new();
     for (p, l) in c.layers.iter().enumerate().skip(1) {
-        let e: f64 = l.per_step.iter().map(|s| s.exact_j.get(&table).map_or(0.0, |v| v.iter().map(|i| i.joules).sum::<f64>())).sum::<f64>() / nf;
-        let q: f64 = l.per_step.iter().map(|s| s.paper_j.get(&table).copied().unwrap_or(0.0)).sum::<f64>() / nf;
+        let e: f64 = l
+            .per_step
+            .iter()
+            .map(|s| {
+                s.exact_j
+                    .get(&table)
+                    .map_or(0.0, |v| v.iter().map(|i| i.joules).sum::<f64>())
+            })
+            .sum::<f64>()
+            / nf;
+        let q: f64 = l
+            .per_step
+            .iter()
+            .map(|s| s.paper_j.get(&table).copied().unwrap_or(0.0))
+            .sum::<f64>()
+            / nf;
         exact.push((p as f64, e.log10()));
         est.push((p as f64, q.log10()));
     }
@@ -274,12 +338,24 @@ fn layers_energy(c: &ConfigSummary, path: &Path) -> Result<()> {
     let fr = Frame::new((1.0, (n.max(2) - 1) as f64), (y0 - 0.2, y1 + 0.2));
     render(path, |a| {
         let title = format!("ENERGY PER LAYER {}", c.configuration.key);
-        fr.axes(a, &title, "LAYER (GRAPH ORDER)", "LOG10 J/FRAME  EXACT GREEN  PAPER RED", path)?;
+        fr.axes(
+            a,
+            &title,
+            "LAYER (GRAPH ORDER)",
+            "LOG10 J/FRAME  EXACT GREEN  PAPER RED",
+            path,
+        )?;
         for (series, col) in [(&exact, SERIES[2]), (&est, SERIES[3])] {
-            let pts: Vec<(i32, i32)> = series.iter().filter(|p| p.1.is_finite()).map(|p| fr.px(p.0, p.1)).collect();
-            a.draw(&PathElement::new(pts.clone(), col.stroke_width(2))).map_err(|e| derr(path, e))?;
+            let pts: Vec<(i32, i32)> = series
+                .iter()
+                .filter(|p| p.1.is_finite())
+                .map(|p| fr.px(p.0, p.1))
+                .collect();
+            a.draw(&PathElement::new(pts.clone(), col.stroke_width(2)))
+                .map_err(|e| derr(path, e))?;
             for p in pts {
-                a.draw(&Circle::new(p, 4, col.filled())).map_err(|e| derr(path, e))?;
+                a.draw(&Circle::new(p, 4, col.filled()))
+                    .map_err(|e| derr(path, e))?;
             }
         }
         Ok(())
@@ -303,15 +379,31 @@ fn firing_rate(c: &ConfigSummary, path: &Path) -> Result<()> {
     let fr = Frame::new((1.0, (n.max(2) - 1) as f64), (0.0, y1.max(1e-6) * 1.1));
     render(path, |a| {
         let title = format!("FIRING RATE {}", c.configuration.key);
-        fr.axes(a, &title, "LAYER (GRAPH ORDER)", "SPIKES / NEURON / STEP", path)?;
+        fr.axes(
+            a,
+            &title,
+            "LAYER (GRAPH ORDER)",
+            "SPIKES / NEURON / STEP",
+            path,
+        )?;
         for (t, s) in series.iter().enumerate() {
             let col = SERIES[t % SERIES.len()];
             let pts: Vec<(i32, i32)> = s.iter().map(|p| fr.px(p.0, p.1)).collect();
-            a.draw(&PathElement::new(pts.clone(), col.stroke_width(2))).map_err(|e| derr(path, e))?;
+            a.draw(&PathElement::new(pts.clone(), col.stroke_width(2)))
+                .map_err(|e| derr(path, e))?;
             for p in pts {
-                a.draw(&Circle::new(p, 3, col.filled())).map_err(|e| derr(path, e))?;
+                a.draw(&Circle::new(p, 3, col.filled()))
+                    .map_err(|e| derr(path, e))?;
             }
-            text(a, &format!("STEP {}", t + 1), fr.r - 70, fr.t + 10 + 14 * t as i32, 2, &col, path)?;
+            text(
+                a,
+                &format!("STEP {}", t + 1),
+                fr.r - 70,
+                fr.t + 10 + 14 * t as i32,
+                2,
+                &col,
+                path,
+            )?;
         }
         Ok(())
     })
@@ -319,7 +411,12 @@ fn firing_rate(c: &ConfigSummary, path: &Path) -> Result<()> {
 
 /// Spike counts per BEV cell `[y][x]` of layer `pop` summed over z,
 /// channels and steps.
-pub fn spike_map(inputs: &StudyInputs, config: &crate::study::config::Configuration, frame: usize, pop: usize) -> Result<(usize, usize, Vec<u64>)> {
+pub fn spike_map(
+    inputs: &StudyInputs,
+    config: &crate::study::config::Configuration,
+    frame: usize,
+    pop: usize,
+) -> Result<(usize, usize, Vec<u64>)> {
     let f = &inputs.frames[frame];
     let plan = inputs.plan(config);
     let points = crate::data::points::read_points(&f.points_path)?;
@@ -344,8 +441,14 @@ fn heatmap(inputs: &StudyInputs, s: &StudySummary, path: &Path) -> Result<()> {
     let Some(c) = focus(s) else { return Ok(()) };
     let graph = &inputs.plan(&c.configuration).graph;
     let pop = match &inputs.spec.heatmap_layer {
-        Some(n) => graph.pop(n).ok_or_else(|| Error::Config(format!("--heatmap-layer `{n}` is not a layer of the model")))?,
-        None => match graph.pops.iter().position(|p| p.grid.z == 1 && matches!(p.kind, PopKind::Lif(_))) {
+        Some(n) => graph.pop(n).ok_or_else(|| {
+            Error::Config(format!("--heatmap-layer `{n}` is not a layer of the model"))
+        })?,
+        None => match graph
+            .pops
+            .iter()
+            .position(|p| p.grid.z == 1 && matches!(p.kind, PopKind::Lif(_)))
+        {
             Some(p) => p,
             None => return Ok(()),
         },
@@ -354,27 +457,49 @@ fn heatmap(inputs: &StudyInputs, s: &StudySummary, path: &Path) -> Result<()> {
         Some(id) => inputs
             .frames
             .iter()
-            .position(|f| format!("{},{}", f.seq, f.name) == *id || format!("{},{}", f.seq, f.name.trim_end_matches(".txt")) == *id)
-            .ok_or_else(|| Error::Config(format!("--heatmap-frame `{id}` is not a frame of the split")))?,
+            .position(|f| {
+                format!("{},{}", f.seq, f.name) == *id
+                    || format!("{},{}", f.seq, f.name.trim_end_matches(".txt")) == *id
+            })
+            .ok_or_else(|| {
+                Error::Config(format!(
+                    "--heatmap-frame `{id}` is not a frame of the split"
+                ))
+            })?,
         None => 0,
     };
     let (ny, nx, m) = spike_map(inputs, &c.configuration, frame, pop)?;
     let max = m.iter().copied().max().unwrap_or(0).max(1) as f64;
     let f = &inputs.frames[frame];
     render(path, |a| {
-        let title = format!("SPIKES {} FRAME {} {} ({})", graph.pops[pop].name, f.seq, f.name.trim_end_matches(".txt"), c.configuration.key);
+        let title = format!(
+            "SPIKES {} FRAME {} {} ({})",
+            graph.pops[pop].name,
+            f.seq,
+            f.name.trim_end_matches(".txt"),
+            c.configuration.key
+        );
         text(a, &title, 20, 14, 2, &INK, path)?;
-        let cell = ((W as i32 - 60) / nx as i32).min((H as i32 - 100) / ny as i32).max(1);
+        let cell = ((W as i32 - 60) / nx as i32)
+            .min((H as i32 - 100) / ny as i32)
+            .max(1);
         let (ox, oy) = (30, 50);
         for y in 0..ny {
             for x in 0..nx {
                 let v = m[y * nx + x] as f64 / max;
-                let col = RGBColor((255.0 * v) as u8, (80.0 * v) as u8, (40.0 + 120.0 * (1.0 - v)) as u8);
+                let col = RGBColor(
+                    (255.0 * v) as u8,
+                    (80.0 * v) as u8,
+                    (40.0 + 120.0 * (1.0 - v)) as u8,
+                );
                 // y up: row 0 at the bottom.
                 let py = oy + (ny - 1 - y) as i32 * cell;
                 let px = ox + x as i32 * cell;
-                a.draw(&Rectangle::new([(px, py), (px + cell - 1, py + cell - 1)], col.filled()))
-                    .map_err(|e| derr(path, e))?;
+                a.draw(&Rectangle::new(
+                    [(px, py), (px + cell - 1, py + cell - 1)],
+                    col.filled(),
+                ))
+                .map_err(|e| derr(path, e))?;
             }
         }
         let lab = format!("MAX {} SPIKES PER CELL", max as u64);

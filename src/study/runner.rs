@@ -66,7 +66,11 @@ fn diff_values(at: &str, a: &serde_json::Value, b: &serde_json::Value, out: &mut
         (Value::Object(x), Value::Object(y)) => {
             let keys: std::collections::BTreeSet<&String> = x.keys().chain(y.keys()).collect();
             for k in keys {
-                let p = if at.is_empty() { k.clone() } else { format!("{at}.{k}") };
+                let p = if at.is_empty() {
+                    k.clone()
+                } else {
+                    format!("{at}.{k}")
+                };
                 match (x.get(k), y.get(k)) {
                     (Some(u), Some(v)) => diff_values(&p, u, v, out),
                     _ => out.push(p),
@@ -96,7 +100,11 @@ impl OutLock {
         std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
         let path = dir.join(".study.lock");
         for _ in 0..2 {
-            match std::fs::OpenOptions::new().write(true).create_new(true).open(&path) {
+            match std::fs::OpenOptions::new()
+                .write(true)
+                .create_new(true)
+                .open(&path)
+            {
                 Ok(mut f) => {
                     use std::io::Write;
                     writeln!(f, "{}", std::process::id()).map_err(|e| Error::io(&path, e))?;
@@ -181,7 +189,10 @@ impl StudyInputs {
             Some(s) => Layout::new(&spec.data, s),
             None => Layout::synth(&spec.data),
         };
-        inputs.insert("split".to_string(), file_sha256(&layout.split_path(&spec.split))?);
+        inputs.insert(
+            "split".to_string(),
+            file_sha256(&layout.split_path(&spec.split))?,
+        );
         let snn = Plan::load(&spec.model, &spec.weights, false)?;
         let ann = match &spec.ann_weights {
             Some(a) => Some(Plan::load(&spec.model, a, true)?),
@@ -211,7 +222,11 @@ impl StudyInputs {
             .iter()
             .map(|c| {
                 let cj = serde_json::to_vec(c).unwrap_or_default();
-                let w = if c.ann { &inputs["ann_weights"] } else { &inputs["weights"] };
+                let w = if c.ann {
+                    &inputs["ann_weights"]
+                } else {
+                    &inputs["weights"]
+                };
                 key_of(&[
                     ("configuration", &cj),
                     ("model", inputs["model"].as_bytes()),
@@ -261,7 +276,11 @@ impl StudyInputs {
         FrameOptions {
             steps: c.steps,
             ratio: c.ratio,
-            engine: if c.ann { EngineKind::Dense } else { EngineKind::Event },
+            engine: if c.ann {
+                EngineKind::Dense
+            } else {
+                EngineKind::Event
+            },
             run: RunOptions {
                 threads,
                 record_spikes: false,
@@ -308,7 +327,10 @@ pub fn check_or_write_manifest(out: &Path, m: &Manifest) -> Result<()> {
     if path.exists() {
         let text = std::fs::read_to_string(&path).map_err(|e| Error::io(&path, e))?;
         let old: Manifest = serde_json::from_str(&text).map_err(|e| {
-            Error::format(&path, format!("not a study manifest ({e}); give another --out"))
+            Error::format(
+                &path,
+                format!("not a study manifest ({e}); give another --out"),
+            )
         })?;
         if &old != m {
             return Err(Error::Config(format!(
@@ -435,4 +457,3 @@ fn run_frame(
     }
     Ok(())
 }
-

@@ -125,7 +125,11 @@ fn kinds_map(c: &OpCounts) -> BTreeMap<&'static str, u64> {
 fn scale_items(items: Vec<EnergyItem>, f: f64) -> Vec<EnergyItem> {
     items
         .into_iter()
-        .map(|i| EnergyItem { ops: i.ops * f, joules: i.joules * f, ..i })
+        .map(|i| EnergyItem {
+            ops: i.ops * f,
+            joules: i.joules * f,
+            ..i
+        })
         .collect()
 }
 
@@ -194,7 +198,10 @@ pub fn summarise(inputs: &StudyInputs, records: &[Vec<FrameRecord>]) -> Result<S
             let cops: Vec<_> = if c.ann {
                 Vec::new()
             } else {
-                Convention::ALL.iter().map(|&k| convention_ops(graph, &ledger, k)).collect()
+                Convention::ALL
+                    .iter()
+                    .map(|&k| convention_ops(graph, &ledger, k))
+                    .collect()
             };
             for p in 0..n_layers {
                 for t in 0..steps {
@@ -215,7 +222,12 @@ pub fn summarise(inputs: &StudyInputs, records: &[Vec<FrameRecord>]) -> Result<S
         let nf = frames as f64;
         let spikes: u64 = (1..n_layers)
             .filter(|&p| matches!(graph.pops[p].kind, crate::graph::PopKind::Lif(_)))
-            .map(|p| layer_counts[p].iter().map(|s| s.get(OpKind::SpikesOut)).sum::<u64>())
+            .map(|p| {
+                layer_counts[p]
+                    .iter()
+                    .map(|s| s.get(OpKind::SpikesOut))
+                    .sum::<u64>()
+            })
             .sum();
         let exact_mac = total.get(OpKind::Mac) as f64;
         let exact_ac = total.get(OpKind::SynapticAc) as f64;
@@ -227,7 +239,12 @@ pub fn summarise(inputs: &StudyInputs, records: &[Vec<FrameRecord>]) -> Result<S
                 .enumerate()
                 .map(|(ki, &k)| {
                     let first: f64 = (1..n_layers)
-                        .filter(|&p| graph.pops[p].incoming.iter().any(|&j| graph.projs[j].src == 0))
+                        .filter(|&p| {
+                            graph.pops[p]
+                                .incoming
+                                .iter()
+                                .any(|&j| graph.projs[j].src == 0)
+                        })
                         .map(|p| layer_conv[p].iter().map(|s| s[ki].mac).sum::<f64>())
                         .sum();
                     ConventionSummary {
@@ -244,7 +261,11 @@ pub fn summarise(inputs: &StudyInputs, records: &[Vec<FrameRecord>]) -> Result<S
         };
         // The ANN's graph-only figures (same for every frame).
         let ann_fig = c.ann.then(|| {
-            let e = estimate(graph, &crate::ledger::Ledger::new(graph, 1), &CostTable::horowitz_45nm());
+            let e = estimate(
+                graph,
+                &crate::ledger::Ledger::new(graph, 1),
+                &CostTable::horowitz_45nm(),
+            );
             (e.ann_dense_mac, e.thop_ann_ops)
         });
         let energy = inputs
@@ -254,7 +275,11 @@ pub fn summarise(inputs: &StudyInputs, records: &[Vec<FrameRecord>]) -> Result<S
                 let exact_breakdown = scale_items(table.breakdown(&total), 1.0 / nf);
                 let exact_j = table.joules(&total) / nf;
                 let paper_breakdown = scale_items(table.breakdown_f64(&paper_total), 1.0 / nf);
-                let paper_j: f64 = if c.ann { 0.0 } else { table.joules_f64(&paper_total) / nf };
+                let paper_j: f64 = if c.ann {
+                    0.0
+                } else {
+                    table.joules_f64(&paper_total) / nf
+                };
                 let conventions = if c.ann {
                     BTreeMap::new()
                 } else {
@@ -359,7 +384,8 @@ pub fn summarise(inputs: &StudyInputs, records: &[Vec<FrameRecord>]) -> Result<S
 }
 
 fn ap(t: &ApTable, class: ObjClass, metric: Metric, iou: f64) -> String {
-    t.get(class, metric, iou).map_or("-".into(), |v| format!("{v:.2}"))
+    t.get(class, metric, iou)
+        .map_or("-".into(), |v| format!("{v:.2}"))
 }
 
 /// Engineering notation: 1.23G, 45.6M, 789k.
@@ -407,18 +433,30 @@ pub fn markdown(s: &StudySummary) -> String {
     );
     // Table I.
     let _ = writeln!(m, "## Table I: detection (AP_3D / AP_BEV)\n");
-    let _ = writeln!(m, "| configuration | IoU | Sedan AP_3D / AP_BEV | Bus or Truck AP_3D / AP_BEV |");
+    let _ = writeln!(
+        m,
+        "| configuration | IoU | Sedan AP_3D / AP_BEV | Bus or Truck AP_3D / AP_BEV |"
+    );
     let _ = writeln!(m, "|---|---|---|---|");
     for c in &s.configurations {
         for iou in [0.3, 0.5, 0.7] {
             let mut row = format!("| {} | {iou} |", c.configuration.label);
             for cl in classes {
-                let _ = write!(row, " {} / {} |", ap(&c.ap, cl, Metric::ThreeD, iou), ap(&c.ap, cl, Metric::Bev, iou));
+                let _ = write!(
+                    row,
+                    " {} / {} |",
+                    ap(&c.ap, cl, Metric::ThreeD, iou),
+                    ap(&c.ap, cl, Metric::Bev, iou)
+                );
             }
             let _ = writeln!(m, "{row}");
         }
     }
-    for r in [&paper::PAPER_ROWS[0], &paper::PAPER_ROWS[1], &paper::PAPER_ROWS[8]] {
+    for r in [
+        &paper::PAPER_ROWS[0],
+        &paper::PAPER_ROWS[1],
+        &paper::PAPER_ROWS[8],
+    ] {
         let _ = writeln!(
             m,
             "| *paper: {} T={}{}* | 0.3 | {:.1} / {:.1} (one class as printed) | - |",
@@ -430,7 +468,10 @@ pub fn markdown(s: &StudySummary) -> String {
         );
     }
     if !s.frames_by_condition.is_empty() {
-        let _ = writeln!(m, "\n### Table I by condition (Sedan AP_3D / AP_BEV at IoU 0.3)\n");
+        let _ = writeln!(
+            m,
+            "\n### Table I by condition (Sedan AP_3D / AP_BEV at IoU 0.3)\n"
+        );
         let names: Vec<&String> = s.frames_by_condition.keys().collect();
         let mut head = "| configuration |".to_string();
         let mut sep = "|---|".to_string();
@@ -443,7 +484,12 @@ pub fn markdown(s: &StudySummary) -> String {
             let mut row = format!("| {} |", c.configuration.label);
             for n in &names {
                 let t = &c.ap_by_condition[*n];
-                let _ = write!(row, " {} / {} |", ap(t, ObjClass::Sedan, Metric::ThreeD, 0.3), ap(t, ObjClass::Sedan, Metric::Bev, 0.3));
+                let _ = write!(
+                    row,
+                    " {} / {} |",
+                    ap(t, ObjClass::Sedan, Metric::ThreeD, 0.3),
+                    ap(t, ObjClass::Sedan, Metric::Bev, 0.3)
+                );
             }
             let _ = writeln!(m, "{row}");
         }
@@ -478,12 +524,22 @@ pub fn markdown(s: &StudySummary) -> String {
                     opt_j(e.thop_printed_j)
                 );
             } else {
-                let _ = write!(row, " {} | {} ({}) |", joules(e.exact_j), joules(e.paper_j), joules(e.paper_printed_j));
+                let _ = write!(
+                    row,
+                    " {} | {} ({}) |",
+                    joules(e.exact_j),
+                    joules(e.paper_j),
+                    joules(e.paper_printed_j)
+                );
             }
         }
         let _ = writeln!(m, "{row}");
     }
-    for r in [&paper::PAPER_ROWS[0], &paper::PAPER_ROWS[1], &paper::PAPER_ROWS[8]] {
+    for r in [
+        &paper::PAPER_ROWS[0],
+        &paper::PAPER_ROWS[1],
+        &paper::PAPER_ROWS[8],
+    ] {
         let _ = writeln!(
             m,
             "| *paper: {} T={}{}* | {} | {} | - | - | printed {} (45 nm) |",
@@ -495,27 +551,67 @@ pub fn markdown(s: &StudySummary) -> String {
             joules(r.energy_j)
         );
     }
-    let _ = writeln!(m, "\n### Energy by op kind (exact, per frame; kinds a table does not price are left out)\n");
-    let _ = writeln!(m, "| configuration | table | op kind | ops | pJ/op | energy |");
+    let _ = writeln!(
+        m,
+        "\n### Energy by op kind (exact, per frame; kinds a table does not price are left out)\n"
+    );
+    let _ = writeln!(
+        m,
+        "| configuration | table | op kind | ops | pJ/op | energy |"
+    );
     let _ = writeln!(m, "|---|---|---|---|---|---|");
     for c in &s.configurations {
         for e in &c.energy {
             for it in e.exact_breakdown.iter().filter(|i| i.joules != 0.0) {
-                let _ = writeln!(m, "| {} | {} | {} | {} | {} | {} |", c.configuration.label, e.table, it.kind, eng(it.ops), it.pj_per_op, joules(it.joules));
+                let _ = writeln!(
+                    m,
+                    "| {} | {} | {} | {} | {} | {} |",
+                    c.configuration.label,
+                    e.table,
+                    it.kind,
+                    eng(it.ops),
+                    it.pj_per_op,
+                    joules(it.joules)
+                );
             }
         }
     }
     // The tools.
     let _ = writeln!(m, "\n### What the tools would report for the same frames\n");
-    let first = s.cost_tables.first().map_or("", |t| t.0.as_str()).to_string();
+    let first = s
+        .cost_tables
+        .first()
+        .map_or("", |t| t.0.as_str())
+        .to_string();
     let _ = writeln!(m, "MAC and AC per frame by each tool's documented rule, computed from the same runs; ratio to the exact count; energy of its MAC + AC under `{first}`.\n");
     let _ = writeln!(m, "| configuration | tool | MAC | x exact MAC | first-layer MAC x exact | AC | x exact AC | energy |");
     let _ = writeln!(m, "|---|---|---|---|---|---|---|---|");
     for c in s.configurations.iter().filter(|c| !c.configuration.ann) {
-        let _ = writeln!(m, "| {} | exact | {} | 1.00 | 1.00 | {} | 1.00 | {} |", c.configuration.label, eng(c.mac_per_frame), eng(c.ac_per_frame), c.energy.first().map_or("-".into(), |e| joules(e.exact_j)));
+        let _ = writeln!(
+            m,
+            "| {} | exact | {} | 1.00 | 1.00 | {} | 1.00 | {} |",
+            c.configuration.label,
+            eng(c.mac_per_frame),
+            eng(c.ac_per_frame),
+            c.energy.first().map_or("-".into(), |e| joules(e.exact_j))
+        );
         for t in &c.conventions {
-            let j = c.energy.first().and_then(|e| e.conventions.get(t.convention.key()).copied());
-            let _ = writeln!(m, "| {} | {} | {} | {:.2} | {:.2} | {} | {:.2} | {} |", c.configuration.label, t.label, eng(t.mac_per_frame), t.mac_ratio, t.first_layer_mac_ratio, eng(t.ac_per_frame), t.ac_ratio, opt_j(j));
+            let j = c
+                .energy
+                .first()
+                .and_then(|e| e.conventions.get(t.convention.key()).copied());
+            let _ = writeln!(
+                m,
+                "| {} | {} | {} | {:.2} | {:.2} | {} | {:.2} | {} |",
+                c.configuration.label,
+                t.label,
+                eng(t.mac_per_frame),
+                t.mac_ratio,
+                t.first_layer_mac_ratio,
+                eng(t.ac_per_frame),
+                t.ac_ratio,
+                opt_j(j)
+            );
         }
     }
     // Table III.
@@ -526,7 +622,14 @@ pub fn markdown(s: &StudySummary) -> String {
         let cf = &c.configuration;
         let e = c.energy.first();
         let p = c.paper.map_or("-".into(), |p| {
-            format!("{:.1} / {:.1}, {}, {}, {}", p.ap_3d, p.ap_bev, eng(p.mac), p.ac.map_or("-".into(), eng), joules(p.energy_j))
+            format!(
+                "{:.1} / {:.1}, {}, {}, {}",
+                p.ap_3d,
+                p.ap_bev,
+                eng(p.mac),
+                p.ac.map_or("-".into(), eng),
+                joules(p.energy_j)
+            )
         });
         let _ = writeln!(
             m,
@@ -548,15 +651,21 @@ pub fn markdown(s: &StudySummary) -> String {
 /// `study.csv`: one row per configuration.
 pub fn study_csv(s: &StudySummary) -> String {
     let mut out = String::new();
-    let mut head = vec!["config", "label", "ann", "steps", "ratio", "readout", "frames"]
-        .into_iter()
-        .map(String::from)
-        .collect::<Vec<_>>();
+    let mut head = vec![
+        "config", "label", "ann", "steps", "ratio", "readout", "frames",
+    ]
+    .into_iter()
+    .map(String::from)
+    .collect::<Vec<_>>();
     let classes = [ObjClass::Sedan, ObjClass::BusOrTruck];
     for cl in classes {
         for mt in [Metric::ThreeD, Metric::Bev] {
             for iou in [0.3, 0.5, 0.7] {
-                head.push(format!("ap_{}_{}_{iou}", cl.kradar_name().replace(' ', "_").to_lowercase(), mt.label().to_lowercase()));
+                head.push(format!(
+                    "ap_{}_{}_{iou}",
+                    cl.kradar_name().replace(' ', "_").to_lowercase(),
+                    mt.label().to_lowercase()
+                ));
             }
         }
     }
@@ -592,11 +701,19 @@ pub fn study_csv(s: &StudySummary) -> String {
         for cl in classes {
             for mt in [Metric::ThreeD, Metric::Bev] {
                 for iou in [0.3, 0.5, 0.7] {
-                    row.push(c.ap.get(cl, mt, iou).map_or(String::new(), |v| v.to_string()));
+                    row.push(
+                        c.ap.get(cl, mt, iou)
+                            .map_or(String::new(), |v| v.to_string()),
+                    );
                 }
             }
         }
-        for v in [c.mac_per_frame, c.ac_per_frame, c.neuron_updates_per_frame, c.spikes_per_frame] {
+        for v in [
+            c.mac_per_frame,
+            c.ac_per_frame,
+            c.neuron_updates_per_frame,
+            c.spikes_per_frame,
+        ] {
             row.push(v.to_string());
         }
         for (i, _) in Convention::ALL.iter().enumerate() {
@@ -613,10 +730,22 @@ pub fn study_csv(s: &StudySummary) -> String {
         }
         for e in &c.energy {
             row.push(e.exact_j.to_string());
-            row.push(if cf.ann { String::new() } else { e.paper_j.to_string() });
-            row.push(if cf.ann { String::new() } else { e.paper_printed_j.to_string() });
+            row.push(if cf.ann {
+                String::new()
+            } else {
+                e.paper_j.to_string()
+            });
+            row.push(if cf.ann {
+                String::new()
+            } else {
+                e.paper_printed_j.to_string()
+            });
             for cv in Convention::ALL {
-                row.push(e.conventions.get(cv.key()).map_or(String::new(), |v| v.to_string()));
+                row.push(
+                    e.conventions
+                        .get(cv.key())
+                        .map_or(String::new(), |v| v.to_string()),
+                );
             }
             row.push(e.ann_dense_j.map_or(String::new(), |v| v.to_string()));
             row.push(e.thop_j.map_or(String::new(), |v| v.to_string()));
@@ -630,10 +759,20 @@ pub fn study_csv(s: &StudySummary) -> String {
 /// frame.
 pub fn layers_csv(s: &StudySummary) -> String {
     let mut out = String::new();
-    let mut head: Vec<String> = ["config", "layer", "step", "neurons", "spikes_in", "spikes_out", "firing_rate", "exact_ac", "exact_mac"]
-        .into_iter()
-        .map(String::from)
-        .collect();
+    let mut head: Vec<String> = [
+        "config",
+        "layer",
+        "step",
+        "neurons",
+        "spikes_in",
+        "spikes_out",
+        "firing_rate",
+        "exact_ac",
+        "exact_mac",
+    ]
+    .into_iter()
+    .map(String::from)
+    .collect();
     for cv in Convention::ALL {
         head.push(format!("{}_ac", cv.key()));
         head.push(format!("{}_mac", cv.key()));
@@ -693,7 +832,11 @@ pub fn layers_csv(s: &StudySummary) -> String {
                     }
                     let total: f64 = items.iter().map(|i| i.joules).sum();
                     row.push((total / nf).to_string());
-                    row.push(st.paper_j.get(n).map_or(String::new(), |v| (v / nf).to_string()));
+                    row.push(
+                        st.paper_j
+                            .get(n)
+                            .map_or(String::new(), |v| (v / nf).to_string()),
+                    );
                 }
                 let _ = writeln!(out, "{}", row.join(","));
             }
@@ -703,9 +846,14 @@ pub fn layers_csv(s: &StudySummary) -> String {
 }
 
 /// Writes `study.json`, `study.md`, `study.csv`, `layers.csv` and the plots.
-pub fn write_outputs(inputs: &StudyInputs, records: &[Vec<FrameRecord>], out: &Path) -> Result<StudySummary> {
+pub fn write_outputs(
+    inputs: &StudyInputs,
+    records: &[Vec<FrameRecord>],
+    out: &Path,
+) -> Result<StudySummary> {
     let s = summarise(inputs, records)?;
-    let json = serde_json::to_string_pretty(&s).map_err(|e| Error::format(out.join("study.json"), e.to_string()))?;
+    let json = serde_json::to_string_pretty(&s)
+        .map_err(|e| Error::format(out.join("study.json"), e.to_string()))?;
     crate::io::write_atomic(&out.join("study.json"), json.as_bytes())?;
     crate::io::write_atomic(&out.join("study.md"), markdown(&s).as_bytes())?;
     crate::io::write_atomic(&out.join("study.csv"), study_csv(&s).as_bytes())?;

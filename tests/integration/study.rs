@@ -115,20 +115,42 @@ fn tools_run(steps: usize) -> (SynapticGraph, engine::RunResult) {
     let topo = Topology::from_toml(NET, "tools.toml").unwrap();
     let mut map = random_tensors(&topo, 7);
     // Biases that make some neurons fire and others not.
-    for (name, v) in [("a.bias", vec![0.45, 0.2]), ("b.bias", vec![0.3, 0.55]), ("c.bias", vec![0.5, 0.1])] {
-        map.insert(name.into(), spikingrtnh::model::weights::Tensor::new(vec![2], v));
+    for (name, v) in [
+        ("a.bias", vec![0.45, 0.2]),
+        ("b.bias", vec![0.3, 0.55]),
+        ("c.bias", vec![0.5, 0.1]),
+    ] {
+        map.insert(
+            name.into(),
+            spikingrtnh::model::weights::Tensor::new(vec![2], v),
+        );
     }
     let net = Network::new(topo, &map).unwrap();
     let graph = SynapticGraph::compile(&net).unwrap();
     let grid = Grid::new(2, 2, 4);
-    let frame = |sites: Vec<usize>| VoxelFrame {
+    let frame = |sites: Vec<u32>| VoxelFrame {
         grid,
         channels: 4,
-        feats: sites.iter().flat_map(|&s| [0.5 + s as f32, 0.25, 0.75, 1.5]).collect(),
+        feats: sites
+            .iter()
+            .flat_map(|&s| [0.5 + s as f32, 0.25, 0.75, 1.5])
+            .collect(),
         sites,
     };
-    let inputs: Vec<VoxelFrame> = (0..steps).map(|t| frame(if t == 0 { vec![0, 5, 10, 15] } else { vec![5, 10] })).collect();
-    let opts = RunOptions { threads: 1, record_spikes: true, readout: Readout::Mean };
+    let inputs: Vec<VoxelFrame> = (0..steps)
+        .map(|t| {
+            frame(if t == 0 {
+                vec![0, 5, 10, 15]
+            } else {
+                vec![5, 10]
+            })
+        })
+        .collect();
+    let opts = RunOptions {
+        threads: 1,
+        record_spikes: true,
+        readout: Readout::Mean,
+    };
     let run = engine::run(&graph, &inputs, EngineKind::Event, opts).unwrap();
     (graph, run)
 }
@@ -143,7 +165,11 @@ fn tools_rules_match_hand_counts_on_a_small_network() {
     let (graph, run) = tools_run(steps);
     let led = &run.ledger;
     let (a, b, c) = (layer(&graph, "a"), layer(&graph, "b"), layer(&graph, "c"));
-    let heads = [layer(&graph, "cls"), layer(&graph, "box"), layer(&graph, "dir")];
+    let heads = [
+        layer(&graph, "cls"),
+        layer(&graph, "box"),
+        layer(&graph, "dir"),
+    ];
     let sp = |p: usize, t: usize| led.layers[p].per_step[t].get(OpKind::SpikesOut) as f64;
     let get = |p: usize, t: usize, k: OpKind| led.layers[p].per_step[t].get(k) as f64;
     let spikes: f64 = (0..steps).map(|t| sp(a, t) + sp(b, t) + sp(c, t)).sum();
@@ -161,21 +187,38 @@ fn tools_rules_match_hand_counts_on_a_small_network() {
         for &s in &rec.per_pop[b][t] {
             let (site, _) = unpack(s);
             let (y, x) = (site / 4, site % 4);
-            let ny = [y as i64 - 1, y as i64, y as i64 + 1].iter().filter(|v| (0..2).contains(*v)).count();
-            let nx = [x as i64 - 1, x as i64, x as i64 + 1].iter().filter(|v| (0..4).contains(*v)).count();
+            let ny = [y as i64 - 1, y as i64, y as i64 + 1]
+                .iter()
+                .filter(|v| (0..2).contains(*v))
+                .count();
+            let nx = [x as i64 - 1, x as i64, x as i64 + 1]
+                .iter()
+                .filter(|v| (0..4).contains(*v))
+                .count();
             want_c += (ny * nx * 2) as f64;
         }
         assert_eq!(get(c, t, OpKind::SynapticAc), want_c);
     }
-    let exact_ac: f64 = (0..graph.pops.len()).map(|p| (0..steps).map(|t| get(p, t, OpKind::SynapticAc)).sum::<f64>()).sum();
+    let exact_ac: f64 = (0..graph.pops.len())
+        .map(|p| {
+            (0..steps)
+                .map(|t| get(p, t, OpKind::SynapticAc))
+                .sum::<f64>()
+        })
+        .sum();
     let exact_mac: f64 = (0..steps).map(|t| get(a, t, OpKind::Mac)).sum();
     // Exact first-layer MACs: 4 features x in-range synapses x 2 channels of
     // each voxel. Voxel sites 0, 5, 10, 15 of the 2 x 2 x 4 grid: every
     // voxel reaches 2 (z) x 2 (y) x nx(x) sites; x = 0, 1, 2, 3 -> nx 2,3,3,2.
-    assert_eq!(exact_mac, 4.0 * 2.0 * (4.0 * (2.0 + 3.0 + 3.0 + 2.0) + 4.0 * (3.0 + 3.0)));
+    assert_eq!(
+        exact_mac,
+        4.0 * 2.0 * (4.0 * (2.0 + 3.0 + 3.0 + 2.0) + 4.0 * (3.0 + 3.0))
+    );
     let total = |conv: Convention| {
         let o = convention_ops(&graph, led, conv);
-        o.iter().flatten().fold((0.0, 0.0), |(m, a), x| (m + x.mac, a + x.ac))
+        o.iter()
+            .flatten()
+            .fold((0.0, 0.0), |(m, a), x| (m + x.mac, a + x.ac))
     };
     // SpikingJelly: first layer dense, 16 sites x 2 x 4 x 27 per step; ACs
     // the ones-kernel counts = exact.
@@ -200,13 +243,21 @@ fn tools_rules_match_hand_counts_on_a_small_network() {
         want_ac += sp(b, t) / 16.0 * 304.0 + 16.0;
         want_ac += sp(c, t) / 16.0 * 240.0;
     }
-    assert!((sy_ac - want_ac).abs() < 1e-9 * want_ac, "{sy_ac} vs {want_ac}");
-    assert_eq!(sy_mac, steps as f64 * (3456.0 + 32.0 + 64.0 + 32.0 + 16.0 + 16.0));
+    assert!(
+        (sy_ac - want_ac).abs() < 1e-9 * want_ac,
+        "{sy_ac} vs {want_ac}"
+    );
+    assert_eq!(
+        sy_mac,
+        steps as f64 * (3456.0 + 32.0 + 64.0 + 32.0 + 16.0 + 16.0)
+    );
     // The paper's rule: first layer 3456 + thop BN 4 x 32 per step, ACs
     // rate x dense without bias: b 64, c 288, heads 160.
     let (pp_mac, pp_ac) = total(Convention::Paper);
     assert_eq!(pp_mac, steps as f64 * (3456.0 + 128.0));
-    let want: f64 = (0..steps).map(|t| sp(a, t) / 32.0 * 64.0 + sp(b, t) / 16.0 * 288.0 + sp(c, t) / 16.0 * 160.0).sum();
+    let want: f64 = (0..steps)
+        .map(|t| sp(a, t) / 32.0 * 64.0 + sp(b, t) / 16.0 * 288.0 + sp(c, t) / 16.0 * 160.0)
+        .sum();
     assert!((pp_ac - want).abs() < 1e-9 * want.max(1.0));
     // ... and equals the older estimate's figures.
     let e = estimate(&graph, led, &CostTable::horowitz_45nm());
@@ -232,7 +283,10 @@ fn paper_estimate_prices_every_op_kind_and_matches_the_45nm_figure() {
     let neurons: u64 = graph.pops.iter().skip(1).map(|p| p.neurons() as u64).sum();
     assert_eq!(sum[OpKind::UpdatesWithInput as usize], 3.0 * neurons as f64);
     // A table pricing neuron updates sees them in both figures.
-    let loihi = CostTable { update_with_input_pj: 81.0, ..CostTable::horowitz_45nm() };
+    let loihi = CostTable {
+        update_with_input_pj: 81.0,
+        ..CostTable::horowitz_45nm()
+    };
     assert!(loihi.joules_f64(&sum) > j);
 }
 
@@ -257,7 +311,10 @@ fn energy_breakdown_sums_to_the_total_and_names_every_priced_kind() {
     let sum: f64 = b.iter().map(|i| i.joules).sum();
     assert!((sum - t.joules(&c)).abs() <= 1e-12 * sum);
     let w = b.iter().find(|i| i.kind == "weight_reads").unwrap();
-    assert_eq!(w.ops, (c.get(OpKind::Mac) + c.get(OpKind::SynapticAc)) as f64);
+    assert_eq!(
+        w.ops,
+        (c.get(OpKind::Mac) + c.get(OpKind::SynapticAc)) as f64
+    );
     assert_eq!(b.len(), 9);
 }
 
@@ -269,8 +326,17 @@ fn repo(p: &str) -> PathBuf {
 
 /// A small mixed-weather synthetic data set: 14 frames, half in test.
 fn dataset(dir: &Path) -> spikingrtnh::data::writer::DatasetSummary {
-    let cfg = SynthConfig { weather: WeatherChoice::Mixed, ..SynthConfig::with_seed(11) };
-    let opts = DatasetOptions { out: dir.to_path_buf(), frames: 14, test_fraction: 0.5, threads: 2, frames_per_seq: 5 };
+    let cfg = SynthConfig {
+        weather: WeatherChoice::Mixed,
+        ..SynthConfig::with_seed(11)
+    };
+    let opts = DatasetOptions {
+        out: dir.to_path_buf(),
+        frames: 14,
+        test_fraction: 0.5,
+        threads: 2,
+        frames_per_seq: 5,
+    };
     write_dataset(&cfg, &opts, &|| {}).unwrap()
 }
 
@@ -285,8 +351,14 @@ fn spec(data: &Path) -> StudySpec {
         steps: vec![1, 2],
         ratios: vec![0.8],
         readouts: vec![Readout::Mean, Readout::Last],
-        costs: vec![repo("models/energy-45nm.toml"), repo("models/energy-loihi.toml")],
-        conditions: ConditionSource::Synth { seed: 11, frames_per_seq: 5 },
+        costs: vec![
+            repo("models/energy-45nm.toml"),
+            repo("models/energy-loihi.toml"),
+        ],
+        conditions: ConditionSource::Synth {
+            seed: 11,
+            frames_per_seq: 5,
+        },
         heatmap_layer: None,
         heatmap_frame: None,
     }
@@ -301,7 +373,11 @@ struct Count {
 impl StudyProgress for Count {
     fn start(&self, _: &[Configuration], _: usize) {}
     fn done(&self, _: usize, resumed: bool) {
-        let c = if resumed { &self.resumed } else { &self.computed };
+        let c = if resumed {
+            &self.resumed
+        } else {
+            &self.computed
+        };
         c.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
     }
 }
@@ -324,7 +400,16 @@ fn study_shards_merge_resume_and_refusal() {
     let p = Count::default();
     let c = run_study(&inputs, Shard::ALL, &one, 2, &p).unwrap();
     assert_eq!((c.computed, c.resumed), (nf * nc, 0));
-    for f in ["study.json", "study.md", "study.csv", "layers.csv", "ap_energy.png", "layers_energy.png", "firing_rate.png", "spike_heatmap.png"] {
+    for f in [
+        "study.json",
+        "study.md",
+        "study.csv",
+        "layers.csv",
+        "ap_energy.png",
+        "layers_energy.png",
+        "firing_rate.png",
+        "spike_heatmap.png",
+    ] {
         assert!(one.join(f).is_file(), "{f} missing");
     }
 
@@ -343,47 +428,75 @@ fn study_shards_merge_resume_and_refusal() {
         assert!(a == b, "{f} differs between one process and merged shards");
     }
     // Merging an incomplete set is refused.
-    let e = spikingrtnh::study::merge::merge(&[s1.clone()], &root.path().join("m2")).unwrap_err().to_string();
+    let e = spikingrtnh::study::merge::merge(&[s1.clone()], &root.path().join("m2"))
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("shard 2/2"), "{e}");
 
     // The integer counts in study.json are the sums of the records.
-    let v: serde_json::Value = serde_json::from_slice(&std::fs::read(one.join("study.json")).unwrap()).unwrap();
+    let v: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(one.join("study.json")).unwrap()).unwrap();
     let t1 = &v["configurations"][1];
     assert_eq!(t1["configuration"]["key"], "snn-t1");
     let mut ac = 0u64;
     for f in &inputs.frames {
-        let r = spikingrtnh::study::record::FrameRecord::read(&spikingrtnh::study::record::record_path(&one, "snn-t1", &f.seq, &f.name)).unwrap();
-        ac += r.counts.iter().flatten().map(|k| k[OpKind::SynapticAc as usize]).sum::<u64>();
+        let r = spikingrtnh::study::record::FrameRecord::read(
+            &spikingrtnh::study::record::record_path(&one, "snn-t1", &f.seq, &f.name),
+        )
+        .unwrap();
+        ac += r
+            .counts
+            .iter()
+            .flatten()
+            .map(|k| k[OpKind::SynapticAc as usize])
+            .sum::<u64>();
     }
     assert_eq!(t1["counts_total"]["synaptic_ac"].as_u64().unwrap(), ac);
     // Readout last does less head work than mean at T = 2.
     let mean = &v["configurations"][2];
     let last = &v["configurations"][3];
     assert_eq!(last["configuration"]["readout"], "last");
-    assert!(last["counts_total"]["synaptic_ac"].as_u64() < mean["counts_total"]["synaptic_ac"].as_u64());
+    assert!(
+        last["counts_total"]["synaptic_ac"].as_u64() < mean["counts_total"]["synaptic_ac"].as_u64()
+    );
 
     // Resume: nothing recomputed; a deleted record is redone alone.
     let again = run_study(&inputs, Shard::ALL, &one, 2, &Count::default()).unwrap();
     assert_eq!((again.computed, again.resumed), (0, nf * nc));
     let f0 = &inputs.frames[0];
-    std::fs::remove_file(spikingrtnh::study::record::record_path(&one, "snn-t2-r0.8-last", &f0.seq, &f0.name)).unwrap();
+    std::fs::remove_file(spikingrtnh::study::record::record_path(
+        &one,
+        "snn-t2-r0.8-last",
+        &f0.seq,
+        &f0.name,
+    ))
+    .unwrap();
     let again = run_study(&inputs, Shard::ALL, &one, 1, &Count::default()).unwrap();
     assert_eq!((again.computed, again.resumed), (1, nf * nc - 1));
-    assert_eq!(std::fs::read(one.join("study.json")).unwrap(), std::fs::read(merged.join("study.json")).unwrap());
+    assert_eq!(
+        std::fs::read(one.join("study.json")).unwrap(),
+        std::fs::read(merged.join("study.json")).unwrap()
+    );
 
     // Different settings into the same directory are refused, naming them.
     let mut other = spec.clone();
     other.ratios = vec![0.9];
     let oi = StudyInputs::load(&other).unwrap();
-    let e = run_study(&oi, Shard::ALL, &one, 1, &Count::default()).unwrap_err().to_string();
+    let e = run_study(&oi, Shard::ALL, &one, 1, &Count::default())
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("different study") && e.contains("ratios"), "{e}");
     // A different shard too.
-    let e = run_study(&inputs, Shard { k: 1, n: 2 }, &one, 1, &Count::default()).unwrap_err().to_string();
+    let e = run_study(&inputs, Shard { k: 1, n: 2 }, &one, 1, &Count::default())
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("shard"), "{e}");
 
     // A live lock keeps a second process out; a stale one is taken over.
     std::fs::write(one.join(".study.lock"), format!("{}\n", std::process::id())).unwrap();
-    let e = run_study(&inputs, Shard::ALL, &one, 1, &Count::default()).unwrap_err().to_string();
+    let e = run_study(&inputs, Shard::ALL, &one, 1, &Count::default())
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("in use by process"), "{e}");
     std::fs::write(one.join(".study.lock"), "999999999\n").unwrap();
     run_study(&inputs, Shard::ALL, &one, 1, &Count::default()).unwrap();
@@ -391,13 +504,36 @@ fn study_shards_merge_resume_and_refusal() {
 
     // The synthetic weather rows are the weather each frame was drawn with.
     let layout = Layout::synth(&data);
-    let frames = load_split(&layout, "test", &Roi { x: [0.0, 64.0], y: [-16.0, 16.0], z: [-2.0, 7.6], voxel: 0.8 }).unwrap();
-    let conds = frame_conditions(&layout, &frames, &ConditionSource::Synth { seed: 11, frames_per_seq: 5 }).unwrap();
+    let frames = load_split(
+        &layout,
+        "test",
+        &Roi {
+            x: [0.0, 64.0],
+            y: [-16.0, 16.0],
+            z: [-2.0, 7.6],
+            voxel: 0.8,
+        },
+    )
+    .unwrap();
+    let conds = frame_conditions(
+        &layout,
+        &frames,
+        &ConditionSource::Synth {
+            seed: 11,
+            frames_per_seq: 5,
+        },
+    )
+    .unwrap();
     for (f, c) in frames.iter().zip(&conds) {
         let seq: u64 = f.seq.parse().unwrap();
         let rdr: u64 = f.header.rdr_idx.parse().unwrap();
         let i = (seq - 1) * 5 + rdr - 1;
-        let w = summary.written.iter().find(|s| s.frame_index == i).unwrap().weather;
+        let w = summary
+            .written
+            .iter()
+            .find(|s| s.frame_index == i)
+            .unwrap()
+            .weather;
         assert_eq!(c.as_deref(), Some(w.name()));
     }
 }
