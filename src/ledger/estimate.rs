@@ -233,8 +233,7 @@ pub fn convention_ops(
 ) -> Vec<Vec<ConventionOps>> {
     use crate::graph::PopKind;
     use crate::model::topology::OpName;
-    let steps = ledger.steps;
-    let mut out = vec![vec![ConventionOps::default(); steps]; graph.pops.len()];
+    let mut out = vec![vec![ConventionOps::default(); ledger.steps]; graph.pops.len()];
     for (p, pop) in graph.pops.iter().enumerate().skip(1) {
         let real_input = pop.incoming.iter().any(|&j| graph.projs[j].src == 0);
         let transposed = pop
@@ -242,7 +241,7 @@ pub fn convention_ops(
             .iter()
             .any(|&j| graph.projs[j].op == OpName::ConvTranspose2d);
         let neurons = pop.neurons() as u64;
-        for t in 0..steps {
+        for (t, o) in out[p].iter_mut().enumerate() {
             if !evaluated(ledger, p, t) {
                 continue;
             }
@@ -251,7 +250,6 @@ pub fn convention_ops(
                 ledger.layers[src].per_step[t].get(OpKind::SpikesOut) as f64
                     / graph.pops[src].neurons() as f64
             };
-            let o = &mut out[p][t];
             match conv {
                 Convention::Paper => {
                     for &j in &pop.incoming {

@@ -225,11 +225,10 @@ fn range(v: impl Iterator<Item = f64>) -> (f64, f64) {
 
 /// The configuration the per-layer plots show.
 pub fn focus(s: &StudySummary) -> Option<&ConfigSummary> {
-    let snn = s.configurations.iter().filter(|c| !c.configuration.ann);
     s.configurations
         .iter()
         .find(|c| c.configuration.key == "snn-t3-r0.8-mean")
-        .or_else(|| snn.last())
+        .or_else(|| s.configurations.iter().rev().find(|c| !c.configuration.ann))
 }
 
 /// Indices of the Pareto-optimal points (minimise x, maximise y).

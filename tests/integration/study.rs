@@ -428,7 +428,7 @@ fn study_shards_merge_resume_and_refusal() {
         assert!(a == b, "{f} differs between one process and merged shards");
     }
     // Merging an incomplete set is refused.
-    let e = spikingrtnh::study::merge::merge(&[s1.clone()], &root.path().join("m2"))
+    let e = spikingrtnh::study::merge::merge(std::slice::from_ref(&s1), &root.path().join("m2"))
         .unwrap_err()
         .to_string();
     assert!(e.contains("shard 2/2"), "{e}");
