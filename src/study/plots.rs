@@ -453,18 +453,18 @@ fn heatmap(inputs: &StudyInputs, s: &StudySummary, path: &Path) -> Result<()> {
         },
     };
     let frame = match &inputs.spec.heatmap_frame {
-        Some(id) => inputs
-            .frames
-            .iter()
-            .position(|f| {
-                format!("{},{}", f.seq, f.name) == *id
-                    || format!("{},{}", f.seq, f.name.trim_end_matches(".txt")) == *id
-            })
-            .ok_or_else(|| {
-                Error::Config(format!(
-                    "--heatmap-frame `{id}` is not a frame of the split"
-                ))
-            })?,
+        Some(id) => {
+            let id = id.trim_end_matches(".txt");
+            inputs
+                .frames
+                .iter()
+                .position(|f| format!("{},{}", f.seq, f.name.trim_end_matches(".txt")) == id)
+                .ok_or_else(|| {
+                    Error::Config(format!(
+                        "--heatmap-frame `{id}` is not a frame of the split"
+                    ))
+                })?
+        }
         None => 0,
     };
     let (ny, nx, m) = spike_map(inputs, &c.configuration, frame, pop)?;

@@ -213,6 +213,27 @@ impl StudyInputs {
             });
         }
         let conditions = frame_conditions(&layout, &frames, &spec.conditions)?;
+        // Checked now, not after the whole run, when the heatmap is drawn.
+        if let Some(l) = &spec.heatmap_layer {
+            if snn.graph.pop(l).is_none() {
+                return Err(Error::Config(format!(
+                    "--heatmap-layer `{l}` is not a layer of {}",
+                    spec.model.display()
+                )));
+            }
+        }
+        if let Some(id) = &spec.heatmap_frame {
+            let id = id.trim_end_matches(".txt");
+            if !frames
+                .iter()
+                .any(|f| format!("{},{}", f.seq, f.name.trim_end_matches(".txt")) == id)
+            {
+                return Err(Error::Config(format!(
+                    "--heatmap-frame `{id}` is not an evaluated frame of split `{}`",
+                    spec.split
+                )));
+            }
+        }
         let decoder = snn.decoder()?;
         let configurations = spec.configurations();
         let spec_json = serde_json::to_vec(spec).map_err(|e| Error::Config(e.to_string()))?;

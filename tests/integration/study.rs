@@ -554,3 +554,43 @@ fn shard_and_sweep_arguments_are_checked() {
     sp.steps = vec![0];
     assert!(sp.validate().unwrap_err().to_string().contains("--steps"));
 }
+
+#[test]
+fn bad_study_inputs_name_the_flag_or_file() {
+    let root = tempfile::tempdir().unwrap();
+    let data = root.path().join("data");
+    // Missing data set: the split file is named.
+    let e = match StudyInputs::load(&spec(&data)) {
+        Err(e) => e.to_string(),
+        Ok(_) => panic!("a missing split must be an error"),
+    };
+    assert!(e.contains("test.txt"), "{e}");
+    dataset(&data);
+    let mut s = spec(&data);
+    s.heatmap_layer = Some("no_such_layer".into());
+    let e = StudyInputs::load(&s).err().unwrap().to_string();
+    assert!(
+        e.contains("--heatmap-layer") && e.contains("no_such_layer"),
+        "{e}"
+    );
+    let mut s = spec(&data);
+    s.heatmap_frame = Some("9,99999_99999".into());
+    let e = StudyInputs::load(&s).err().unwrap().to_string();
+    assert!(e.contains("--heatmap-frame"), "{e}");
+    let mut s = spec(&data);
+    s.costs = vec![root.path().join("missing.toml")];
+    let e = StudyInputs::load(&s).err().unwrap().to_string();
+    assert!(e.contains("missing.toml"), "{e}");
+    // A directory that is not a study's is refused, not overwritten.
+    let out = root.path().join("out");
+    std::fs::create_dir_all(&out).unwrap();
+    std::fs::write(out.join("study-manifest.json"), "not json").unwrap();
+    let inputs = StudyInputs::load(&spec(&data)).unwrap();
+    let e = run_study(&inputs, Shard::ALL, &out, 1, &Count::default())
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("study-manifest.json") && e.contains("not a study manifest"),
+        "{e}"
+    );
+}
