@@ -594,3 +594,57 @@ fn bad_study_inputs_name_the_flag_or_file() {
         "{e}"
     );
 }
+
+#[test]
+fn conditions_come_from_kradar_descriptions_or_a_file() {
+    let root = tempfile::tempdir().unwrap();
+    let data = root.path().join("data");
+    dataset(&data);
+    let layout = Layout::synth(&data);
+    let roi = Roi {
+        x: [0.0, 64.0],
+        y: [-16.0, 16.0],
+        z: [-2.0, 7.6],
+        voxel: 0.8,
+    };
+    let frames = load_split(&layout, "test", &roi).unwrap();
+    // K-Radar's description.txt: road type, time, weather; sequence 2 has none.
+    std::fs::write(
+        data.join("1").join("description.txt"),
+        "city,day,heavysnow\n",
+    )
+    .unwrap();
+    std::fs::write(
+        data.join("3").join("description.txt"),
+        "highway,night,normal",
+    )
+    .unwrap();
+    let c = frame_conditions(&layout, &frames, &ConditionSource::Auto).unwrap();
+    for (f, c) in frames.iter().zip(&c) {
+        let want = match f.seq.as_str() {
+            "1" => Some("heavysnow"),
+            "3" => Some("normal"),
+            _ => None,
+        };
+        assert_eq!(c.as_deref(), want, "frame {},{}", f.seq, f.name);
+    }
+    // A conditions file; a malformed line names the file and line.
+    let f0 = &frames[0];
+    let path = root.path().join("cond.txt");
+    std::fs::write(
+        &path,
+        format!("# seq,name,condition\n{},{},fog\n", f0.seq, f0.name),
+    )
+    .unwrap();
+    let c = frame_conditions(&layout, &frames, &ConditionSource::File(path.clone())).unwrap();
+    assert_eq!(c[0].as_deref(), Some("fog"));
+    assert!(c[1..].iter().all(Option::is_none));
+    std::fs::write(&path, "1,00001_00001.txt\n").unwrap();
+    let e = frame_conditions(&layout, &frames, &ConditionSource::File(path))
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("cond.txt:1") && e.contains("seq,name,condition"),
+        "{e}"
+    );
+}
