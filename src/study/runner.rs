@@ -56,7 +56,18 @@ impl Manifest {
         let a = serde_json::to_value(self).unwrap_or_default();
         let b = serde_json::to_value(other).unwrap_or_default();
         diff_values("", &a, &b, &mut d);
-        d
+        // The key and the configurations follow from the rest; name them
+        // only when nothing else differs.
+        let primary: Vec<String> = d
+            .iter()
+            .filter(|x| !x.starts_with("study_key") && !x.starts_with("configurations"))
+            .cloned()
+            .collect();
+        if primary.is_empty() {
+            d
+        } else {
+            primary
+        }
     }
 }
 
@@ -77,7 +88,14 @@ fn diff_values(at: &str, a: &serde_json::Value, b: &serde_json::Value, out: &mut
                 }
             }
         }
-        _ if a != b => out.push(format!("{at} ({a} vs {b})")),
+        _ if a != b => {
+            let (x, y) = (a.to_string(), b.to_string());
+            if x.len() + y.len() <= 120 {
+                out.push(format!("{at} ({x} vs {y})"));
+            } else {
+                out.push(at.to_string());
+            }
+        }
         _ => {}
     }
 }
