@@ -54,6 +54,16 @@ pub enum ProtocolArg {
     Exact,
 }
 
+impl From<ProtocolArg> for Protocol {
+    fn from(p: ProtocolArg) -> Protocol {
+        match p {
+            ProtocolArg::KradarRevised => Protocol::KRadarRevised,
+            ProtocolArg::KradarLegacy => Protocol::KRadarLegacy,
+            ProtocolArg::Exact => Protocol::Exact,
+        }
+    }
+}
+
 /// Arguments of `spikingrtnh eval`.
 #[derive(clap::Args, Debug)]
 pub struct Args {
@@ -122,11 +132,7 @@ pub struct Args {
 }
 
 fn protocol(a: &Args) -> Protocol {
-    match a.protocol {
-        ProtocolArg::KradarRevised => Protocol::KRadarRevised,
-        ProtocolArg::KradarLegacy => Protocol::KRadarLegacy,
-        ProtocolArg::Exact => Protocol::Exact,
-    }
+    a.protocol.into()
 }
 
 fn eval_config(a: &Args) -> EvalConfig {
