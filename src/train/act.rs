@@ -101,7 +101,11 @@ fn exp(x: f32) -> f32 {
     // `n * LN2_HI` is exact.
     const LN2_HI: f32 = 0.693_359_4;
     const LN2_LO: f32 = -2.121_944_4e-4;
-    let n = (x * std::f32::consts::LOG2_E).round();
+    // Round to nearest by the 1.5 * 2^23 trick (|x log2 e| < 2^22):
+    // `f32::round` is a libm call on baseline x86-64.
+    const MAGIC: f32 = 12_582_912.0;
+    let shifted = x * std::f32::consts::LOG2_E + MAGIC;
+    let n = shifted - MAGIC;
     let r = x - n * LN2_HI - n * LN2_LO;
     let mut p = 1.0 / 5040.0;
     for c in [
@@ -115,7 +119,31 @@ fn exp(x: f32) -> f32 {
     ] {
         p = p * r + c;
     }
-    p * f32::from_bits(((n as i32 + 127) << 23) as u32)
+    // The low mantissa bits of `shifted` hold n: 2^n without a float-to-int
+    // conversion.
+    let biased = shifted.to_bits().wrapping_sub(0x4B40_0000 - 127);
+    p * f32::from_bits(biased << 23)
+}
+
+/// `out[i] = f(xs[i])`, compiled for AVX2 + FMA when the CPU has them so
+/// that an inlined, branch-free `f` vectorises 8 wide.
+pub fn map_into(xs: &[f32], out: &mut [f32], f: &impl Fn(f32) -> f32) {
+    #[cfg(target_arch = "x86_64")]
+    if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+        // SAFETY: the CPU supports the enabled features.
+        return unsafe { map_avx2(xs, out, f) };
+    }
+    for (o, &x) in out.iter_mut().zip(xs) {
+        *o = f(x);
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn map_avx2(xs: &[f32], out: &mut [f32], f: &impl Fn(f32) -> f32) {
+    for (o, &x) in out.iter_mut().zip(xs) {
+        *o = f(x);
+    }
 }
 
 /// One element's forward value: for LIF, the simulator's rule

@@ -346,6 +346,7 @@ impl ConvPlan {
         let (ci, co) = (self.c_in, self.c_out);
         let dd = p.dst_grid.dims();
         let sd = p.src_grid.dims();
+        let reach = reached(&p.fwd, sd, dd, active);
         let mut wbuf = Vec::new();
         for class in &self.inv.classes {
             let kdim = class.taps.len() * ci;
@@ -381,6 +382,9 @@ impl ConvPlan {
                 dst.clear();
             };
             for &o in &class.sites {
+                if reach.as_ref().is_some_and(|h| !h[o as usize]) {
+                    continue;
+                }
                 let i = dst.len();
                 let row = &mut cols[i * kdim..(i + 1) * kdim];
                 if self
@@ -412,6 +416,7 @@ impl ConvPlan {
         let (ci, co) = (self.c_in, self.c_out);
         let dd = p.dst_grid.dims();
         let sd = p.src_grid.dims();
+        let reach = reached(&p.fwd, sd, dd, active);
         for class in &self.inv.classes {
             let kdim = class.taps.len() * ci;
             let rows = Self::block_rows(kdim);
@@ -422,7 +427,7 @@ impl ConvPlan {
             let mut any = false;
             for &o in &class.sites {
                 let o = o as usize;
-                if !g_live[o] {
+                if !g_live[o] || reach.as_ref().is_some_and(|h| !h[o]) {
                     continue;
                 }
                 let row = &mut cols[m * kdim..(m + 1) * kdim];
@@ -547,6 +552,36 @@ impl ConvPlan {
 /// `c += a^T * b` with `a` stored `m x k` row-major, `b` `m x n`.
 fn gemm_at(c: &mut [f32], a: &[f32], m: usize, k: usize, b: &[f32], n: usize) {
     gemm(c, Accum::Add, a, k, m, b, n, true)
+}
+
+/// Destination sites reached from at least one live source row through
+/// `tables` (source -> destination); `None` when many sources are live (then
+/// every destination is a candidate and the per-row check decides).
+fn reached(
+    tables: &[AxisTable; 3],
+    src_dims: [usize; 3],
+    dst_dims: [usize; 3],
+    live: &[bool],
+) -> Option<Vec<bool>> {
+    let n_live = live.iter().filter(|&&l| l).count();
+    if 4 * n_live > live.len() {
+        return None;
+    }
+    let mut hit = vec![false; dst_dims.iter().product()];
+    for (s, _) in live.iter().enumerate().filter(|(_, &l)| l) {
+        let x = s % src_dims[2];
+        let r = s / src_dims[2];
+        let (z, y) = (r / src_dims[1], r % src_dims[1]);
+        for &(oz, _) in tables[0].of(z) {
+            for &(oy, _) in tables[1].of(y) {
+                let b = (oz as usize * dst_dims[1] + oy as usize) * dst_dims[2];
+                for &(ox, _) in tables[2].of(x) {
+                    hit[b + ox as usize] = true;
+                }
+            }
+        }
+    }
+    Some(hit)
 }
 
 /// Rows of `x` (`c` channels) holding a non-zero value.

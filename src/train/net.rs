@@ -623,9 +623,17 @@ impl TrainNet {
         let a = self.topology.nodes[j]
             .activation
             .unwrap_or(Activation::Relu);
-        let d = act::grad_fn(a, self.topology.lif.threshold, self.surrogate);
+        let thr = self.topology.lif.threshold;
         par_map(self.threads, fwd.batch, |b| {
-            fwd.nodes[j].x[b].iter().map(|&v| d(v)).collect()
+            let x = &fwd.nodes[j].x[b];
+            let mut out = vec![0.0f32; x.len()];
+            match a {
+                Activation::Lif => act::map_into(x, &mut out, &self.surrogate.grad_fn(thr)),
+                Activation::Relu => {
+                    act::map_into(x, &mut out, &act::grad_fn(a, thr, self.surrogate))
+                }
+            }
+            out
         })
     }
 }
