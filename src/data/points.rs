@@ -122,7 +122,7 @@ pub fn read_points(path: &Path) -> Result<Points> {
     let need = (n as u64)
         .checked_mul(cols as u64)
         .and_then(|v| v.checked_mul(width));
-    if need.map_or(true, |b| b > file_len) {
+    if need.is_none_or(|b| b > file_len) {
         return Err(Error::format(
             path,
             format!("truncated data: shape {shape:?} needs more bytes than the file's {file_len}"),

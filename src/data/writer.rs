@@ -74,7 +74,7 @@ impl DatasetSummary {
         let v: Vec<f64> = self
             .written
             .iter()
-            .filter(|s| weather.map_or(true, |w| s.weather == w))
+            .filter(|s| weather.is_none_or(|w| s.weather == w))
             .map(|s| s.in_box)
             .collect();
         (mean(v.iter().copied()), v.len())

@@ -169,7 +169,7 @@ fn match_frame(
 ) -> Counts {
     let nd = f.scores.len();
     let active: Vec<bool> = (0..nd)
-        .map(|d| thresh.map_or(true, |t| f.scores[d] >= t))
+        .map(|d| thresh.is_none_or(|t| f.scores[d] >= t))
         .collect();
     let mut assigned = vec![false; nd];
     let mut c = Counts::default();

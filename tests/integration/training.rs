@@ -567,10 +567,13 @@ fn head_losses_match_hand_values() {
     assert!((p.loc - loc_expect).abs() < 1e-9, "{}", p.loc);
     assert!((p.dir - 0.2 * ln2).abs() < 1e-9);
     // Direction bins start at the offset: [0.785, 0.785 + pi) is bin 0.
-    assert_eq!(dir_target(1.0, 0.0, 0.78539, 2), 0);
-    assert_eq!(dir_target(0.3, 0.0, 0.78539, 2), 1);
-    assert_eq!(dir_target(std::f64::consts::PI + 1.0, 0.0, 0.78539, 2), 1);
-    assert_eq!(dir_target(-0.5, 1.57, 0.78539, 2), 0);
+    // The authors' config value, written as they write it (not pi / 4).
+    #[allow(clippy::approx_constant)]
+    const DIR_OFFSET: f64 = 0.78539;
+    assert_eq!(dir_target(1.0, 0.0, DIR_OFFSET, 2), 0);
+    assert_eq!(dir_target(0.3, 0.0, DIR_OFFSET, 2), 1);
+    assert_eq!(dir_target(std::f64::consts::PI + 1.0, 0.0, DIR_OFFSET, 2), 1);
+    assert_eq!(dir_target(-0.5, 1.57, DIR_OFFSET, 2), 0);
 }
 
 fn sedan(x: f64, y: f64, yaw: f64) -> Box3d {
@@ -721,6 +724,10 @@ fn training_is_deterministic_across_thread_counts() {
 
 #[test]
 fn saved_checkpoint_gives_the_simulator_the_training_forward_in_eval_mode() {
+    // Eval mode folds BatchNorm with the simulator's fold and adds the bias
+    // last, so only the order of f32 additions differs (GEMM blocks against
+    // the canonical order): measured 0 (SNN) and 7.5e-7 (ANN) on this case.
+    const TOL: f32 = 1e-5;
     let dir = tempfile::tempdir().unwrap();
     for ann in [false, true] {
         let t = test_topology(ann);
@@ -748,21 +755,21 @@ fn saved_checkpoint_gives_the_simulator_the_training_forward_in_eval_mode() {
         .head;
         assert_eq!((sim.y, sim.x), (mine.y, mine.x));
         let mut nonzero_spikes = false;
+        let mut worst = 0.0f32;
         for m in &mine.maps {
             let s = sim.map(&m.name).expect("same readout names");
             assert_eq!(s.data.len(), m.data.len());
             // Relative per value; values near 0 are compared on 1e-2 (f32
             // sums of ~100 terms of unit size round at ~1e-6).
             for (a, b) in m.data.iter().zip(&s.data) {
-                assert!(
-                    (a - b).abs() <= 1e-4 * a.abs().max(b.abs()).max(1e-2),
-                    "ann {ann} {}: {a} vs {b}",
-                    m.name
-                );
+                let r = (a - b).abs() / a.abs().max(b.abs()).max(1e-2);
+                worst = worst.max(r);
+                assert!(r <= TOL, "ann {ann} {}: {a} vs {b}", m.name);
             }
             nonzero_spikes |= m.data.iter().any(|&v| v != m.data[0]);
         }
         assert!(nonzero_spikes, "the head output must depend on the input");
+        eprintln!("ann {ann}: worst relative difference {worst:e}");
     }
 }
 
