@@ -572,7 +572,10 @@ fn head_losses_match_hand_values() {
     const DIR_OFFSET: f64 = 0.78539;
     assert_eq!(dir_target(1.0, 0.0, DIR_OFFSET, 2), 0);
     assert_eq!(dir_target(0.3, 0.0, DIR_OFFSET, 2), 1);
-    assert_eq!(dir_target(std::f64::consts::PI + 1.0, 0.0, DIR_OFFSET, 2), 1);
+    assert_eq!(
+        dir_target(std::f64::consts::PI + 1.0, 0.0, DIR_OFFSET, 2),
+        1
+    );
     assert_eq!(dir_target(-0.5, 1.57, DIR_OFFSET, 2), 0);
 }
 
