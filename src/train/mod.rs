@@ -2,15 +2,17 @@
 //! (ReLU) at T = 1, as the paper does.
 //!
 //! Shape contract: `net::TrainNet` runs a batch of voxel frames through the
-//! model file's layers with unfolded BatchNorm (batch statistics in training
-//! mode, running statistics in eval mode) and produces readout maps in the
-//! `output::HeadOutput` layout; `assign` and `loss` turn them into
+//! model file's layers, wired by the simulator's compiled `SynapticGraph`,
+//! with unfolded BatchNorm (batch statistics in training mode; in eval mode
+//! the running statistics folded by the simulator's `fold_bn`) and produces
+//! readout maps in the `output::HeadOutput` layout; `assign` and `loss` turn them into
 //! AnchorHeadTemplate losses and gradients; `trainer` runs AdamW epochs and
 //! writes checkpoints with `model::weights::save`, which `pipeline::Plan`
 //! loads.
 //!
-//! Files: `conv` (every weighted op, forward and backward), `bn`, `act`
-//! (LIF step and surrogates, ReLU), `net`, `assign`, `loss`, `optim`,
+//! Files: `conv` (every weighted op over a `Projection`, forward and
+//! backward, as gather + faer GEMM), `bn`, `act` (the simulator's LIF step,
+//! surrogates, ReLU), `net`, `assign`, `loss`, `optim`,
 //! `data` (samples and flip augmentation), `state` (optimiser sidecar),
 //! `par` (deterministic parallel map), `trainer`.
 
