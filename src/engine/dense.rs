@@ -8,14 +8,19 @@
 //! product of a zero input is an exact identity.) Its ledger counts the
 //! event-equivalent work (ops whose input was a spike, a non-zero ReLU value
 //! or an occupied voxel) so that the two ledgers can be compared entry by
-//! entry; `dense_synaptic_ops` is the work it actually did.
+//! entry, and its neuron updates by the same rule (`update::lif_counts`):
+//! a neuron without input so far counts as idle, as the event engine's
+//! shared trajectory. `gather` also returns the dense work it really did.
+//! Synaptic delays are honoured by reading the source's output of step
+//! t - delay.
 
 use crate::error::Result;
 use crate::graph::{PopKind, Projection, SynapticGraph};
 use crate::input::VoxelFrame;
 use crate::ledger::{Ledger, OpCounts, OpKind};
 
-use super::{head_output, pack, RunOptions, RunResult, SpikeRecord};
+use super::kernel::Source;
+use super::{head_output, pack, update, RunOptions, RunResult, SpikeRecord};
 
 /// Runs one frame densely.
 pub fn run(graph: &SynapticGraph, inputs: &[VoxelFrame], opts: RunOptions) -> Result<RunResult> {
@@ -45,19 +50,34 @@ pub fn run(graph: &SynapticGraph, inputs: &[VoxelFrame], opts: RunOptions) -> Re
             }
         })
         .collect();
+    // Sites that ever received input (the ledger rule's tracked sites).
+    let mut ever: Vec<Vec<bool>> = graph
+        .pops
+        .iter()
+        .map(|p| vec![false; p.grid.sites()])
+        .collect();
     let threads = opts.threads.max(1);
+    // Outputs of the last `max_delay + 1` steps: `outs[t][p]`, and which
+    // input sites hold a voxel.
+    let keep = graph.max_delay() + 1;
+    let mut outs: Vec<Vec<Vec<f32>>> = Vec::with_capacity(steps);
+    let mut occupied: Vec<Vec<bool>> = Vec::with_capacity(steps);
     for (t, inp) in inputs.iter().enumerate() {
-        // Dense outputs of this step, and which input sites hold a voxel.
-        let mut outs: Vec<Vec<f32>> = vec![Vec::new(); np];
+        if t >= keep {
+            outs[t - keep] = Vec::new();
+            occupied[t - keep] = Vec::new();
+        }
+        outs.push(vec![Vec::new(); np]);
         let p0 = &graph.pops[0];
-        let mut occupied = vec![false; p0.grid.sites()];
+        let mut occ = vec![false; p0.grid.sites()];
         let mut x0 = vec![0.0f32; p0.neurons()];
         for (i, &s) in inp.sites.iter().enumerate() {
-            occupied[s as usize] = true;
+            occ[s as usize] = true;
             x0[s as usize * p0.channels..(s as usize + 1) * p0.channels]
                 .copy_from_slice(&inp.feats[i * inp.channels..(i + 1) * inp.channels]);
         }
-        outs[0] = x0;
+        outs[t][0] = x0;
+        occupied.push(occ);
         ledger.layers[0].per_step[t].add(OpKind::SpikesOut, (inp.len() * inp.channels) as u64);
         for p in 1..np {
             let pop = &graph.pops[p];
@@ -70,9 +90,13 @@ pub fn run(graph: &SynapticGraph, inputs: &[VoxelFrame], opts: RunOptions) -> Re
             let mut counts = OpCounts::default();
             for &j in &pop.incoming {
                 let proj = &graph.projs[j];
-                let src_out = &outs[proj.src];
+                // A batch emitted at step t - delay arrives now.
+                let Some(ts) = t.checked_sub(proj.delay) else {
+                    continue;
+                };
+                let src_out = &outs[ts][proj.src];
                 let live: Vec<bool> = if proj.src == 0 {
-                    occupied.clone()
+                    occupied[ts].clone()
                 } else {
                     src_out
                         .chunks_exact(proj.c_in)
@@ -80,7 +104,7 @@ pub fn run(graph: &SynapticGraph, inputs: &[VoxelFrame], opts: RunOptions) -> Re
                         .collect()
                 };
                 let spikes_in = if proj.src == 0 {
-                    (inp.len() * inp.channels) as u64
+                    (inputs[ts].len() * inputs[ts].channels) as u64
                 } else {
                     src_out.iter().filter(|&&v| v != 0.0).count() as u64
                 };
@@ -94,14 +118,20 @@ pub fn run(graph: &SynapticGraph, inputs: &[VoxelFrame], opts: RunOptions) -> Re
                 };
                 counts.add(kind, eq_ops);
             }
-            let with_input = has_input.iter().filter(|&&b| b).count() as u64;
-            let neurons = pop.neurons() as u64;
-            counts.add(OpKind::UpdatesWithInput, with_input * c as u64);
-            counts.add(OpKind::UpdatesWithoutInput, neurons - with_input * c as u64);
-            counts.add(OpKind::BiasAdds, neurons);
+            let with_input = has_input.iter().filter(|&&b| b).count();
+            let sites = pop.grid.sites();
+            for (e, &h) in ever[p].iter_mut().zip(&has_input) {
+                *e |= h;
+            }
             let mut out = vec![0.0f32; pop.neurons()];
             match pop.kind {
                 PopKind::Lif(params) => {
+                    let tracked = if update::shares_trajectory(&params) {
+                        ever[p].iter().filter(|&&b| b).count()
+                    } else {
+                        sites
+                    };
+                    counts += update::lif_counts(&params, c, sites, tracked, with_input);
                     let u = &mut membranes[p];
                     let mut spikes = Vec::new();
                     for (i, (a, o)) in acc.iter().zip(out.iter_mut()).enumerate() {
@@ -117,6 +147,7 @@ pub fn run(graph: &SynapticGraph, inputs: &[VoxelFrame], opts: RunOptions) -> Re
                     }
                 }
                 PopKind::Relu => {
+                    counts += update::dense_counts(c, sites, with_input);
                     let mut nz = 0u64;
                     for (i, (a, o)) in acc.iter().zip(out.iter_mut()).enumerate() {
                         let x = a + pop.bias[i % c];
@@ -128,13 +159,14 @@ pub fn run(graph: &SynapticGraph, inputs: &[VoxelFrame], opts: RunOptions) -> Re
                     counts.add(OpKind::SpikesOut, nz);
                 }
                 PopKind::Readout => {
+                    counts += update::dense_counts(c, sites, with_input);
                     for (i, (a, s)) in acc.iter().zip(sums[p].iter_mut()).enumerate() {
                         *s += a + pop.bias[i % c];
                     }
                 }
                 PopKind::Input => unreachable!("population 0 is the only input"),
             }
-            outs[p] = out;
+            outs[t][p] = out;
             ledger.layers[p].per_step[t] += counts;
         }
     }
@@ -184,9 +216,10 @@ fn gather(
     let work = |(s0, s1, a, h): (usize, usize, &mut [f32], &mut [bool])| -> (u64, u64) {
         let (mut eq, mut dense) = (0u64, 0u64);
         let sg = p.src_grid;
+        let mut srcs: Vec<Source<'_>> = Vec::with_capacity(p.kernel.volume());
         for s in s0..s1 {
             let [oz, oy, ox] = p.dst_grid.coords(s);
-            let out = &mut a[(s - s0) * c..(s - s0 + 1) * c];
+            srcs.clear();
             for &(iz, kz) in p.inv[0].of(oz) {
                 for &(iy, ky) in p.inv[1].of(oy) {
                     for &(ix, kx) in p.inv[2].of(ox) {
@@ -194,13 +227,11 @@ fn gather(
                         let k = p.k_index(kz, ky, kx);
                         let vals = &src[ss * p.c_in..(ss + 1) * p.c_in];
                         // Every weight times its input, zero or not: a dense pass.
-                        kern(
-                            out,
-                            &p.weight[k * block..(k + 1) * block],
-                            c,
-                            &all,
-                            Some(vals),
-                        );
+                        srcs.push(Source {
+                            w: &p.weight[k * block..(k + 1) * block],
+                            chans: &all,
+                            vals: Some(vals),
+                        });
                         dense += block as u64;
                         let nz = if p.src == 0 {
                             if live[ss] {
@@ -218,6 +249,7 @@ fn gather(
                     }
                 }
             }
+            kern(&mut a[(s - s0) * c..(s - s0 + 1) * c], c, &srcs);
         }
         (eq, dense)
     };

@@ -1,47 +1,55 @@
-//! The synaptic accumulation kernel shared by both engines.
+//! The synaptic accumulation kernel shared by both engines: a gather (pull)
+//! into one postsynaptic site.
 //!
-//! Shape contract: `acc` is one postsynaptic site's `c` accumulators;
-//! `w` is the weight block of one kernel offset, `[c_in][c]`; for each listed
-//! presynaptic channel `ch` (in the order given) it adds row `w[ch]`, times
-//! `vals[i]` when values are given. Each lane sees the same sequence of IEEE
-//! f32 operations whatever the vector width, so the result does not depend on
-//! the CPU: the wide variants only keep 16 accumulators in registers across
-//! the channels of one presynaptic site.
+//! Shape contract: `acc` is one postsynaptic site's `c` accumulators. Each
+//! `Source` is one presynaptic site seen through one kernel offset: `w` is
+//! that offset's weight block `[c_in][c]`, `chans` the presynaptic channels
+//! to add (ascending), `vals` their values for real-valued input (`None`:
+//! binary spikes, the row is added as is). For every lane the kernel does
+//! `acc[l] += (vals[i] *) w[chans[i]][l]` source by source, channel by
+//! channel, in the order given: the canonical order when the caller lists
+//! presynaptic sites in raster order.
+//!
+//! Why a gather: the accumulators of one lane block (64 lanes) are loaded
+//! once, stay in registers over every source, and are stored once, so the
+//! inner loop is one weight load and one add per lane group. Each lane sees
+//! the same sequence of IEEE f32 operations whatever the vector width, so
+//! the result does not depend on the CPU.
 
-/// `acc[l] += vals[i] * w[ch_i][l]` (or `+= w[ch_i][l]`) for every listed channel, in order.
-pub type AccumulateFn = fn(&mut [f32], &[f32], usize, &[u32], Option<&[f32]>);
+/// One presynaptic site's contribution, through one kernel offset.
+#[derive(Debug, Clone, Copy)]
+pub struct Source<'a> {
+    pub w: &'a [f32],
+    pub chans: &'a [u32],
+    pub vals: Option<&'a [f32]>,
+}
 
-/// Adds the rows to lanes `[lo, lo + B)` keeping them in registers.
+/// Adds every source to `acc` (`c` lanes), in order.
+pub type GatherFn = fn(&mut [f32], usize, &[Source<'_>]);
+
+/// Adds the sources to lanes `[lo, lo + B)` keeping them in registers.
 #[inline(always)]
-fn block<const B: usize>(
-    acc: &mut [f32],
-    w: &[f32],
-    c: usize,
-    lo: usize,
-    chans: &[u32],
-    vals: Option<&[f32]>,
-) {
+fn block<const B: usize>(acc: &mut [f32], c: usize, lo: usize, srcs: &[Source<'_>]) {
     let mut r = [0f32; B];
     r.copy_from_slice(&acc[lo..lo + B]);
-    match vals {
-        None => {
-            for &ch in chans {
-                let row: &[f32; B] = w[ch as usize * c + lo..ch as usize * c + lo + B]
-                    .try_into()
-                    .expect("B lanes");
-                for l in 0..B {
-                    r[l] += row[l];
+    for s in srcs {
+        match s.vals {
+            None => {
+                for &ch in s.chans {
+                    let at = ch as usize * c + lo;
+                    let row: &[f32; B] = s.w[at..at + B].try_into().expect("B lanes");
+                    for l in 0..B {
+                        r[l] += row[l];
+                    }
                 }
             }
-        }
-        Some(v) => {
-            for (i, &ch) in chans.iter().enumerate() {
-                let f = v[i];
-                let row: &[f32; B] = w[ch as usize * c + lo..ch as usize * c + lo + B]
-                    .try_into()
-                    .expect("B lanes");
-                for l in 0..B {
-                    r[l] += f * row[l];
+            Some(v) => {
+                for (&ch, &f) in s.chans.iter().zip(v) {
+                    let at = ch as usize * c + lo;
+                    let row: &[f32; B] = s.w[at..at + B].try_into().expect("B lanes");
+                    for l in 0..B {
+                        r[l] += f * row[l];
+                    }
                 }
             }
         }
@@ -50,57 +58,57 @@ fn block<const B: usize>(
 }
 
 #[inline(always)]
-fn body(acc: &mut [f32], w: &[f32], c: usize, chans: &[u32], vals: Option<&[f32]>) {
+fn body(acc: &mut [f32], c: usize, srcs: &[Source<'_>]) {
     // 64 lanes at a time give four independent add chains per row.
     let mut lo = 0;
     while lo + 64 <= c {
-        block::<64>(acc, w, c, lo, chans, vals);
+        block::<64>(acc, c, lo, srcs);
         lo += 64;
     }
     while lo + 16 <= c {
-        block::<16>(acc, w, c, lo, chans, vals);
+        block::<16>(acc, c, lo, srcs);
         lo += 16;
     }
     while lo + 4 <= c {
-        block::<4>(acc, w, c, lo, chans, vals);
+        block::<4>(acc, c, lo, srcs);
         lo += 4;
     }
     while lo < c {
-        block::<1>(acc, w, c, lo, chans, vals);
+        block::<1>(acc, c, lo, srcs);
         lo += 1;
     }
 }
 
-fn portable(acc: &mut [f32], w: &[f32], c: usize, chans: &[u32], vals: Option<&[f32]>) {
-    body(acc, w, c, chans, vals)
+fn portable(acc: &mut [f32], c: usize, srcs: &[Source<'_>]) {
+    body(acc, c, srcs)
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
-unsafe fn avx2_inner(acc: &mut [f32], w: &[f32], c: usize, chans: &[u32], vals: Option<&[f32]>) {
-    body(acc, w, c, chans, vals)
+unsafe fn avx2_inner(acc: &mut [f32], c: usize, srcs: &[Source<'_>]) {
+    body(acc, c, srcs)
 }
 
 #[cfg(target_arch = "x86_64")]
-fn avx2(acc: &mut [f32], w: &[f32], c: usize, chans: &[u32], vals: Option<&[f32]>) {
+fn avx2(acc: &mut [f32], c: usize, srcs: &[Source<'_>]) {
     // SAFETY: selected only after `is_x86_feature_detected!("avx2")`.
-    unsafe { avx2_inner(acc, w, c, chans, vals) }
+    unsafe { avx2_inner(acc, c, srcs) }
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
-unsafe fn avx512_inner(acc: &mut [f32], w: &[f32], c: usize, chans: &[u32], vals: Option<&[f32]>) {
-    body(acc, w, c, chans, vals)
+unsafe fn avx512_inner(acc: &mut [f32], c: usize, srcs: &[Source<'_>]) {
+    body(acc, c, srcs)
 }
 
 #[cfg(target_arch = "x86_64")]
-fn avx512(acc: &mut [f32], w: &[f32], c: usize, chans: &[u32], vals: Option<&[f32]>) {
+fn avx512(acc: &mut [f32], c: usize, srcs: &[Source<'_>]) {
     // SAFETY: selected only after `is_x86_feature_detected!("avx512f")`.
-    unsafe { avx512_inner(acc, w, c, chans, vals) }
+    unsafe { avx512_inner(acc, c, srcs) }
 }
 
 /// The widest variant this CPU runs.
-pub fn select() -> AccumulateFn {
+pub fn select() -> GatherFn {
     #[cfg(target_arch = "x86_64")]
     {
         if std::is_x86_feature_detected!("avx512f") {
@@ -114,6 +122,67 @@ pub fn select() -> AccumulateFn {
 }
 
 /// The portable variant (for tests that compare variants).
-pub fn portable_fn() -> AccumulateFn {
+pub fn portable_fn() -> GatherFn {
     portable
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A plain reference: lane by lane, source by source, channel by channel.
+    fn reference(acc: &mut [f32], c: usize, srcs: &[Source<'_>]) {
+        for (l, a) in acc.iter_mut().enumerate() {
+            for s in srcs {
+                for (i, &ch) in s.chans.iter().enumerate() {
+                    let w = s.w[ch as usize * c + l];
+                    *a += match s.vals {
+                        None => w,
+                        Some(v) => v[i] * w,
+                    };
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn every_variant_equals_the_reference_bit_for_bit() {
+        let mut seed = 1u64;
+        let mut rnd = || {
+            seed = crate::neuron::splitmix64(seed);
+            (seed >> 40) as f32 / (1u64 << 24) as f32 - 0.5
+        };
+        for c in [1usize, 3, 4, 15, 16, 17, 64, 70, 131, 256] {
+            let c_in = 5;
+            let w1: Vec<f32> = (0..c_in * c).map(|_| rnd()).collect();
+            let w2: Vec<f32> = (0..c_in * c).map(|_| rnd()).collect();
+            let vals: Vec<f32> = (0..3).map(|_| rnd() * 4.0).collect();
+            let srcs = [
+                Source {
+                    w: &w1,
+                    chans: &[0, 2, 4],
+                    vals: None,
+                },
+                Source {
+                    w: &w2,
+                    chans: &[1, 3, 4],
+                    vals: Some(&vals),
+                },
+                Source {
+                    w: &w1,
+                    chans: &[],
+                    vals: None,
+                },
+            ];
+            let init: Vec<f32> = (0..c).map(|_| rnd()).collect();
+            let mut want = init.clone();
+            reference(&mut want, c, &srcs);
+            for f in [select(), portable_fn()] {
+                let mut got = init.clone();
+                f(&mut got, c, &srcs);
+                let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+                assert_eq!(bits(&got), bits(&want), "c = {c}");
+            }
+        }
+    }
 }

@@ -4,17 +4,29 @@
 //! they produce the same spikes, the same readout values (bit for bit) and
 //! the same synaptic counts.
 //!
-//! * `event`: the asynchronous spike-event engine. Work is done only where
-//!   events arrive; neurons never stimulated follow their channel's shared
-//!   bias-only trajectory.
+//! * `event`: the spike-event engine. Work is done only where events
+//!   arrive; neurons never stimulated follow their channel's shared
+//!   bias-only trajectory. Its parts, one file per phase: `scheduler` (the
+//!   per-destination event queues and their ordering contract), `delivery`
+//!   (the pull of a batch into a chunk), `update` (integrate and fire, and
+//!   the ledger rule for neuron updates), `state` (sparse per-chunk state
+//!   and spike batches), `pool` (the persistent workers), `kernel` (the
+//!   accumulation both engines call).
 //! * `dense`: the clock-driven reference. Every neuron, every synapse, every
 //!   step; the test oracle and the engine that runs the ANN.
+//!
+//! Synaptic delays: a projection with `delay = d` delivers a batch emitted
+//! at step t at step t + d (batches arriving after the last step are
+//! dropped, uncounted). Both engines honour them; all are 0 by default.
 
+pub mod delivery;
 pub mod dense;
 pub mod event;
 pub mod kernel;
-pub mod memory;
+pub mod pool;
 pub mod scheduler;
+pub mod state;
+pub mod update;
 
 use serde::Serialize;
 

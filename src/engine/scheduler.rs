@@ -1,13 +1,31 @@
-//! The event scheduler: spike batches ordered by (time step, layer, sequence).
+//! The event scheduler: one queue of spike batches per destination
+//! population, ordered by (arrival step, source layer, projection, sequence).
 //!
-//! A population that fires at step t emits one batch: its spikes in
-//! canonical (site, channel) order, with a sequence number taken from a run
-//! counter. Batches leave the queue by ascending key `(t, layer, seq)`, FIFO
-//! among equal keys (the sequence number breaks ties in push order). This
-//! fixes the order in which every postsynaptic accumulator receives its
-//! inputs: by step, then presynaptic layer, then presynaptic site, then
-//! presynaptic channel. Float sums therefore never depend on timing or on
-//! the thread count.
+//! Contract (what the engine relies on, and what the unit tests check):
+//!
+//! * A population that fires at step `t` emits one batch; the engine pushes
+//!   it once per outgoing projection `j`, into the destination's queue, with
+//!   the arrival step `t + delay_j`. A batch whose arrival step is past the
+//!   run's last step is never pushed (its work is not done, not counted).
+//! * `pop_before(bound)` hands out queued batches by ascending key
+//!   `(step, layer, proj, seq)` as long as `(step, layer)` is below `bound`.
+//!   Before a population fires at step `t` the engine drains its queue up to
+//!   `(t, own layer)`, so it receives every batch that arrives at `t` from an
+//!   upstream layer, in the order of the key.
+//! * `seq` is a per-queue push counter. Each projection delivers at most one
+//!   batch per arrival step, so `(step, layer, proj)` is already unique and
+//!   `seq` only makes the order total (FIFO among equal keys, never needed
+//!   by the engine itself).
+//!
+//! Hence every postsynaptic accumulator sums its inputs by arrival step,
+//! then presynaptic layer, then projection, then (inside a batch) presynaptic
+//! site and channel: the canonical order, independent of timing and threads.
+//!
+//! With every delay 0 (the float model's default) the loop is
+//! layer-synchronous: a queue holds at most the batches of one step, and
+//! they are drained as soon as they were pushed. Delays (`Projection::delay`)
+//! give the queues real content: batches of several emission steps wait in
+//! them at once and come out by arrival step.
 
 use std::cmp::Reverse;
 
@@ -16,8 +34,13 @@ use priority_queue::PriorityQueue;
 /// The ordering key of a batch.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash)]
 pub struct EventKey {
+    /// Arrival step (emission step + the projection's delay).
     pub step: u32,
+    /// Source population.
     pub layer: u32,
+    /// Projection index (several projections may join the same pair).
+    pub proj: u32,
+    /// Push counter of the queue.
     pub seq: u64,
 }
 
@@ -39,11 +62,12 @@ impl<T> Default for Scheduler<T> {
 }
 
 impl<T> Scheduler<T> {
-    /// Enqueues a batch emitted by `layer` at `step`.
-    pub fn push(&mut self, step: usize, layer: usize, payload: T) -> EventKey {
+    /// Enqueues a batch from `layer` through projection `proj` arriving at `step`.
+    pub fn push(&mut self, step: usize, layer: usize, proj: usize, payload: T) -> EventKey {
         let key = EventKey {
             step: step as u32,
             layer: layer as u32,
+            proj: proj as u32,
             seq: self.next_seq,
         };
         self.next_seq += 1;
@@ -52,21 +76,87 @@ impl<T> Scheduler<T> {
         key
     }
 
-    /// Removes and returns the batch with the smallest key if it is below `bound`.
+    /// Removes and returns the batch with the smallest key if its
+    /// `(step, layer)` is below `bound`.
     pub fn pop_before(&mut self, bound: (usize, usize)) -> Option<(EventKey, T)> {
         let (_, Reverse(k)) = self.queue.peek()?;
         if (k.step as usize, k.layer as usize) >= bound {
             return None;
         }
         let (seq, Reverse(k)) = self.queue.pop()?;
-        let payload = self
-            .payloads
-            .remove(&seq)
-            .expect("every queued key has a payload");
+        let payload = self.payloads.remove(&seq)?;
         Some((k, payload))
+    }
+
+    /// Every batch below `bound`, in key order.
+    pub fn drain_before(&mut self, bound: (usize, usize)) -> Vec<(EventKey, T)> {
+        let mut out = Vec::new();
+        while let Some(e) = self.pop_before(bound) {
+            out.push(e);
+        }
+        out
+    }
+
+    /// Batches waiting.
+    pub fn len(&self) -> usize {
+        self.queue.len()
     }
 
     pub fn is_empty(&self) -> bool {
         self.queue.is_empty()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn pops_by_step_then_layer_then_projection() {
+        let mut s = Scheduler::default();
+        // Pushed out of order, as delays produce them.
+        s.push(2, 1, 0, "t2 l1");
+        s.push(1, 3, 5, "t1 l3 p5");
+        s.push(1, 3, 4, "t1 l3 p4");
+        s.push(1, 0, 9, "t1 l0");
+        s.push(0, 2, 1, "t0 l2");
+        let order: Vec<_> = s.drain_before((9, 0)).into_iter().map(|e| e.1).collect();
+        assert_eq!(order, ["t0 l2", "t1 l0", "t1 l3 p4", "t1 l3 p5", "t2 l1"]);
+        assert!(s.is_empty());
+    }
+
+    #[test]
+    fn bound_is_exclusive_on_step_and_layer() {
+        let mut s = Scheduler::default();
+        s.push(1, 2, 0, 'a');
+        s.push(1, 3, 0, 'b');
+        s.push(2, 0, 0, 'c');
+        assert_eq!(s.pop_before((1, 2)), None);
+        assert_eq!(s.pop_before((1, 3)).map(|e| e.1), Some('a'));
+        assert_eq!(s.pop_before((1, 3)), None);
+        assert_eq!(s.len(), 2);
+        // A later step's batch waits even behind a higher layer.
+        assert_eq!(s.drain_before((1, 99)).len(), 1);
+        assert_eq!(s.pop_before((2, 1)).map(|e| e.1), Some('c'));
+    }
+
+    #[test]
+    fn equal_keys_leave_in_push_order() {
+        let mut s = Scheduler::default();
+        for i in 0..5 {
+            s.push(0, 1, 1, i);
+        }
+        let got: Vec<_> = s.drain_before((1, 0)).into_iter().map(|e| e.1).collect();
+        assert_eq!(got, [0, 1, 2, 3, 4]);
+    }
+
+    #[test]
+    fn keys_carry_the_push_counter() {
+        let mut s = Scheduler::default();
+        let a = s.push(3, 1, 2, ());
+        let b = s.push(3, 1, 2, ());
+        assert_eq!((a.step, a.layer, a.proj, a.seq), (3, 1, 2, 0));
+        assert_eq!(b.seq, 1);
+        assert!(a < b);
     }
 }

@@ -82,6 +82,9 @@ pub struct Projection {
     pub k_order: [Vec<u32>; 3],
     /// `[kz][ky][kx][c_in][c_out]`.
     pub weight: Vec<f32>,
+    /// Synaptic delay in time steps: a batch emitted at step t arrives at
+    /// step t + delay. 0 for the float model (`SynapticGraph::set_delays`).
+    pub delay: usize,
 }
 
 impl Projection {
@@ -132,6 +135,20 @@ impl Projection {
                 .map(AxisTable::bytes)
                 .sum::<usize>()
     }
+}
+
+/// A delay setting for every projection (single projections can be set
+/// through `Projection::delay`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Delays {
+    /// Every delay 0: the float model (the default).
+    #[default]
+    None,
+    /// One step per projection, as Lava's layers deliver.
+    PerLayer,
+    /// `d` steps on every projection.
+    Uniform(usize),
 }
 
 /// The compiled network.
@@ -264,6 +281,7 @@ impl SynapticGraph {
                     fwd: [fz, fy, fx],
                     inv: [iz, iy, ix],
                     weight,
+                    delay: 0,
                 });
             }
         }
@@ -284,6 +302,23 @@ impl SynapticGraph {
             pops,
             projs,
         })
+    }
+
+    /// Sets every projection's synaptic delay. `Delays::PerLayer` gives each
+    /// projection one step, as Lava delivers a layer's output one step later.
+    pub fn set_delays(&mut self, delays: Delays) {
+        for p in &mut self.projs {
+            p.delay = match delays {
+                Delays::None => 0,
+                Delays::PerLayer => 1,
+                Delays::Uniform(d) => d,
+            };
+        }
+    }
+
+    /// The largest synaptic delay.
+    pub fn max_delay(&self) -> usize {
+        self.projs.iter().map(|p| p.delay).max().unwrap_or(0)
     }
 
     /// Index of the population called `name`.

@@ -22,7 +22,7 @@ use rand_chacha::ChaCha8Rng;
 use super::network::Network;
 use super::topology::Topology;
 use super::weights::{expected_tensors, Tensor, TensorMap};
-use crate::engine::{self, ChannelStats};
+use crate::engine::{self, ChannelStats, RunOptions};
 use crate::error::Result;
 use crate::graph::SynapticGraph;
 use crate::input::VoxelFrame;
@@ -100,29 +100,37 @@ pub fn calibrate(
     }
     let net = Network::new(snn.clone(), map)?;
     let graph = SynapticGraph::compile(&net)?;
-    let mut found: Vec<(usize, Vec<f32>)> = Vec::new();
-    let mut hook = |p: usize, stats: &[ChannelStats]| {
-        let name = &graph.pops[p].name;
-        let layer = snn.nodes.iter().find(|n| &n.name == name)?;
-        layer.bn.as_ref()?;
-        let var: Vec<f32> = stats
-            .iter()
-            .map(|s| {
-                if s.count > 0 && s.mean_square > 1e-12 {
-                    s.mean_square as f32
-                } else {
-                    1.0
-                }
-            })
-            .collect();
-        let scale = var
-            .iter()
-            .map(|v| (GAMMA as f64 / (*v as f64 + eps).sqrt()) as f32)
-            .collect();
-        found.push((p, var));
-        Some((scale, vec![BETA; stats.len()]))
+    // One step through the engine, paused before each population fires:
+    // a layer with a BatchNorm is normalised with the statistics of its own
+    // summed input, then fires with the rule's shift.
+    let opts = RunOptions {
+        threads,
+        ..RunOptions::default()
     };
-    engine::event::run_calibration(&graph, frame, threads, &mut hook)?;
+    let (found, _) = engine::event::with_stepper(&graph, std::slice::from_ref(frame), opts, |s| {
+        let mut found: Vec<(usize, Vec<f32>)> = Vec::new();
+        while let Some(p) = s.next() {
+            let name = &graph.pops[p].name;
+            let has_bn = snn
+                .nodes
+                .iter()
+                .find(|n| &n.name == name)
+                .is_some_and(|l| l.bn.is_some());
+            if !has_bn {
+                s.fire(None);
+                continue;
+            }
+            let stats = s.input_stats();
+            let var: Vec<f32> = stats.iter().map(variance).collect();
+            let scale: Vec<f32> = var
+                .iter()
+                .map(|v| (GAMMA as f64 / (*v as f64 + eps).sqrt()) as f32)
+                .collect();
+            s.fire(Some((&scale, &vec![BETA; var.len()])));
+            found.push((p, var));
+        }
+        found
+    })?;
     for (p, var) in found {
         let name = &graph.pops[p].name;
         let l = snn
@@ -138,6 +146,16 @@ pub fn calibrate(
         set_bn(map, bn, vec![GAMMA; c], vec![BETA; c], bias, var);
     }
     Ok(())
+}
+
+/// The rule's `running_var` of one channel: the mean square of its summed
+/// input over the sites with input (1 when there were none).
+fn variance(s: &ChannelStats) -> f32 {
+    if s.count > 0 && s.mean_square > 1e-12 {
+        s.mean_square as f32
+    } else {
+        1.0
+    }
 }
 
 /// Writes the four BatchNorm tensors of `bn`.

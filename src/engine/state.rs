@@ -1,0 +1,452 @@
+//! Event-engine state, proportional to the active sites.
+//!
+//! Each population is cut into chunks of whole rows (row = z * Y + y) whose
+//! number depends on the grid only, never on the thread count. A chunk owns
+//! its sites' state:
+//!
+//! * per site, 8 bytes: the slot of a tracked site (`NO_SLOT` if untracked)
+//!   and a marking epoch used to list delivery targets once;
+//! * per *tracked* site (one that received input at least once in the run),
+//!   a slot of `c` accumulators, `c` membranes and an input stamp.
+//!
+//! Untracked LIF neurons (u0 = 0, never an input) all follow their channel's
+//! shared bias-only trajectory, so they need no slot. With `init = uniform`
+//! every site is tracked from the start; readouts hold every site too (the
+//! head is a dense map). A wide-model frame therefore holds the slots of the
+//! sites its spikes reach, not the 0.9 GB of the full grid.
+//!
+//! Spike batches (`Batch`) are CSR per chunk: for every site of the chunk a
+//! start offset into its channel list, so a postsynaptic gather finds a
+//! presynaptic site's spiking channels in O(1).
+
+use std::sync::Mutex;
+
+use crate::error::{Error, Result};
+use crate::graph::{PopKind, Population};
+use crate::input::VoxelFrame;
+use crate::neuron::{InitMode, LifParams};
+use crate::ops::Grid;
+
+/// The slot of an untracked site.
+pub const NO_SLOT: u32 = u32::MAX;
+
+/// Rows per chunk are chosen so that a population has at most this many chunks.
+pub const MAX_CHUNKS: usize = 64;
+
+/// The row ranges `[r0, r1)` of the chunks of a grid with `rows` rows.
+pub fn chunk_rows(rows: usize) -> Vec<(usize, usize)> {
+    let n = rows.clamp(1, MAX_CHUNKS);
+    (0..n).map(|i| (rows * i / n, rows * (i + 1) / n)).collect()
+}
+
+/// What kind of neuron state a chunk keeps.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum ChunkKind {
+    /// LIF: slots for tracked sites only (all sites with `init = uniform`).
+    Lif(LifParams),
+    /// Readout: every site has a slot (slot = local site) and a running sum.
+    Readout,
+}
+
+/// The state of one chunk of one population.
+#[derive(Debug)]
+pub struct Chunk {
+    pub kind: ChunkKind,
+    pub c: usize,
+    /// Rows and sites covered.
+    pub r0: usize,
+    pub r1: usize,
+    pub site0: usize,
+    pub sites: usize,
+    /// Per local site: slot index or `NO_SLOT`.
+    pub slot_of: Vec<u32>,
+    /// Per slot, `c` each.
+    pub acc: Vec<f32>,
+    pub u: Vec<f32>,
+    /// Per slot: the step stamp of its last input.
+    pub stamp: Vec<u32>,
+    /// Readout: per site x channel, the head's running sum.
+    pub sum: Vec<f32>,
+    /// LIF: tracked local sites, ascending.
+    pub tracked: Vec<u32>,
+    /// LIF: local sites that got their slot during the current step.
+    pub newly: Vec<u32>,
+    /// Local sites with input in the current step (each once).
+    pub dirty: Vec<u32>,
+    /// Per local site: the epoch in which it was last listed as a target.
+    pub mark: Vec<u32>,
+    pub epoch: u32,
+}
+
+impl Chunk {
+    fn new(kind: ChunkKind, pop_index: usize, c: usize, grid: Grid, r0: usize, r1: usize) -> Self {
+        let site0 = r0 * grid.x;
+        let sites = (r1 - r0) * grid.x;
+        let mut ch = Chunk {
+            kind,
+            c,
+            r0,
+            r1,
+            site0,
+            sites,
+            slot_of: vec![NO_SLOT; sites],
+            acc: Vec::new(),
+            u: Vec::new(),
+            stamp: Vec::new(),
+            sum: Vec::new(),
+            tracked: Vec::new(),
+            newly: Vec::new(),
+            dirty: Vec::new(),
+            mark: vec![0; sites],
+            epoch: 0,
+        };
+        ch.reset(pop_index);
+        ch
+    }
+
+    /// Back to the state before a run's first step. Untracked slots are
+    /// given back, so a reused chunk is exactly a fresh one.
+    pub fn reset(&mut self, pop_index: usize) {
+        let c = self.c;
+        for &l in &self.tracked {
+            self.slot_of[l as usize] = NO_SLOT;
+        }
+        for &l in &self.newly {
+            self.slot_of[l as usize] = NO_SLOT;
+        }
+        self.tracked.clear();
+        self.newly.clear();
+        self.dirty.clear();
+        self.acc.clear();
+        self.u.clear();
+        self.stamp.clear();
+        self.sum.clear();
+        let all = match self.kind {
+            ChunkKind::Readout => {
+                self.sum.resize(self.sites * c, 0.0);
+                true
+            }
+            ChunkKind::Lif(p) => p.init == InitMode::Uniform,
+        };
+        if all {
+            self.acc.resize(self.sites * c, 0.0);
+            self.stamp.resize(self.sites, 0);
+            for (l, s) in self.slot_of.iter_mut().enumerate() {
+                *s = l as u32;
+            }
+            if let ChunkKind::Lif(p) = self.kind {
+                let first = self.site0 * c;
+                self.u = (0..self.sites * c)
+                    .map(|i| p.initial(pop_index, first + i))
+                    .collect();
+                self.tracked = (0..self.sites as u32).collect();
+            }
+        }
+    }
+
+    /// A new epoch for listing delivery targets once.
+    pub fn next_epoch(&mut self) -> u32 {
+        if self.epoch == u32::MAX {
+            self.mark.fill(0);
+            self.epoch = 0;
+        }
+        self.epoch += 1;
+        self.epoch
+    }
+
+    /// The slot of local site `l`, created (zero accumulators) if needed.
+    #[inline]
+    pub fn slot(&mut self, l: usize) -> usize {
+        let s = self.slot_of[l];
+        if s != NO_SLOT {
+            return s as usize;
+        }
+        let s = self.stamp.len();
+        self.slot_of[l] = s as u32;
+        self.acc.resize(self.acc.len() + self.c, 0.0);
+        self.u.resize(self.u.len() + self.c, 0.0);
+        self.stamp.push(0);
+        self.newly.push(l as u32);
+        s
+    }
+
+    /// Tracked sites of the chunk.
+    pub fn tracked_sites(&self) -> usize {
+        match self.kind {
+            ChunkKind::Readout => self.sites,
+            ChunkKind::Lif(_) => self.stamp.len(),
+        }
+    }
+
+    /// Bytes held.
+    pub fn bytes(&self) -> usize {
+        (self.slot_of.capacity() + self.mark.capacity() + self.stamp.capacity()) * 4
+            + (self.acc.capacity() + self.u.capacity() + self.sum.capacity()) * 4
+            + (self.tracked.capacity() + self.newly.capacity() + self.dirty.capacity()) * 4
+    }
+}
+
+/// The state of one population.
+#[derive(Debug)]
+pub struct PopState {
+    pub chunks: Vec<Mutex<Chunk>>,
+    /// Per row: its chunk.
+    pub row_chunk: Vec<u32>,
+}
+
+impl PopState {
+    pub fn new(index: usize, p: &Population) -> Result<Self> {
+        let kind = match p.kind {
+            PopKind::Input => {
+                return Ok(PopState {
+                    chunks: Vec::new(),
+                    row_chunk: Vec::new(),
+                })
+            }
+            PopKind::Relu => {
+                return Err(Error::Config(format!(
+                    "layer `{}` is a ReLU: the event engine runs spiking networks; use the dense engine for the ANN",
+                    p.name
+                )))
+            }
+            PopKind::Lif(params) => ChunkKind::Lif(params),
+            PopKind::Readout => ChunkKind::Readout,
+        };
+        let rows = p.grid.z * p.grid.y;
+        let ranges = chunk_rows(rows);
+        let mut row_chunk = vec![0u32; rows];
+        for (i, &(r0, r1)) in ranges.iter().enumerate() {
+            row_chunk[r0..r1].fill(i as u32);
+        }
+        let chunks = ranges
+            .into_iter()
+            .map(|(r0, r1)| Mutex::new(Chunk::new(kind, index, p.channels, p.grid, r0, r1)))
+            .collect();
+        Ok(PopState { chunks, row_chunk })
+    }
+
+    pub fn reset(&mut self, index: usize) {
+        for ch in &mut self.chunks {
+            ch.get_mut().unwrap_or_else(|e| e.into_inner()).reset(index);
+        }
+    }
+}
+
+/// The spikes (or voxel values) one population emitted in one step.
+#[derive(Debug, Default)]
+pub struct Batch {
+    pub parts: Vec<Part>,
+    /// Per row of the source grid: its part.
+    pub row_part: Vec<u32>,
+    pub row_len: usize,
+    /// Events in the batch (spikes, or voxel values).
+    pub events: u64,
+}
+
+/// The events of one chunk: CSR over its sites.
+#[derive(Debug, Default)]
+pub struct Part {
+    pub site0: usize,
+    /// `ptr[l]..ptr[l + 1]`: the entries of local site `l` (length sites + 1).
+    pub ptr: Vec<u32>,
+    pub chans: Vec<u32>,
+    /// Values of real-valued input (empty for spikes).
+    pub vals: Vec<f32>,
+}
+
+impl Part {
+    /// An empty part over `sites` sites.
+    pub fn with_sites(site0: usize, sites: usize) -> Self {
+        Part {
+            site0,
+            ptr: Vec::with_capacity(sites + 1),
+            chans: Vec::new(),
+            vals: Vec::new(),
+        }
+    }
+}
+
+impl Batch {
+    /// The voxel input of one step as one part over the whole input grid.
+    pub fn from_voxels(v: &VoxelFrame) -> Self {
+        let sites = v.grid.sites();
+        let mut part = Part::with_sites(0, sites);
+        part.chans.reserve(v.len() * v.channels);
+        part.ptr.push(0);
+        let mut next = 0usize;
+        for (i, &s) in v.sites.iter().enumerate() {
+            let s = s as usize;
+            while next < s {
+                part.ptr.push(part.chans.len() as u32);
+                next += 1;
+            }
+            part.chans.extend(0..v.channels as u32);
+            part.vals
+                .extend_from_slice(&v.feats[i * v.channels..(i + 1) * v.channels]);
+            part.ptr.push(part.chans.len() as u32);
+            next = s + 1;
+        }
+        while next < sites {
+            part.ptr.push(part.chans.len() as u32);
+            next += 1;
+        }
+        Batch {
+            parts: vec![part],
+            row_part: vec![0; v.grid.z * v.grid.y],
+            row_len: v.grid.x,
+            events: (v.len() * v.channels) as u64,
+        }
+    }
+
+    /// The channels (and values) of presynaptic site `s`.
+    #[inline(always)]
+    pub fn site(&self, s: usize) -> (&[u32], Option<&[f32]>) {
+        let part = &self.parts[self.row_part[s / self.row_len] as usize];
+        let l = s - part.site0;
+        let (a, b) = (part.ptr[l] as usize, part.ptr[l + 1] as usize);
+        let vals = (!part.vals.is_empty()).then(|| &part.vals[a..b]);
+        (&part.chans[a..b], vals)
+    }
+
+    /// Packed `(site, channel)` spikes in canonical order (for the record).
+    pub fn packed(&self) -> Vec<u64> {
+        let mut out = Vec::with_capacity(self.events as usize);
+        for part in &self.parts {
+            for l in 0..part.ptr.len().saturating_sub(1) {
+                for &ch in &part.chans[part.ptr[l] as usize..part.ptr[l + 1] as usize] {
+                    out.push(super::pack(part.site0 + l, ch as usize));
+                }
+            }
+        }
+        out
+    }
+}
+
+/// Merges two ascending lists into one.
+pub fn merge_sorted(a: &[u32], b: &[u32]) -> Vec<u32> {
+    let mut out = Vec::with_capacity(a.len() + b.len());
+    let (mut i, mut j) = (0, 0);
+    while i < a.len() && j < b.len() {
+        if a[i] <= b[j] {
+            out.push(a[i]);
+            i += 1;
+        } else {
+            out.push(b[j]);
+            j += 1;
+        }
+    }
+    out.extend_from_slice(&a[i..]);
+    out.extend_from_slice(&b[j..]);
+    out
+}
+
+/// Engine state left by the last run on this thread, for reuse by the next
+/// run of the same graph (its allocations, not its values: every chunk is
+/// reset, and a test compares a reused run with a fresh one).
+struct Cached {
+    graph_id: u64,
+    states: Vec<PopState>,
+}
+
+thread_local! {
+    static CACHE: std::cell::RefCell<Option<Cached>> = const { std::cell::RefCell::new(None) };
+}
+
+/// Fresh or reset state for every population of `graph`.
+pub fn take_states(graph: &crate::graph::SynapticGraph) -> Result<Vec<PopState>> {
+    if let Some(mut c) = CACHE.with(|c| c.borrow_mut().take()) {
+        if c.graph_id == graph.id {
+            for (i, st) in c.states.iter_mut().enumerate() {
+                st.reset(i);
+            }
+            return Ok(c.states);
+        }
+    }
+    graph
+        .pops
+        .iter()
+        .enumerate()
+        .map(|(i, p)| PopState::new(i, p))
+        .collect()
+}
+
+/// Keeps the state for the next run on this thread.
+pub fn put_states(graph: &crate::graph::SynapticGraph, states: Vec<PopState>) {
+    CACHE.with(|c| {
+        *c.borrow_mut() = Some(Cached {
+            graph_id: graph.id,
+            states,
+        })
+    });
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn merge_keeps_order_and_duplicates() {
+        assert_eq!(merge_sorted(&[1, 4, 9], &[0, 4, 5, 10]), [0, 1, 4, 4, 5, 9, 10]);
+        assert_eq!(merge_sorted(&[], &[2, 3]), [2, 3]);
+        assert_eq!(merge_sorted(&[7], &[]), [7]);
+    }
+
+    #[test]
+    fn chunk_rows_cover_every_row_once() {
+        for rows in [1usize, 2, 63, 64, 65, 1920] {
+            let r = chunk_rows(rows);
+            assert!(r.len() <= MAX_CHUNKS);
+            assert_eq!(r[0].0, 0);
+            assert_eq!(r.last().unwrap().1, rows);
+            for w in r.windows(2) {
+                assert_eq!(w[0].1, w[1].0);
+                assert!(w[0].0 < w[0].1);
+            }
+        }
+    }
+
+    #[test]
+    fn voxel_batch_finds_every_site() {
+        let v = VoxelFrame {
+            grid: Grid::new(2, 2, 3),
+            channels: 2,
+            sites: vec![1, 4, 11],
+            feats: vec![1.0, 2.0, 3.0, 4.0, 5.0, 6.0],
+        };
+        let b = Batch::from_voxels(&v);
+        assert_eq!(b.events, 6);
+        for s in 0..12 {
+            let (ch, vals) = b.site(s);
+            match v.sites.iter().position(|&x| x as usize == s) {
+                Some(i) => {
+                    assert_eq!(ch, [0, 1]);
+                    assert_eq!(vals.unwrap(), &v.feats[i * 2..i * 2 + 2]);
+                }
+                None => assert!(ch.is_empty()),
+            }
+        }
+    }
+
+    #[test]
+    fn slots_are_created_once_and_given_back_on_reset() {
+        let p = LifParams {
+            decay: 0.25,
+            threshold: 0.5,
+            reset: crate::neuron::ResetMode::Zero,
+            init: InitMode::Zero,
+            init_high: 0.5,
+            init_seed: 0,
+        };
+        let mut ch = Chunk::new(ChunkKind::Lif(p), 1, 3, Grid::new(1, 4, 5), 1, 3);
+        assert_eq!((ch.site0, ch.sites), (5, 10));
+        assert_eq!(ch.tracked_sites(), 0);
+        let a = ch.slot(7);
+        let b = ch.slot(2);
+        assert_eq!((a, b, ch.slot(7)), (0, 1, 0));
+        assert_eq!(ch.acc.len(), 6);
+        assert_eq!(ch.newly, [7, 2]);
+        ch.reset(1);
+        assert_eq!(ch.tracked_sites(), 0);
+        assert!(ch.slot_of.iter().all(|&s| s == NO_SLOT));
+    }
+}
