@@ -10,6 +10,7 @@ use spikingrtnh::data::points::Points;
 use spikingrtnh::engine::{self, EngineKind, Readout, RunOptions, RunResult};
 use spikingrtnh::graph::SynapticGraph;
 use spikingrtnh::input::{self, VoxelFrame};
+use spikingrtnh::ledger::energy::CostTable;
 use spikingrtnh::ledger::OpKind;
 use spikingrtnh::model::init;
 use spikingrtnh::model::network::Network;
@@ -331,16 +332,28 @@ fn head_bits(r: &RunResult) -> Vec<(String, Vec<u32>)> {
         .collect()
 }
 
-const SHARED: [OpKind; 5] = [
-    OpKind::SpikesIn,
-    OpKind::SpikesOut,
-    OpKind::SynapticAc,
-    OpKind::Mac,
-    OpKind::UpdatesWithInput,
-];
+/// Every shipped cost table (`models/energy-*.toml`).
+fn cost_tables() -> Vec<(String, CostTable)> {
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("models");
+    let mut out: Vec<(String, CostTable)> = std::fs::read_dir(&dir)
+        .expect("models directory")
+        .filter_map(|e| {
+            let path = e.ok()?.path();
+            let name = path.file_name()?.to_str()?.to_string();
+            (name.starts_with("energy-") && name.ends_with(".toml")).then(|| {
+                let table = CostTable::from_file(&path).expect("shipped cost table loads");
+                (name, table)
+            })
+        })
+        .collect();
+    out.sort_by(|a, b| a.0.cmp(&b.0));
+    assert!(out.len() >= 2, "expected the shipped cost tables");
+    out
+}
 
-/// Event vs dense: spikes, head bits, shared ledger entries and the update
-/// identity, per layer and per step.
+/// Event vs dense: spikes, head bits, EVERY ledger field per layer and per
+/// step, the energy under every shipped cost table (bit for bit), and the
+/// update identity (with + without input + idle = the layer's neurons).
 fn check_event_vs_dense(ev: &RunResult, de: &RunResult) -> Result<(), TestCaseError> {
     prop_assert_eq!(
         ev.spikes.as_ref(),
@@ -352,8 +365,9 @@ fn check_event_vs_dense(ev: &RunResult, de: &RunResult) -> Result<(), TestCaseEr
     prop_assert_eq!(ev.ledger.layers.len(), de.ledger.layers.len());
     for (le, ld) in ev.ledger.layers.iter().zip(&de.ledger.layers) {
         prop_assert_eq!(&le.name, &ld.name);
+        prop_assert_eq!(le.neurons, ld.neurons);
         for (t, (ce, cd)) in le.per_step.iter().zip(&ld.per_step).enumerate() {
-            for k in SHARED {
+            for k in OpKind::ALL {
                 prop_assert_eq!(
                     ce.get(k),
                     cd.get(k),
@@ -363,23 +377,25 @@ fn check_event_vs_dense(ev: &RunResult, de: &RunResult) -> Result<(), TestCaseEr
                     k
                 );
             }
-            if le.name != "voxels" {
-                let e = ce.get(OpKind::UpdatesWithInput)
-                    + ce.get(OpKind::UpdatesWithoutInput)
-                    + ce.get(OpKind::IdleNeurons);
+            let computed = ce.neuron_updates() + ce.get(OpKind::IdleNeurons);
+            if le.name != "voxels" && computed > 0 {
                 prop_assert_eq!(
-                    e,
-                    cd.neuron_updates(),
+                    computed,
+                    le.neurons,
                     "layer {} step {} update identity",
                     le.name,
                     t + 1
                 );
-                prop_assert_eq!(
-                    cd.neuron_updates(),
-                    ld.neurons,
-                    "dense updates every neuron"
-                );
             }
+        }
+    }
+    for (name, table) in cost_tables() {
+        for t in 0..ev.ledger.layers[0].per_step.len() {
+            let (je, jd) = (
+                table.joules(&ev.ledger.step_total(t)),
+                table.joules(&de.ledger.step_total(t)),
+            );
+            prop_assert_eq!(je.to_bits(), jd.to_bits(), "{} step {}: {} J vs {} J", name, t + 1, je, jd);
         }
     }
     Ok(())
@@ -772,5 +788,88 @@ fn last_step_readout_skips_earlier_head_work_and_matches_dense() {
             head_bits(&run_readout(&one, EngineKind::Event, Readout::Last)),
             head_bits(&run_readout(&one, EngineKind::Event, Readout::Mean))
         );
+    }
+}
+
+/// Synaptic delays: with one step per projection (Lava's layers), a
+/// layer's batch of step t arrives at step t + 1 downstream, so the
+/// scheduler holds batches of several steps at once; with mixed
+/// per-projection delays, both engines still agree bit for bit, on any
+/// thread count.
+#[test]
+fn synaptic_delays_shift_arrivals_and_event_equals_dense() {
+    use spikingrtnh::graph::Delays;
+    for (reset, uniform) in [(false, false), (true, true), (false, true)] {
+        let mut c = background_case(reset, uniform);
+        c.points = 30;
+        c.steps = 3;
+        let b0 = build(&c);
+        let mut graph = b0.graph.clone();
+        graph.set_delays(Delays::PerLayer);
+        assert_eq!(graph.max_delay(), 1);
+        let b = Built {
+            graph,
+            inputs: b0.inputs.clone(),
+        };
+        let ev = run(&b, EngineKind::Event, 1);
+        let de = run(&b, EngineKind::Dense, 2);
+        check_event_vs_dense(&ev, &de).unwrap();
+        for th in [2, 3] {
+            check_same(&ev, &run(&b, EngineKind::Event, th), "delays threads").unwrap();
+        }
+        // c1 has one projection (from c0): its input at step t + 1 is c0's
+        // output of step t, and nothing arrives at step 1.
+        let (p0, p1) = (b.graph.pop("c0").unwrap(), b.graph.pop("c1").unwrap());
+        let l = &ev.ledger.layers;
+        assert_eq!(l[p1].per_step[0].get(OpKind::SpikesIn), 0);
+        for t in 0..c.steps - 1 {
+            assert_eq!(
+                l[p1].per_step[t + 1].get(OpKind::SpikesIn),
+                l[p0].per_step[t].get(OpKind::SpikesOut)
+            );
+        }
+        assert!(l[p0].per_step[0].get(OpKind::SpikesOut) > 0, "c0 must fire");
+        // The voxels too arrive one step late: c0 does no synaptic work at step 1.
+        assert_eq!(l[p0].per_step[0].get(OpKind::Mac), 0);
+        assert!(l[p0].per_step[1].get(OpKind::Mac) > 0);
+        // Mixed delays per projection (0, 1 or 2), including concat slices.
+        let mut graph = b0.graph.clone();
+        for (j, p) in graph.projs.iter_mut().enumerate() {
+            p.delay = (j * 7 + 3) % 3;
+        }
+        let b = Built {
+            graph,
+            inputs: b0.inputs.clone(),
+        };
+        let ev = run(&b, EngineKind::Event, 2);
+        let de = run(&b, EngineKind::Dense, 1);
+        check_event_vs_dense(&ev, &de).unwrap();
+        check_same(&ev, &run(&b, EngineKind::Event, 1), "mixed delays threads").unwrap();
+        // Readout::Last with delays: both engines agree too.
+        let ev = run_readout(&b, EngineKind::Event, Readout::Last);
+        let de = run_readout(&b, EngineKind::Dense, Readout::Last);
+        check_event_vs_dense(&ev, &de).unwrap();
+    }
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig {
+        cases: std::env::var("PROPTEST_CASES").ok().and_then(|v| v.parse().ok()).unwrap_or(16),
+        ..ProptestConfig::default()
+    })]
+
+    /// Random cases with random per-projection delays.
+    #[test]
+    fn event_equals_dense_with_random_delays(c in case(), seed in any::<u64>()) {
+        let b0 = build(&c);
+        let mut graph = b0.graph.clone();
+        for (j, p) in graph.projs.iter_mut().enumerate() {
+            p.delay = (spikingrtnh::neuron::splitmix64(seed ^ j as u64) % 3) as usize;
+        }
+        let b = Built { graph, inputs: b0.inputs };
+        let de = run(&b, EngineKind::Dense, 1);
+        let ev = run(&b, EngineKind::Event, 1);
+        check_event_vs_dense(&ev, &de)?;
+        check_same(&ev, &run(&b, EngineKind::Event, 2), "random delays threads")?;
     }
 }
