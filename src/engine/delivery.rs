@@ -1,14 +1,17 @@
 //! Delivery phase: one batch through one projection into one chunk of the
 //! destination, as a pull.
 //!
-//! 1. Targets: every presynaptic site with events that can reach the
-//!    chunk's rows (`src_site_ranges`) marks the postsynaptic sites it
-//!    reaches through the forward tables; each target is listed once.
-//! 2. Gather: for each target, its presynaptic neighbourhood is walked
-//!    through the inverse tables (presynaptic z, then y, then x ascending,
-//!    i.e. raster order), the spiking channels of every neighbour are listed
-//!    with the weight block of its kernel offset, and `kernel` adds them all
-//!    to the target's accumulators in one register-resident pass.
+//! Push, one presynaptic row at a time: the row's spiking sites are
+//! listed once, then for every kernel offset (outer loop, so one offset's
+//! weight block stays in cache) each site adds its spiking channels' weight
+//! rows to the postsynaptic site it reaches, through `kernel`. A
+//! postsynaptic site gets its accumulator row at its first input of the step.
+//!
+//! A pull version (gather per postsynaptic site over its neighbourhood, one
+//! register-resident pass per site, then tiled by kernel offset) was built
+//! and measured first: on the wide frame its kernel ran at about half the
+//! adds per CPU-second of this push, bound by weight-row misses and by
+//! looking up every (mostly silent) neighbour, so the push stayed.
 //!
 //! Order: within the batch, every accumulator receives its inputs by
 //! presynaptic site (raster order), then channel, the same order as the
@@ -17,7 +20,7 @@
 //! channel), padding excluded.
 
 use super::kernel::{GatherFn, Source};
-use super::state::{Batch, Chunk};
+use super::state::{Batch, Chunk, Scratch};
 use crate::graph::Projection;
 
 /// Half-open presynaptic site ranges, ascending and disjoint, that cover
@@ -54,28 +57,56 @@ pub fn src_site_ranges(p: &Projection, r0: usize, r1: usize) -> Vec<(usize, usiz
         .collect()
 }
 
-/// Lists (local sites of) the chunk's postsynaptic sites that the batch
-/// reaches through `p`, ascending.
-fn targets(p: &Projection, batch: &Batch, ch: &mut Chunk) -> Vec<u32> {
-    let epoch = ch.next_epoch();
+/// Delivers `batch` through `p` into chunk `ch` (its accumulators in
+/// `scratch`); returns the synaptic ops done.
+///
+/// Presynaptic rows (z, y) are taken in ascending order; for each row with
+/// events, the kernel offset is the outer loop (so one offset's weight block
+/// stays in cache) and the row's spiking sites the inner one. For one
+/// postsynaptic site the row reaches it once per x offset, and `k_order`
+/// visits those offsets in ascending presynaptic x: every accumulator sums
+/// its inputs in raster order of the presynaptic sites.
+pub fn deliver(
+    p: &Projection,
+    batch: &Batch,
+    ch: &mut Chunk,
+    scratch: &mut Scratch,
+    kern: GatherFn,
+) -> u64 {
+    if batch.events == 0 {
+        return 0;
+    }
+    let c = p.c_out;
+    let block = p.c_in * c;
     let (ny, nx) = (p.dst_grid.y, p.dst_grid.x);
     let [sz, sy, sx] = p.kernel.size;
     let (gy, gx) = (p.src_grid.y, p.src_grid.x);
-    let mut out = Vec::new();
+    let mut ops = 0u64;
+    // The spiking sites of one presynaptic row: (x, channels, values).
+    let mut tile: Vec<(usize, &[u32], Option<&[f32]>)> = Vec::new();
     for (lo, hi) in src_site_ranges(p, ch.r0, ch.r1) {
-        for s in lo..hi {
-            if batch.site(s).0.is_empty() {
+        let mut row_start = lo - lo % gx;
+        while row_start < hi {
+            let src_row = row_start / gx;
+            tile.clear();
+            for s in row_start.max(lo)..(row_start + gx).min(hi) {
+                let (chans, vals) = batch.site(s);
+                if !chans.is_empty() {
+                    tile.push((s - row_start, chans, vals));
+                }
+            }
+            row_start += gx;
+            if tile.is_empty() {
                 continue;
             }
-            let (ix, r) = (s % gx, s / gx);
-            let (iz, iy) = (r / gy, r % gy);
-            for kz in 0..sz {
-                let oz = p.direct[0][iz * sz + kz];
+            let (iz, iy) = (src_row / gy, src_row % gy);
+            for &kz in &p.k_order[0] {
+                let oz = p.direct[0][iz * sz + kz as usize];
                 if oz == u32::MAX {
                     continue;
                 }
-                for ky in 0..sy {
-                    let oy = p.direct[1][iy * sy + ky];
+                for &ky in &p.k_order[1] {
+                    let oy = p.direct[1][iy * sy + ky as usize];
                     if oy == u32::MAX {
                         continue;
                     }
@@ -83,69 +114,28 @@ fn targets(p: &Projection, batch: &Batch, ch: &mut Chunk) -> Vec<u32> {
                     if row < ch.r0 || row >= ch.r1 {
                         continue;
                     }
-                    for kx in 0..sx {
-                        let ox = p.direct[2][ix * sx + kx];
-                        if ox == u32::MAX {
-                            continue;
-                        }
-                        let l = row * nx + ox as usize - ch.site0;
-                        if ch.mark[l] != epoch {
-                            ch.mark[l] = epoch;
-                            out.push(l as u32);
+                    let row_local = row * nx - ch.site0;
+                    for &kx in &p.k_order[2] {
+                        let k = p.k_index(kz, ky, kx);
+                        let w = &p.weight[k * block..(k + 1) * block];
+                        for &(ix, chans, vals) in &tile {
+                            let ox = p.direct[2][ix * sx + kx as usize];
+                            if ox == u32::MAX {
+                                continue;
+                            }
+                            let l = row_local + ox as usize;
+                            let r = ch.input_row(l, scratch);
+                            kern(
+                                &mut scratch.acc[r * c..(r + 1) * c],
+                                c,
+                                &[Source { w, chans, vals }],
+                            );
+                            ops += (chans.len() * c) as u64;
                         }
                     }
                 }
             }
         }
-    }
-    out.sort_unstable();
-    out
-}
-
-/// Delivers `batch` through `p` into chunk `ch` at step stamp `cur`;
-/// returns the synaptic ops done.
-pub fn deliver(p: &Projection, batch: &Batch, ch: &mut Chunk, cur: u32, kern: GatherFn) -> u64 {
-    if batch.events == 0 {
-        return 0;
-    }
-    let c = p.c_out;
-    let block = p.c_in * c;
-    let sg = p.src_grid;
-    let nx = p.dst_grid.x;
-    let mut srcs: Vec<Source<'_>> = Vec::with_capacity(p.kernel.volume());
-    let mut ops = 0u64;
-    for l in targets(p, batch, ch) {
-        let l = l as usize;
-        let s = ch.site0 + l;
-        let (ox, r) = (s % nx, s / nx);
-        let (oz, oy) = (r / p.dst_grid.y, r % p.dst_grid.y);
-        srcs.clear();
-        let mut n = 0usize;
-        for &(iz, kz) in p.inv[0].of(oz) {
-            for &(iy, ky) in p.inv[1].of(oy) {
-                let row_site = sg.site(iz as usize, iy as usize, 0);
-                for &(ix, kx) in p.inv[2].of(ox) {
-                    let (chans, vals) = batch.site(row_site + ix as usize);
-                    if chans.is_empty() {
-                        continue;
-                    }
-                    let k = p.k_index(kz, ky, kx);
-                    srcs.push(Source {
-                        w: &p.weight[k * block..(k + 1) * block],
-                        chans,
-                        vals,
-                    });
-                    n += chans.len();
-                }
-            }
-        }
-        let slot = ch.slot(l);
-        kern(&mut ch.acc[slot * c..(slot + 1) * c], c, &srcs);
-        if ch.stamp[slot] != cur {
-            ch.stamp[slot] = cur;
-            ch.dirty.push(l as u32);
-        }
-        ops += (n * c) as u64;
     }
     ops
 }

@@ -18,7 +18,7 @@
 //! channel's shared bias-only trajectory, computed once per channel per step;
 //! when it fires, every such neuron emits a real spike with real fan-out.
 
-use std::sync::Arc;
+use std::sync::{Arc, Mutex, MutexGuard};
 
 use crate::error::Result;
 use crate::graph::{PopKind, SynapticGraph};
@@ -28,7 +28,7 @@ use crate::ledger::{Ledger, OpKind};
 use super::delivery;
 use super::pool::{self, Pool};
 use super::scheduler::{EventKey, Scheduler};
-use super::state::{self, Batch, PopState};
+use super::state::{self, Batch, PopState, Scratch};
 use super::update::{self, Current};
 use super::{head_output, ChannelStats, RunOptions, RunResult, SpikeRecord};
 
@@ -54,7 +54,7 @@ pub fn with_stepper<R>(
     // More threads than chunks would idle.
     let threads = opts.threads.clamp(1, state::MAX_CHUNKS);
     let out = pool::with_pool(threads, |pool| {
-        let mut s = Stepper::new(graph, inputs, &states, pool, opts);
+        let mut s = Stepper::new(graph, inputs, &states.pops, &states.scratch, pool, opts);
         let r = drive(&mut s);
         (r, s.finish())
     });
@@ -67,6 +67,7 @@ pub struct Stepper<'a, 's> {
     graph: &'s SynapticGraph,
     inputs: &'s [VoxelFrame],
     states: &'s [PopState],
+    scratch: &'s [Mutex<Scratch>],
     pool: &'a Pool<'s>,
     opts: RunOptions,
     queues: Vec<Scheduler<Arc<Batch>>>,
@@ -85,6 +86,7 @@ impl<'a, 's> Stepper<'a, 's> {
         graph: &'s SynapticGraph,
         inputs: &'s [VoxelFrame],
         states: &'s [PopState],
+        scratch: &'s [Mutex<Scratch>],
         pool: &'a Pool<'s>,
         opts: RunOptions,
     ) -> Self {
@@ -93,6 +95,7 @@ impl<'a, 's> Stepper<'a, 's> {
             graph,
             inputs,
             states,
+            scratch,
             pool,
             opts,
             queues: graph.pops.iter().map(|_| Scheduler::default()).collect(),
@@ -181,14 +184,15 @@ impl<'a, 's> Stepper<'a, 's> {
         }
         let graph = self.graph;
         let st = &self.states[p];
-        let cur = t as u32 + 1;
+        let scratch = self.scratch;
         let kern = super::kernel::select();
         let ops = self.pool.map(st.chunks.len(), move |i| {
-            let mut ch = st.chunks[i].lock().unwrap_or_else(|e| e.into_inner());
+            let mut ch = lock(&st.chunks[i]);
+            let mut sc = lock(&scratch[i]);
             let (mut mac, mut ac) = (0u64, 0u64);
             for (key, batch) in &due {
                 let proj = &graph.projs[key.proj as usize];
-                let n = delivery::deliver(proj, batch, &mut ch, cur, kern);
+                let n = delivery::deliver(proj, batch, &mut ch, &mut sc, kern);
                 if proj.src == 0 {
                     mac += n;
                 } else {
@@ -214,14 +218,15 @@ impl<'a, 's> Stepper<'a, 's> {
         let mut sum = vec![0.0f64; c];
         let mut sq = vec![0.0f64; c];
         let mut n = 0u64;
-        for m in &self.states[p].chunks {
-            let ch = m.lock().unwrap_or_else(|e| e.into_inner());
+        for (i, m) in self.states[p].chunks.iter().enumerate() {
+            let ch = lock(m);
+            let sc = lock(&self.scratch[i]);
             let mut dirty = ch.dirty.clone();
             dirty.sort_unstable();
             for l in dirty {
-                let s = ch.slot_of[l as usize] as usize;
+                let r = ch.in_slot[l as usize] as usize;
                 for k in 0..c {
-                    let v = ch.acc[s * c + k] as f64;
+                    let v = sc.acc[r * c + k] as f64;
                     sum[k] += v;
                     sq[k] += v * v;
                 }
@@ -247,7 +252,7 @@ impl<'a, 's> Stepper<'a, 's> {
         let graph = self.graph;
         let pop = &graph.pops[p];
         let st = &self.states[p];
-        let cur = t as u32 + 1;
+        let scratch = self.scratch;
         let (scale, bias): (Option<Vec<f32>>, Vec<f32>) = match rescale {
             Some((s, b)) => (Some(s.to_vec()), b.to_vec()),
             None => (None, pop.bias.clone()),
@@ -261,12 +266,13 @@ impl<'a, 's> Stepper<'a, 's> {
                     Vec::new()
                 };
                 let out = self.pool.map(st.chunks.len(), move |i| {
-                    let mut ch = st.chunks[i].lock().unwrap_or_else(|e| e.into_inner());
+                    let mut ch = lock(&st.chunks[i]);
+                    let mut sc = lock(&scratch[i]);
                     let x = Current {
                         bias: &bias,
                         scale: scale.as_deref(),
                     };
-                    update::fire_lif(&mut ch, cur, x, &bg_before, &bg_fired)
+                    update::fire_lif(&mut ch, &mut sc, x, &bg_before, &bg_fired)
                 });
                 let (mut tracked, mut with_input) = (0, 0);
                 let mut parts = Vec::with_capacity(out.len());
@@ -293,8 +299,9 @@ impl<'a, 's> Stepper<'a, 's> {
             }
             PopKind::Readout => {
                 let out = self.pool.map(st.chunks.len(), move |i| {
-                    let mut ch = st.chunks[i].lock().unwrap_or_else(|e| e.into_inner());
-                    update::integrate_readout(&mut ch, cur, &bias)
+                    let mut ch = lock(&st.chunks[i]);
+                    let mut sc = lock(&scratch[i]);
+                    update::integrate_readout(&mut ch, &mut sc, &bias)
                 });
                 let with_input = out.iter().map(|r| r.with_input).sum();
                 self.ledger.layers[p].per_step[t] +=
@@ -316,7 +323,7 @@ impl<'a, 's> Stepper<'a, 's> {
             .map(|p| {
                 let mut sum = Vec::with_capacity(self.graph.pops[p].neurons());
                 for m in &self.states[p].chunks {
-                    sum.extend_from_slice(&m.lock().unwrap_or_else(|e| e.into_inner()).sum);
+                    sum.extend_from_slice(&lock(m).sum);
                 }
                 (p, sum)
             })
@@ -329,4 +336,10 @@ impl<'a, 's> Stepper<'a, 's> {
             voxels_per_step: self.inputs.iter().map(VoxelFrame::len).collect(),
         }
     }
+}
+
+/// Locks a chunk or scratch; a poisoned lock (a panicked phase, re-raised
+/// by the pool) still holds consistent data for the reset of the next run.
+fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
+    m.lock().unwrap_or_else(|e| e.into_inner())
 }

@@ -59,8 +59,18 @@ fn block<const B: usize>(acc: &mut [f32], c: usize, lo: usize, srcs: &[Source<'_
 
 #[inline(always)]
 fn body(acc: &mut [f32], c: usize, srcs: &[Source<'_>]) {
-    // 64 lanes at a time give four independent add chains per row.
+    // Each lane is one dependent add chain (the canonical order), so the
+    // widest block that fits the registers gives the most independent
+    // chains: 256 lanes are 16 AVX-512 registers.
     let mut lo = 0;
+    while lo + 256 <= c {
+        block::<256>(acc, c, lo, srcs);
+        lo += 256;
+    }
+    while lo + 128 <= c {
+        block::<128>(acc, c, lo, srcs);
+        lo += 128;
+    }
     while lo + 64 <= c {
         block::<64>(acc, c, lo, srcs);
         lo += 64;

@@ -4,10 +4,13 @@
 //! number depends on the grid only, never on the thread count. A chunk owns
 //! its sites' state:
 //!
-//! * per site, 8 bytes: the slot of a tracked site (`NO_SLOT` if untracked)
-//!   and a marking epoch used to list delivery targets once;
+//! * per site, 8 bytes: the membrane slot of a tracked site (`NO_SLOT` if
+//!   untracked) and its accumulator row in the current step;
 //! * per *tracked* site (one that received input at least once in the run),
-//!   a slot of `c` accumulators, `c` membranes and an input stamp.
+//!   `c` membranes;
+//! * per site with input in the current step, `c` accumulators in a
+//!   `Scratch` that chunk `i` of every population shares (only one
+//!   population is between delivery and update at a time).
 //!
 //! Untracked LIF neurons (u0 = 0, never an input) all follow their channel's
 //! shared bias-only trajectory, so they need no slot. With `init = uniform`
@@ -58,24 +61,27 @@ pub struct Chunk {
     pub r1: usize,
     pub site0: usize,
     pub sites: usize,
-    /// Per local site: slot index or `NO_SLOT`.
+    /// Per local site: its membrane slot, or `NO_SLOT` while untracked.
     pub slot_of: Vec<u32>,
-    /// Per slot, `c` each.
-    pub acc: Vec<f32>,
+    /// Per local site: its row in the step's accumulators (`Scratch`), or
+    /// `NO_SLOT` if it has no input in the current step.
+    pub in_slot: Vec<u32>,
+    /// Per membrane slot, `c` each.
     pub u: Vec<f32>,
-    /// Per slot: the step stamp of its last input.
-    pub stamp: Vec<u32>,
     /// Readout: per site x channel, the head's running sum.
     pub sum: Vec<f32>,
     /// LIF: tracked local sites, ascending.
     pub tracked: Vec<u32>,
-    /// LIF: local sites that got their slot during the current step.
-    pub newly: Vec<u32>,
-    /// Local sites with input in the current step (each once).
+    /// Local sites with input in the current step, in accumulator-row order.
     pub dirty: Vec<u32>,
-    /// Per local site: the epoch in which it was last listed as a target.
-    pub mark: Vec<u32>,
-    pub epoch: u32,
+}
+
+/// The accumulators of the chunk being delivered and updated: `c` per site
+/// with input in the current step. Only one population is between delivery
+/// and update at a time, so chunk `i` of every population shares scratch `i`.
+#[derive(Debug, Default)]
+pub struct Scratch {
+    pub acc: Vec<f32>,
 }
 
 impl Chunk {
@@ -90,99 +96,83 @@ impl Chunk {
             site0,
             sites,
             slot_of: vec![NO_SLOT; sites],
-            acc: Vec::new(),
+            in_slot: vec![NO_SLOT; sites],
             u: Vec::new(),
-            stamp: Vec::new(),
             sum: Vec::new(),
             tracked: Vec::new(),
-            newly: Vec::new(),
             dirty: Vec::new(),
-            mark: vec![0; sites],
-            epoch: 0,
         };
         ch.reset(pop_index);
         ch
     }
 
-    /// Back to the state before a run's first step. Untracked slots are
-    /// given back, so a reused chunk is exactly a fresh one.
+    /// Back to the state before a run's first step. Slots are given back,
+    /// so a reused chunk is exactly a fresh one.
     pub fn reset(&mut self, pop_index: usize) {
         let c = self.c;
         for &l in &self.tracked {
             self.slot_of[l as usize] = NO_SLOT;
         }
-        for &l in &self.newly {
-            self.slot_of[l as usize] = NO_SLOT;
+        for &l in &self.dirty {
+            self.in_slot[l as usize] = NO_SLOT;
         }
         self.tracked.clear();
-        self.newly.clear();
         self.dirty.clear();
-        self.acc.clear();
         self.u.clear();
-        self.stamp.clear();
         self.sum.clear();
-        let all = match self.kind {
-            ChunkKind::Readout => {
-                self.sum.resize(self.sites * c, 0.0);
-                true
-            }
-            ChunkKind::Lif(p) => p.init == InitMode::Uniform,
-        };
-        if all {
-            self.acc.resize(self.sites * c, 0.0);
-            self.stamp.resize(self.sites, 0);
-            for (l, s) in self.slot_of.iter_mut().enumerate() {
-                *s = l as u32;
-            }
-            if let ChunkKind::Lif(p) = self.kind {
+        match self.kind {
+            ChunkKind::Readout => self.sum.resize(self.sites * c, 0.0),
+            ChunkKind::Lif(p) if p.init == InitMode::Uniform => {
+                for (l, s) in self.slot_of.iter_mut().enumerate() {
+                    *s = l as u32;
+                }
                 let first = self.site0 * c;
                 self.u = (0..self.sites * c)
                     .map(|i| p.initial(pop_index, first + i))
                     .collect();
                 self.tracked = (0..self.sites as u32).collect();
             }
+            ChunkKind::Lif(_) => {}
         }
     }
 
-    /// A new epoch for listing delivery targets once.
-    pub fn next_epoch(&mut self) -> u32 {
-        if self.epoch == u32::MAX {
-            self.mark.fill(0);
-            self.epoch = 0;
-        }
-        self.epoch += 1;
-        self.epoch
-    }
-
-    /// The slot of local site `l`, created (zero accumulators) if needed.
+    /// The accumulator row of local site `l` in `scratch`, created (zeroed)
+    /// at the site's first input of the step.
     #[inline]
-    pub fn slot(&mut self, l: usize) -> usize {
-        let s = self.slot_of[l];
+    pub fn input_row(&mut self, l: usize, scratch: &mut Scratch) -> usize {
+        let s = self.in_slot[l];
         if s != NO_SLOT {
             return s as usize;
         }
-        let s = self.stamp.len();
-        self.slot_of[l] = s as u32;
-        self.acc.resize(self.acc.len() + self.c, 0.0);
-        self.u.resize(self.u.len() + self.c, 0.0);
-        self.stamp.push(0);
-        self.newly.push(l as u32);
+        let s = self.dirty.len();
+        self.in_slot[l] = s as u32;
+        self.dirty.push(l as u32);
+        scratch.acc.resize(scratch.acc.len() + self.c, 0.0);
         s
+    }
+
+    /// Ends the step's input: no site has an accumulator row any more.
+    pub fn clear_input(&mut self, scratch: &mut Scratch) {
+        for &l in &self.dirty {
+            self.in_slot[l as usize] = NO_SLOT;
+        }
+        self.dirty.clear();
+        scratch.acc.clear();
     }
 
     /// Tracked sites of the chunk.
     pub fn tracked_sites(&self) -> usize {
         match self.kind {
             ChunkKind::Readout => self.sites,
-            ChunkKind::Lif(_) => self.stamp.len(),
+            ChunkKind::Lif(_) => self.tracked.len(),
         }
     }
 
     /// Bytes held.
     pub fn bytes(&self) -> usize {
-        (self.slot_of.capacity() + self.mark.capacity() + self.stamp.capacity()) * 4
-            + (self.acc.capacity() + self.u.capacity() + self.sum.capacity()) * 4
-            + (self.tracked.capacity() + self.newly.capacity() + self.dirty.capacity()) * 4
+        (self.slot_of.capacity() + self.in_slot.capacity()) * 4
+            + (self.u.capacity() + self.sum.capacity()) * 4
+            + (self.tracked.capacity() + self.dirty.capacity()) * 4
     }
 }
 
@@ -345,7 +335,14 @@ pub fn merge_sorted(a: &[u32], b: &[u32]) -> Vec<u32> {
 /// reset, and a test compares a reused run with a fresh one).
 struct Cached {
     graph_id: u64,
-    states: Vec<PopState>,
+    states: State,
+}
+
+/// Every population's state and the shared accumulator scratch.
+#[derive(Debug)]
+pub struct State {
+    pub pops: Vec<PopState>,
+    pub scratch: Vec<Mutex<Scratch>>,
 }
 
 thread_local! {
@@ -353,25 +350,30 @@ thread_local! {
 }
 
 /// Fresh or reset state for every population of `graph`.
-pub fn take_states(graph: &crate::graph::SynapticGraph) -> Result<Vec<PopState>> {
+pub fn take_states(graph: &crate::graph::SynapticGraph) -> Result<State> {
     if let Some(mut c) = CACHE.with(|c| c.borrow_mut().take()) {
         if c.graph_id == graph.id {
-            for (i, st) in c.states.iter_mut().enumerate() {
+            for (i, st) in c.states.pops.iter_mut().enumerate() {
                 st.reset(i);
+            }
+            for s in &mut c.states.scratch {
+                s.get_mut().unwrap_or_else(|e| e.into_inner()).acc.clear();
             }
             return Ok(c.states);
         }
     }
-    graph
+    let pops = graph
         .pops
         .iter()
         .enumerate()
         .map(|(i, p)| PopState::new(i, p))
-        .collect()
+        .collect::<Result<Vec<_>>>()?;
+    let scratch = (0..MAX_CHUNKS).map(|_| Mutex::default()).collect();
+    Ok(State { pops, scratch })
 }
 
 /// Keeps the state for the next run on this thread.
-pub fn put_states(graph: &crate::graph::SynapticGraph, states: Vec<PopState>) {
+pub fn put_states(graph: &crate::graph::SynapticGraph, states: State) {
     CACHE.with(|c| {
         *c.borrow_mut() = Some(Cached {
             graph_id: graph.id,
@@ -428,7 +430,7 @@ mod tests {
     }
 
     #[test]
-    fn slots_are_created_once_and_given_back_on_reset() {
+    fn input_rows_are_created_once_and_given_back() {
         let p = LifParams {
             decay: 0.25,
             threshold: 0.5,
@@ -438,15 +440,18 @@ mod tests {
             init_seed: 0,
         };
         let mut ch = Chunk::new(ChunkKind::Lif(p), 1, 3, Grid::new(1, 4, 5), 1, 3);
+        let mut sc = Scratch::default();
         assert_eq!((ch.site0, ch.sites), (5, 10));
         assert_eq!(ch.tracked_sites(), 0);
-        let a = ch.slot(7);
-        let b = ch.slot(2);
-        assert_eq!((a, b, ch.slot(7)), (0, 1, 0));
-        assert_eq!(ch.acc.len(), 6);
-        assert_eq!(ch.newly, [7, 2]);
+        let a = ch.input_row(7, &mut sc);
+        let b = ch.input_row(2, &mut sc);
+        assert_eq!((a, b, ch.input_row(7, &mut sc)), (0, 1, 0));
+        assert_eq!(sc.acc.len(), 6);
+        assert_eq!(ch.dirty, [7, 2]);
+        ch.clear_input(&mut sc);
+        assert!(ch.in_slot.iter().all(|&s| s == NO_SLOT));
+        assert!(sc.acc.is_empty() && ch.dirty.is_empty());
         ch.reset(1);
-        assert_eq!(ch.tracked_sites(), 0);
         assert!(ch.slot_of.iter().all(|&s| s == NO_SLOT));
     }
 }

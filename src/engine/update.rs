@@ -20,7 +20,7 @@
 //! every neuron, applies the same rule so that energy under any cost table
 //! does not depend on the engine.
 
-use super::state::{merge_sorted, Chunk, ChunkKind, Part};
+use super::state::{merge_sorted, Chunk, ChunkKind, Part, Scratch, NO_SLOT};
 use crate::ledger::{OpCounts, OpKind};
 use crate::neuron::{InitMode, LifParams};
 
@@ -84,14 +84,14 @@ pub struct Current<'a> {
     pub scale: Option<&'a [f32]>,
 }
 
-/// Integrates and fires one LIF chunk. `bg_before` is the shared trajectory
-/// before this step (the membrane a newly tracked site starts from) and
-/// `bg_fired` the channels it fires this step (every untracked neuron of
-/// those channels spikes). Returns the chunk's spikes in (site, channel)
-/// order.
+/// Integrates and fires one LIF chunk, whose step input is in `scratch`.
+/// `bg_before` is the shared trajectory before this step (the membrane a
+/// newly tracked site starts from) and `bg_fired` the channels it fires
+/// this step (every untracked neuron of those channels spikes). Returns the
+/// chunk's spikes in (site, channel) order.
 pub fn fire_lif(
     ch: &mut Chunk,
-    cur: u32,
+    scratch: &mut Scratch,
     x: Current<'_>,
     bg_before: &[f32],
     bg_fired: &[u32],
@@ -100,14 +100,22 @@ pub fn fire_lif(
         unreachable!("fire_lif on a LIF chunk")
     };
     let c = ch.c;
-    if !ch.newly.is_empty() {
-        ch.newly.sort_unstable();
-        for &l in &ch.newly {
-            let s = ch.slot_of[l as usize] as usize;
-            ch.u[s * c..(s + 1) * c].copy_from_slice(bg_before);
+    // Sites with their first input become tracked, starting from the
+    // shared trajectory.
+    let mut newly: Vec<u32> = ch
+        .dirty
+        .iter()
+        .copied()
+        .filter(|&l| ch.slot_of[l as usize] == NO_SLOT)
+        .collect();
+    if !newly.is_empty() {
+        newly.sort_unstable();
+        ch.u.reserve_exact(newly.len() * c);
+        for &l in &newly {
+            ch.slot_of[l as usize] = (ch.u.len() / c) as u32;
+            ch.u.extend_from_slice(bg_before);
         }
-        ch.tracked = merge_sorted(&ch.tracked, &ch.newly);
-        ch.newly.clear();
+        ch.tracked = merge_sorted(&ch.tracked, &newly);
     }
     let mut part = Part::with_sites(ch.site0, ch.sites);
     part.ptr.push(0);
@@ -118,12 +126,19 @@ pub fn fire_lif(
             part.ptr.push(part.chans.len() as u32);
         }
     };
+    let zeros = vec![0.0f32; c];
     for &l in &ch.tracked {
         let l = l as usize;
         emit_idle(&mut part, next, l);
         let s = ch.slot_of[l] as usize;
         let u = &mut ch.u[s * c..(s + 1) * c];
-        let a = &mut ch.acc[s * c..(s + 1) * c];
+        let r = ch.in_slot[l];
+        // A site without input this step adds `0.0 + bias`, as the dense engine.
+        let a = if r == NO_SLOT {
+            &zeros[..]
+        } else {
+            &scratch.acc[r as usize * c..(r as usize + 1) * c]
+        };
         match x.scale {
             None => {
                 for k in 0..c {
@@ -140,9 +155,6 @@ pub fn fire_lif(
                 }
             }
         }
-        if ch.stamp[s] == cur {
-            a.fill(0.0);
-        }
         part.ptr.push(part.chans.len() as u32);
         next = l + 1;
     }
@@ -151,28 +163,31 @@ pub fn fire_lif(
         tracked: ch.tracked.len(),
         with_input: ch.dirty.len(),
     };
-    ch.dirty.clear();
+    ch.clear_input(scratch);
     (part, report)
 }
 
 /// Adds one step's output of a readout chunk to its running sum.
-pub fn integrate_readout(ch: &mut Chunk, cur: u32, bias: &[f32]) -> ChunkReport {
+pub fn integrate_readout(ch: &mut Chunk, scratch: &mut Scratch, bias: &[f32]) -> ChunkReport {
     let c = ch.c;
-    for s in 0..ch.sites {
-        let a = &mut ch.acc[s * c..(s + 1) * c];
-        let out = &mut ch.sum[s * c..(s + 1) * c];
+    let zeros = vec![0.0f32; c];
+    for l in 0..ch.sites {
+        let r = ch.in_slot[l];
+        let a = if r == NO_SLOT {
+            &zeros[..]
+        } else {
+            &scratch.acc[r as usize * c..(r as usize + 1) * c]
+        };
+        let out = &mut ch.sum[l * c..(l + 1) * c];
         for k in 0..c {
             out[k] += a[k] + bias[k];
-        }
-        if ch.stamp[s] == cur {
-            a.fill(0.0);
         }
     }
     let report = ChunkReport {
         tracked: ch.sites,
         with_input: ch.dirty.len(),
     };
-    ch.dirty.clear();
+    ch.clear_input(scratch);
     report
 }
 
@@ -223,14 +238,13 @@ mod tests {
         let mut st =
             super::super::state::PopState::new(1, &test_pop(p, Grid::new(1, 1, 4), 2)).unwrap();
         let ch = st.chunks[0].get_mut().unwrap();
-        let s = ch.slot(2);
-        ch.acc[s * 2] = 1.0; // site 2, channel 0: fires
-        ch.stamp[s] = 1;
-        ch.dirty.push(2);
+        let mut sc = Scratch::default();
+        let r = ch.input_row(2, &mut sc);
+        sc.acc[r * 2] = 1.0; // site 2, channel 0: fires
         let bias = [0.0, 0.0];
         let (part, rep) = fire_lif(
             ch,
-            1,
+            &mut sc,
             Current {
                 bias: &bias,
                 scale: None,
@@ -241,7 +255,8 @@ mod tests {
         assert_eq!((rep.tracked, rep.with_input), (1, 1));
         assert_eq!(part.ptr, [0, 1, 2, 3, 4]);
         assert_eq!(part.chans, [1, 1, 0, 1]);
-        assert_eq!(ch.acc[s * 2], 0.0, "accumulators are cleared after the update");
+        assert!(sc.acc.is_empty(), "the step's accumulators are released");
+        assert_eq!(ch.tracked, [2]);
     }
 
     fn test_pop(p: LifParams, grid: crate::ops::Grid, c: usize) -> crate::graph::Population {
