@@ -5,14 +5,20 @@
 //!   density: about 10k occupied voxels; seeded calibrated weights), all cores.
 //! * `event/tiny/*` and `dense/tiny/T1`: the tiny model, event vs dense.
 //!
+//! Each bench's throughput is its synaptic events (ACs, counted by one run
+//! before timing), so criterion prints synaptic events per second; the
+//! share of the compute limit (ACs / (threads x 32 adds per cycle x clock))
+//! is printed beside it.
+//!
 //! Run: `cargo bench --bench engine` (medians are in target/criterion).
 
 use std::time::Duration;
 
-use criterion::{criterion_group, criterion_main, Criterion};
+use criterion::{criterion_group, criterion_main, Criterion, Throughput};
 use spikingrtnh::data::synth::{generate_frame, SynthConfig};
 use spikingrtnh::engine::{self, EngineKind, RunOptions};
 use spikingrtnh::input;
+use spikingrtnh::ledger::OpKind;
 use spikingrtnh::model::{init, topology::Topology};
 use spikingrtnh::pipeline::Plan;
 
@@ -28,6 +34,34 @@ fn plan(text: &str, name: &str, density: f64) -> (Plan, spikingrtnh::data::point
     let mut map = init::random_tensors(&topo, 7);
     init::calibrate(&topo, &mut map, &calib, 2).expect("calibration");
     (Plan::from_tensors(topo, &map).expect("plan"), points)
+}
+
+/// Clock of the first core in Hz (Linux), for the compute limit.
+fn clock_hz() -> Option<f64> {
+    let info = std::fs::read_to_string("/proc/cpuinfo").ok()?;
+    let line = info.lines().find(|l| l.starts_with("cpu MHz"))?;
+    line.split(':')
+        .nth(1)?
+        .trim()
+        .parse::<f64>()
+        .ok()
+        .map(|m| m * 1e6)
+}
+
+/// Counts the ACs of one run, sets them as the group's throughput and
+/// prints the compute limit they imply.
+fn events(
+    g: &mut criterion::BenchmarkGroup<'_, criterion::measurement::WallTime>,
+    name: &str,
+    run: impl Fn() -> engine::RunResult,
+    threads: usize,
+) {
+    let ac = run().ledger.total().get(OpKind::SynapticAc);
+    g.throughput(Throughput::Elements(ac.max(1)));
+    if let Some(hz) = clock_hz() {
+        let limit = ac as f64 / (threads as f64 * 32.0 * hz);
+        eprintln!("{name}: {ac} synaptic ACs; compute limit {limit:.4} s on {threads} threads (share = limit / time)");
+    }
 }
 
 fn bench(c: &mut Criterion) {
@@ -46,15 +80,15 @@ fn bench(c: &mut Criterion) {
     for (label, steps, ratio) in [("T1", 1, None), ("T3-bti0.8", 3, Some(0.8))] {
         let inputs = input::step_inputs(&tiny.topology.geometry, &tiny_pts, steps, ratio, "bench")
             .expect("inputs");
-        g.bench_function(format!("event/{label}"), |b| {
-            b.iter(|| engine::run(&tiny.graph, &inputs, EngineKind::Event, opts).expect("run"))
-        });
+        let run = || engine::run(&tiny.graph, &inputs, EngineKind::Event, opts).expect("run");
+        events(&mut g, &format!("tiny/event/{label}"), run, threads);
+        g.bench_function(format!("event/{label}"), |b| b.iter(run));
     }
     let inputs =
         input::step_inputs(&tiny.topology.geometry, &tiny_pts, 1, None, "bench").expect("inputs");
-    g.bench_function("dense/T1", |b| {
-        b.iter(|| engine::run(&tiny.graph, &inputs, EngineKind::Dense, opts).expect("run"))
-    });
+    let run = || engine::run(&tiny.graph, &inputs, EngineKind::Dense, opts).expect("run");
+    events(&mut g, "tiny/dense/T1", run, threads);
+    g.bench_function("dense/T1", |b| b.iter(run));
     g.finish();
 
     let (wide, wide_pts) = plan(
@@ -66,12 +100,16 @@ fn bench(c: &mut Criterion) {
     g.sample_size(10)
         .measurement_time(Duration::from_secs(30))
         .warm_up_time(Duration::from_secs(1));
-    for (label, steps, ratio) in [("T1", 1, None), ("T3-bti0.8", 3, Some(0.8))] {
+    for (label, steps, ratio) in [
+        ("T1", 1, None),
+        ("T3-bti0.8", 3, Some(0.8)),
+        ("T3-bti0.9", 3, Some(0.9)),
+    ] {
         let inputs = input::step_inputs(&wide.topology.geometry, &wide_pts, steps, ratio, "bench")
             .expect("inputs");
-        g.bench_function(format!("event/{label}"), |b| {
-            b.iter(|| engine::run(&wide.graph, &inputs, EngineKind::Event, opts).expect("run"))
-        });
+        let run = || engine::run(&wide.graph, &inputs, EngineKind::Event, opts).expect("run");
+        events(&mut g, &format!("wide/event/{label}"), run, threads);
+        g.bench_function(format!("event/{label}"), |b| b.iter(run));
     }
     g.finish();
 }

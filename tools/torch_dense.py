@@ -166,6 +166,7 @@ def main():
     ap.add_argument("--threads", type=int, default=os.cpu_count())
     ap.add_argument("--repeat", type=int, default=1)
     ap.add_argument("--out")
+    ap.add_argument("--compare", help="a `spikingrtnh run --report` JSON of the same frame: compare spikes per layer and step")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     with open(a.model, "rb") as f:
@@ -195,6 +196,14 @@ def main():
     for r in runs:
         print(f"torch dense forward: {r['wall_s']:.3f} s wall, {r['cpu_s']:.3f} s CPU ({a.threads} threads)")
     print(f"voxels per step {report['voxels_per_step']}, spikes {total}, peak RSS {rss_mb:.0f} MB")
+    if a.compare:
+        with open(a.compare) as f:
+            sim = {l["name"]: [s["spikes_out"] for s in l["per_step"]] for l in json.load(f)["layers"]}
+        same = [n for n, v in spikes.items() if v and sim.get(n) == v]
+        differ = [n for n, v in spikes.items() if v and sim.get(n) != v]
+        report["compare"] = {"same": same, "differ": differ}
+        print(f"spikes per layer and step equal to the simulator's in {len(same)} of {len(same) + len(differ)} layers"
+              + (f"; differ: {', '.join(differ)}" if differ else ""))
     if a.out:
         with open(a.out, "w") as f:
             json.dump(report, f, indent=1)

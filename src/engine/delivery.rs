@@ -57,6 +57,9 @@ pub fn src_site_ranges(p: &Projection, r0: usize, r1: usize) -> Vec<(usize, usiz
         .collect()
 }
 
+/// One spiking site of a presynaptic row: (x, channels, values).
+type RowSite<'a> = (usize, &'a [u32], Option<&'a [f32]>);
+
 /// Delivers `batch` through `p` into chunk `ch` (its accumulators in
 /// `scratch`); returns the synaptic ops done.
 ///
@@ -82,8 +85,8 @@ pub fn deliver(
     let [sz, sy, sx] = p.kernel.size;
     let (gy, gx) = (p.src_grid.y, p.src_grid.x);
     let mut ops = 0u64;
-    // The spiking sites of one presynaptic row: (x, channels, values).
-    let mut tile: Vec<(usize, &[u32], Option<&[f32]>)> = Vec::new();
+    // The spiking sites of one presynaptic row.
+    let mut tile: Vec<RowSite<'_>> = Vec::new();
     for (lo, hi) in src_site_ranges(p, ch.r0, ch.r1) {
         let mut row_start = lo - lo % gx;
         while row_start < hi {

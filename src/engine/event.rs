@@ -8,7 +8,7 @@
 //! scheduler order, pulled into the chunk's accumulators) and *neuron
 //! update* (`update`: integrate, fire, reset). A persistent `pool` runs both.
 //!
-//! `Stepper` exposes that loop one population at a time: `next` delivers the
+//! `Stepper` exposes that loop one population at a time: `next_population` delivers the
 //! next population's input, `input_stats` reads it, `fire` updates the
 //! population (optionally rescaling its summed input, which the BatchNorm
 //! calibration of `model::init` does). `run` drives it without pausing; the
@@ -35,7 +35,7 @@ use super::{head_output, ChannelStats, RunOptions, RunResult, SpikeRecord};
 /// Runs one frame event by event.
 pub fn run(graph: &SynapticGraph, inputs: &[VoxelFrame], opts: RunOptions) -> Result<RunResult> {
     let ((), res) = with_stepper(graph, inputs, opts, |s| {
-        while s.next().is_some() {
+        while s.next_population().is_some() {
             s.fire(None);
         }
     })?;
@@ -74,7 +74,7 @@ pub struct Stepper<'a, 's> {
     backgrounds: Vec<Vec<f32>>,
     ledger: Ledger,
     record: Option<SpikeRecord>,
-    /// Current step, and the population `next` handles (0: the input).
+    /// Current step, and the population `next_population` handles (0: the input).
     t: usize,
     p: usize,
     /// Population delivered and waiting for `fire`.
@@ -118,7 +118,7 @@ impl<'a, 's> Stepper<'a, 's> {
     /// Delivers the input of the next population to update and returns it,
     /// or `None` after the last step. A population left pending is fired
     /// first, unchanged.
-    pub fn next(&mut self) -> Option<usize> {
+    pub fn next_population(&mut self) -> Option<usize> {
         if self.pending.is_some() {
             self.fire(None);
         }
@@ -289,8 +289,13 @@ impl<'a, 's> Stepper<'a, 's> {
                     events,
                 };
                 let counts = &mut self.ledger.layers[p].per_step[t];
-                *counts +=
-                    update::lif_counts(&params, pop.channels, pop.grid.sites(), tracked, with_input);
+                *counts += update::lif_counts(
+                    &params,
+                    pop.channels,
+                    pop.grid.sites(),
+                    tracked,
+                    with_input,
+                );
                 counts.add(OpKind::SpikesOut, events);
                 if let Some(rec) = self.record.as_mut() {
                     rec.per_pop[p][t] = batch.packed();

@@ -388,7 +388,10 @@ mod tests {
 
     #[test]
     fn merge_keeps_order_and_duplicates() {
-        assert_eq!(merge_sorted(&[1, 4, 9], &[0, 4, 5, 10]), [0, 1, 4, 4, 5, 9, 10]);
+        assert_eq!(
+            merge_sorted(&[1, 4, 9], &[0, 4, 5, 10]),
+            [0, 1, 4, 4, 5, 9, 10]
+        );
         assert_eq!(merge_sorted(&[], &[2, 3]), [2, 3]);
         assert_eq!(merge_sorted(&[7], &[]), [7]);
     }

@@ -37,7 +37,8 @@ pub fn lif_counts(
     tracked: usize,
     with_input: usize,
 ) -> OpCounts {
-    let (c, sites, tracked, with_input) = (c as u64, sites as u64, tracked as u64, with_input as u64);
+    let (c, sites, tracked, with_input) =
+        (c as u64, sites as u64, tracked as u64, with_input as u64);
     let mut k = OpCounts::default();
     k.add(OpKind::UpdatesWithInput, with_input * c);
     k.add(OpKind::UpdatesWithoutInput, (tracked - with_input) * c);
@@ -110,7 +111,12 @@ pub fn fire_lif(
         .collect();
     if !newly.is_empty() {
         newly.sort_unstable();
-        ch.u.reserve_exact(newly.len() * c);
+        // Grow by at least a quarter: few reallocations (each copies every
+        // membrane), at most 25% unused capacity.
+        let need = newly.len() * c;
+        if ch.u.capacity() - ch.u.len() < need {
+            ch.u.reserve_exact(need.max(ch.u.len() / 4));
+        }
         for &l in &newly {
             ch.slot_of[l as usize] = (ch.u.len() / c) as u32;
             ch.u.extend_from_slice(bg_before);

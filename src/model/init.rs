@@ -109,7 +109,7 @@ pub fn calibrate(
     };
     let (found, _) = engine::event::with_stepper(&graph, std::slice::from_ref(frame), opts, |s| {
         let mut found: Vec<(usize, Vec<f32>)> = Vec::new();
-        while let Some(p) = s.next() {
+        while let Some(p) = s.next_population() {
             let name = &graph.pops[p].name;
             let has_bn = snn
                 .nodes

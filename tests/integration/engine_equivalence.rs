@@ -395,7 +395,15 @@ fn check_event_vs_dense(ev: &RunResult, de: &RunResult) -> Result<(), TestCaseEr
                 table.joules(&ev.ledger.step_total(t)),
                 table.joules(&de.ledger.step_total(t)),
             );
-            prop_assert_eq!(je.to_bits(), jd.to_bits(), "{} step {}: {} J vs {} J", name, t + 1, je, jd);
+            prop_assert_eq!(
+                je.to_bits(),
+                jd.to_bits(),
+                "{} step {}: {} J vs {} J",
+                name,
+                t + 1,
+                je,
+                jd
+            );
         }
     }
     Ok(())
