@@ -530,19 +530,20 @@ fn hand_computed_three_steps_both_resets() {
                         "{at} {name}"
                     );
                 }
-                if kind == EngineKind::Event {
-                    // Site 2 of layer a is never stimulated: idle, on the shared trajectory.
-                    assert_eq!(la.get(OpKind::IdleNeurons), 2, "{at} t{}", t + 1);
-                    let tracked_idle = if t == 2 { 4 } else { 0 };
-                    assert_eq!(
-                        la.get(OpKind::UpdatesWithoutInput),
-                        tracked_idle,
-                        "{at} t{}",
-                        t + 1
-                    );
-                } else {
-                    assert_eq!(la.neuron_updates(), 6);
-                }
+                // Both engines, one rule: site 2 of layer a is never
+                // stimulated, so idle on the shared trajectory; sites 0 and 1
+                // are tracked from step 1, without input at step 3.
+                assert_eq!(la.get(OpKind::IdleNeurons), 2, "{at} t{}", t + 1);
+                let tracked_idle = if t == 2 { 4 } else { 0 };
+                assert_eq!(
+                    la.get(OpKind::UpdatesWithoutInput),
+                    tracked_idle,
+                    "{at} t{}",
+                    t + 1
+                );
+                // 2 tracked sites x 2 channels, + 2 for the shared trajectory.
+                assert_eq!(la.get(OpKind::BiasAdds), 6, "{at} t{}", t + 1);
+                assert_eq!(la.neuron_updates() + la.get(OpKind::IdleNeurons), 6);
             }
             // Head: the mean over 3 steps of each step's readout.
             let mut fired = [0u32; 3];
