@@ -42,8 +42,8 @@ run() {
         awk -v l="$label" -v i="$i" -v w="$wall" -v u="$user" -v s="$sys" -v r="$rss" -v ac="$ac" \
             -v th="$threads" -v mhz="$mhz" -v load="$(cut -d' ' -f1 /proc/loadavg)" 'BEGIN {
             limit = ac / (th * 32 * mhz * 1e6);
-            printf "%s run %d: engine %.3f s wall, process %.2f s CPU (user+sys), peak %.0f MB, synaptic AC %d, %.1f G events/s, %.1f%% of the compute limit (%.3f s), load %s\n",
-                l, i, w, u + s, r / 1024, ac, ac / w / 1e9, 100 * limit / w, limit, load }'
+            printf "%s run %d: engine %.3f s wall, process %.2f s CPU (user+sys), peak %.0f MB, synaptic AC %.0f, %.1f G events/s of wall (%.1f G per CPU-second), %.1f%% of the compute limit (%.3f s), load %s\n",
+                l, i, w, u + s, r / 1024, ac, ac / w / 1e9, ac / (u + s) / 1e9, 100 * limit / w, limit, load }'
     done
 }
 torch() {

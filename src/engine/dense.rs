@@ -195,7 +195,8 @@ fn gather(
 ) -> (u64, u64) {
     let sites = p.dst_grid.sites();
     let c = p.c_out;
-    let nchunks = threads.min(sites).max(1);
+    // More chunks than this would only add threads.
+    let nchunks = threads.min(sites).min(super::state::MAX_CHUNKS).max(1);
     let mut parts = Vec::with_capacity(nchunks);
     {
         let mut a: &mut [f32] = acc;

@@ -408,20 +408,22 @@ pub fn describe(g: &SynapticGraph, t: &crate::model::topology::Topology) -> Stri
         );
     }
     let _ = writeln!(s, "{:<28} {:<16} {:>9} {:>15}", "total", "", "", syn);
-    let state: usize = g
-        .pops
-        .iter()
-        .map(|p| match p.kind {
-            PopKind::Input => 0,
-            // Accumulator + membrane (or running sum) per neuron, a stamp and a flag per site.
-            _ => p.neurons() * 8 + p.grid.sites() * 5,
-        })
-        .sum();
+    // Event-engine state if every site were tracked and had input in one
+    // step: a membrane per neuron, a step accumulator per neuron of the
+    // largest population, 8 bytes per site. A frame holds the part its
+    // spikes reach.
+    let (mut state, mut acc) = (0usize, 0usize);
+    for p in &g.pops {
+        if p.kind != PopKind::Input {
+            state += p.neurons() * 4 + p.grid.sites() * 8;
+            acc = acc.max(p.neurons() * 4);
+        }
+    }
     let _ = writeln!(
         s,
-        "\nmemory: weights and tables {:.1} MiB; event-engine state {:.1} MiB",
+        "\nmemory: weights and tables {:.1} MiB; event-engine state at most {:.1} MiB (every site tracked)",
         g.bytes() as f64 / 1048576.0,
-        state as f64 / 1048576.0
+        (state + acc) as f64 / 1048576.0
     );
     s
 }
