@@ -196,7 +196,7 @@ fn gather(
     let sites = p.dst_grid.sites();
     let c = p.c_out;
     // More chunks than this would only add threads.
-    let nchunks = threads.min(sites).min(super::state::MAX_CHUNKS).max(1);
+    let nchunks = threads.min(sites).clamp(1, super::state::MAX_CHUNKS);
     let mut parts = Vec::with_capacity(nchunks);
     {
         let mut a: &mut [f32] = acc;
