@@ -163,6 +163,30 @@ mod tests {
     }
 
     #[test]
+    fn two_threads_work_on_one_phase_at_once() {
+        use std::sync::atomic::AtomicUsize;
+        use std::time::{Duration, Instant};
+        // Each task waits until both are running: this can only succeed if
+        // the caller and the worker run tasks concurrently.
+        let running = AtomicUsize::new(0);
+        let met = with_pool(2, |pool| {
+            let running = &running;
+            pool.map(2, move |_| {
+                running.fetch_add(1, Ordering::SeqCst);
+                let start = Instant::now();
+                while running.load(Ordering::SeqCst) < 2 {
+                    if start.elapsed() > Duration::from_secs(20) {
+                        return false;
+                    }
+                    std::thread::yield_now();
+                }
+                true
+            })
+        });
+        assert_eq!(met, [true, true]);
+    }
+
+    #[test]
     fn a_panicking_task_reaches_the_caller() {
         let r = std::panic::catch_unwind(|| {
             with_pool(2, |pool| {
