@@ -433,7 +433,7 @@ pub fn run_study(
                 if let Err(e) = r {
                     failed.store(true, Ordering::Relaxed);
                     let mut g = first_err.lock().unwrap_or_else(|p| p.into_inner());
-                    if g.as_ref().map_or(true, |(j, _)| i < *j) {
+                    if g.as_ref().is_none_or(|(j, _)| i < *j) {
                         *g = Some((i, e));
                     }
                 }
