@@ -59,7 +59,7 @@ pub fn run(graph: &SynapticGraph, inputs: &[VoxelFrame], opts: RunOptions) -> Re
     let threads = opts.threads.max(1);
     // Outputs of the last `max_delay + 1` steps: `outs[t][p]`, and which
     // input sites hold a voxel.
-    let keep = graph.max_delay() + 1;
+    let keep = graph.max_delay().saturating_add(1);
     let mut outs: Vec<Vec<Vec<f32>>> = Vec::with_capacity(steps);
     let mut occupied: Vec<Vec<bool>> = Vec::with_capacity(steps);
     for (t, inp) in inputs.iter().enumerate() {

@@ -158,7 +158,7 @@ impl<'a, 's> Stepper<'a, 's> {
         let steps = self.inputs.len();
         for &j in &self.graph.pops[src].outgoing {
             let proj = &self.graph.projs[j];
-            let arrival = self.t + proj.delay;
+            let arrival = self.t.saturating_add(proj.delay);
             if arrival >= steps {
                 continue;
             }
