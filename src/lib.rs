@@ -31,6 +31,7 @@
 
 pub mod boxes;
 pub mod data;
+pub mod deploy;
 pub mod detect;
 pub mod engine;
 pub mod error;

@@ -1,0 +1,480 @@
+//! Partition and placement: every mapped population is cut into core-sized
+//! blocks under every per-core limit, and the blocks are placed on tiles and
+//! chips.
+//!
+//! Contract. A block is a run of consecutive sites (raster order) times a
+//! group of consecutive channels; all blocks of a population have the same
+//! shape (the last ones may be smaller). Per block:
+//!
+//! * neurons: `sites x channels <= core.neurons`;
+//! * input axons: per incoming projection, the distinct presynaptic sites
+//!   that reach the block, times `c_in` (one axon per presynaptic neuron), or
+//!   times 1 with weight sharing (one population axon per presynaptic site);
+//! * synapse memory: without sharing, each presynaptic neuron's targets in the
+//!   block form lists of at most `synapses_per_block` synapses, each list
+//!   costing `n x (weight + delay + tag + index bits) + header` bits rounded
+//!   up to whole words; with sharing, the kernel is stored once per
+//!   compartment window: `windows x kernel volume x c_in` lists of the
+//!   block's channels. Index bits are `ceil(log2(neurons per core))`, clamped;
+//! * output axons: per neuron and outgoing projection, one axon per distinct
+//!   destination core (or, with sharing, `population_axon_slots` per
+//!   presynaptic site and destination core); spikes to the host count as one
+//!   destination.
+//!
+//! Every in-range synapse is counted, zero weights included (the hardware
+//! stores a dense kernel). The block shape is the one with the fewest blocks:
+//! for 1, 2, 4, ... channel groups, the largest site count that fits (binary
+//! search on a sample of blocks, then every block checked). Blocks are placed
+//! in layer order on consecutive cores: tile `i` of a chip at `x = i /
+//! tiles_y, y = i % tiles_y`, chips filled one after another, so a layer's
+//! successor sits next to it along the mesh. A layer whose single neuron
+//! does not fit, or a network needing more chips than the board has, is an
+//! error naming the layer or the count.
+
+use serde::Serialize;
+
+use super::hw::{CoreLimits, Hardware};
+use crate::error::{Error, Result};
+use crate::graph::{Projection, SynapticGraph};
+
+/// Where a core sits: chip, tile within the chip, core within the tile.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize)]
+pub struct CoreAddr {
+    pub chip: u32,
+    pub tile: u32,
+    pub core: u32,
+}
+
+impl std::fmt::Display for CoreAddr {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "chip{}.tile{}.core{}", self.chip, self.tile, self.core)
+    }
+}
+
+/// Per-core limits (used and allowed).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
+pub struct Usage {
+    pub neurons: u64,
+    pub input_axons: u64,
+    pub output_axons: u64,
+    pub synapse_bits: u64,
+}
+
+pub const LIMITS: [&str; 4] = ["neurons", "input_axons", "output_axons", "synapse_memory_bits"];
+
+impl Usage {
+    fn get(&self, i: usize) -> u64 {
+        [self.neurons, self.input_axons, self.output_axons, self.synapse_bits][i]
+    }
+    fn max(&self, o: &Usage) -> Usage {
+        Usage {
+            neurons: self.neurons.max(o.neurons),
+            input_axons: self.input_axons.max(o.input_axons),
+            output_axons: self.output_axons.max(o.output_axons),
+            synapse_bits: self.synapse_bits.max(o.synapse_bits),
+        }
+    }
+    fn caps(c: &CoreLimits) -> Usage {
+        Usage {
+            neurons: c.neurons as u64,
+            input_axons: c.input_axons as u64,
+            output_axons: c.output_axons as u64,
+            synapse_bits: c.synapse_memory_bits,
+        }
+    }
+    /// The first limit exceeded, with the used and allowed values.
+    fn exceeds(&self, caps: &Usage) -> Option<(usize, u64, u64)> {
+        (0..4).find(|&i| self.get(i) > caps.get(i)).map(|i| (i, self.get(i), caps.get(i)))
+    }
+}
+
+/// The block shape and cores of one population.
+#[derive(Debug, Clone, Serialize)]
+pub struct PopMap {
+    pub sites_per_block: usize,
+    pub channels_per_block: usize,
+    pub channel_groups: usize,
+    pub site_blocks: usize,
+    /// Index of the population's first block in `Mapping::block_core`.
+    pub first_block: usize,
+}
+
+impl PopMap {
+    pub fn blocks(&self) -> usize {
+        self.site_blocks * self.channel_groups
+    }
+    /// Block of neuron (site, channel), relative to the population.
+    #[inline(always)]
+    pub fn block_of(&self, site: usize, ch: usize) -> usize {
+        (site / self.sites_per_block) * self.channel_groups + ch / self.channels_per_block
+    }
+}
+
+/// Per-layer mapping report.
+#[derive(Debug, Clone, Serialize)]
+pub struct LayerMap {
+    pub layer: String,
+    pub cores: usize,
+    pub sites_per_block: usize,
+    pub channels_per_block: usize,
+    /// The limit closest to its cap on the fullest core.
+    pub binding_limit: &'static str,
+    /// Per limit (`LIMITS` order): largest use on one core / cap.
+    pub max_utilisation: [f64; 4],
+    /// Per limit: mean use over the layer's cores / cap.
+    pub mean_utilisation: [f64; 4],
+}
+
+/// Where every block sits.
+#[derive(Debug, Clone, Serialize)]
+pub struct Mapping {
+    pub pops: Vec<Option<PopMap>>,
+    /// Physical core of every block.
+    pub block_core: Vec<usize>,
+    /// Physical cores in use, sorted by address.
+    pub cores: Vec<CoreAddr>,
+    pub chips: usize,
+    /// Tiles in use (for the barrier).
+    pub tiles: usize,
+    pub layers: Vec<LayerMap>,
+    pub sharing: bool,
+}
+
+impl Mapping {
+    /// Physical core of neuron (site, channel) of population `p`.
+    #[inline(always)]
+    pub fn core_of(&self, p: usize, site: usize, ch: usize) -> usize {
+        let m = self.pops[p].as_ref().expect("mapped population");
+        self.block_core[m.first_block + m.block_of(site, ch)]
+    }
+
+    fn finish(pops: Vec<Option<PopMap>>, addrs: Vec<CoreAddr>, layers: Vec<LayerMap>, sharing: bool) -> Mapping {
+        let mut cores = addrs.clone();
+        cores.sort();
+        cores.dedup();
+        let block_core = addrs
+            .iter()
+            .map(|a| cores.binary_search(a).expect("present"))
+            .collect();
+        let mut tiles: Vec<(u32, u32)> = cores.iter().map(|a| (a.chip, a.tile)).collect();
+        tiles.dedup();
+        let chips = cores.iter().map(|a| a.chip).max().map_or(0, |c| c as usize + 1);
+        Mapping {
+            pops,
+            block_core,
+            cores,
+            chips,
+            tiles: tiles.len(),
+            layers,
+            sharing,
+        }
+    }
+
+    /// A hand-made mapping: each listed population is one block on the given
+    /// core (several populations may share a core). Limits are checked.
+    pub fn manual(g: &SynapticGraph, hw: &Hardware, placed: &[(usize, CoreAddr)], sharing: bool) -> Result<Mapping> {
+        let mut pops = vec![None; g.pops.len()];
+        let mut addrs = Vec::new();
+        let mut per_core: std::collections::BTreeMap<CoreAddr, Usage> = Default::default();
+        let mut layers = Vec::new();
+        for (i, &(p, a)) in placed.iter().enumerate() {
+            let pop = &g.pops[p];
+            let m = PopMap {
+                sites_per_block: pop.grid.sites(),
+                channels_per_block: pop.channels,
+                channel_groups: 1,
+                site_blocks: 1,
+                first_block: i,
+            };
+            if a.chip as usize >= hw.mesh.chips()
+                || a.tile as usize >= hw.mesh.tiles_per_chip()
+                || a.core as usize >= hw.mesh.cores_per_tile
+            {
+                return Err(Error::Config(format!("layer `{}`: core {a} is not on the board", pop.name)));
+            }
+            pops[p] = Some(m);
+            addrs.push(a);
+        }
+        let mut mapped = vec![false; g.pops.len()];
+        for &(p, _) in placed {
+            mapped[p] = true;
+        }
+        for &(p, a) in placed {
+            let u = block_usage(g, hw, &pops, &mapped, p, 0, sharing);
+            let e = per_core.entry(a).or_default();
+            e.neurons += u.neurons;
+            e.input_axons += u.input_axons;
+            e.output_axons += u.output_axons;
+            e.synapse_bits += u.synapse_bits;
+        }
+        let caps = Usage::caps(&hw.core);
+        for (a, u) in &per_core {
+            if let Some((i, used, cap)) = u.exceeds(&caps) {
+                return Err(Error::Config(format!(
+                    "core {a}: {} {used} exceed the limit {cap} by {}",
+                    LIMITS[i],
+                    used - cap
+                )));
+            }
+        }
+        for &(p, a) in placed {
+            let u = per_core[&a];
+            layers.push(layer_report(&g.pops[p].name, 1, pops[p].as_ref().expect("set"), &[u], &caps));
+        }
+        Ok(Mapping::finish(pops, addrs, layers, sharing))
+    }
+
+    /// Partitions and places the populations with `mapped[p]`.
+    pub fn auto(g: &SynapticGraph, hw: &Hardware, mapped: &[bool], sharing: bool) -> Result<Mapping> {
+        let mut pops: Vec<Option<PopMap>> = vec![None; g.pops.len()];
+        let caps = Usage::caps(&hw.core);
+        let mut reports: Vec<Option<LayerMap>> = vec![None; g.pops.len()];
+        // Destinations first: a block's output axons depend on its targets' blocks.
+        for p in (0..g.pops.len()).rev().filter(|&p| mapped[p]) {
+            let pop = &g.pops[p];
+            let nmax = hw.core.neurons;
+            let mut best: Option<PopMap> = None;
+            let mut failure: Option<(usize, u64, u64)> = None;
+            let mut groups = 1;
+            loop {
+                let cpb = pop.channels.div_ceil(groups);
+                let groups_eff = pop.channels.div_ceil(cpb);
+                if cpb <= nmax {
+                    let shape = |spb: usize| PopMap {
+                        sites_per_block: spb,
+                        channels_per_block: cpb,
+                        channel_groups: groups_eff,
+                        site_blocks: pop.grid.sites().div_ceil(spb),
+                        first_block: 0,
+                    };
+                    let fits = |spb: usize, sample: bool| -> std::result::Result<Usage, (usize, u64, u64)> {
+                        let mut trial = pops.clone();
+                        trial[p] = Some(shape(spb));
+                        let m = trial[p].as_ref().expect("set");
+                        let nb = m.blocks();
+                        let step = if sample { (nb / 48).max(1) } else { 1 };
+                        let mut worst = Usage::default();
+                        let mut b = 0;
+                        while b < nb {
+                            let u = block_usage(g, hw, &trial, mapped, p, b, sharing);
+                            if let Some(x) = u.exceeds(&caps) {
+                                return Err(x);
+                            }
+                            worst = worst.max(&u);
+                            b = if b + step >= nb && b != nb - 1 { nb - 1 } else { b + step };
+                        }
+                        Ok(worst)
+                    };
+                    let hi = (nmax / cpb).max(1).min(pop.grid.sites());
+                    match fits(1, true) {
+                        Err(x) => failure = Some(x),
+                        Ok(_) => {
+                            let (mut lo, mut hi) = (1, hi);
+                            while lo < hi {
+                                let mid = (lo + hi).div_ceil(2);
+                                if fits(mid, true).is_ok() {
+                                    lo = mid;
+                                } else {
+                                    hi = mid - 1;
+                                }
+                            }
+                            let mut spb = lo;
+                            while spb > 1 && fits(spb, false).is_err() {
+                                spb -= 1;
+                            }
+                            match fits(spb, false) {
+                                Ok(_) => {
+                                    let cand = shape(spb);
+                                    if best.as_ref().is_none_or(|b| cand.blocks() < b.blocks()) {
+                                        best = Some(cand);
+                                    }
+                                }
+                                Err(x) => failure = Some(x),
+                            }
+                        }
+                    }
+                }
+                if groups >= pop.channels {
+                    break;
+                }
+                groups = (groups * 2).min(pop.channels);
+            }
+            let Some(m) = best else {
+                let (i, used, cap) = failure.unwrap_or((0, nmax as u64 + 1, nmax as u64));
+                return Err(Error::Config(format!(
+                    "layer `{}` cannot be mapped: its smallest block (one site, one channel) needs {used} {} \
+                     per core, the hardware has {cap} (over by {})",
+                    pop.name,
+                    LIMITS[i],
+                    used - cap
+                )));
+            };
+            pops[p] = Some(m);
+        }
+        // Place in layer order.
+        let mut addrs = Vec::new();
+        let cpc = hw.mesh.cores_per_chip();
+        for (p, m) in pops.iter_mut().enumerate() {
+            let Some(m) = m.as_mut() else { continue };
+            m.first_block = addrs.len();
+            for _ in 0..m.blocks() {
+                let i = addrs.len();
+                addrs.push(CoreAddr {
+                    chip: (i / cpc) as u32,
+                    tile: ((i % cpc) / hw.mesh.cores_per_tile) as u32,
+                    core: (i % hw.mesh.cores_per_tile) as u32,
+                });
+            }
+            let _ = p;
+        }
+        let needed = addrs.len().div_ceil(cpc);
+        if needed > hw.mesh.chips() {
+            return Err(Error::Config(format!(
+                "the network needs {} cores = {needed} chips; the board of `{}` has {} chips ({} x {}); \
+                 pass a larger --chips",
+                addrs.len(),
+                hw.name,
+                hw.mesh.chips(),
+                hw.mesh.chips_x,
+                hw.mesh.chips_y
+            )));
+        }
+        for p in 0..g.pops.len() {
+            let Some(m) = pops[p].as_ref() else { continue };
+            let uses: Vec<Usage> = (0..m.blocks()).map(|b| block_usage(g, hw, &pops, mapped, p, b, sharing)).collect();
+            reports[p] = Some(layer_report(&g.pops[p].name, m.blocks(), m, &uses, &caps));
+        }
+        Ok(Mapping::finish(pops, addrs, reports.into_iter().flatten().collect(), sharing))
+    }
+}
+
+/// Bits of one presynaptic neuron's list of `n` synapses.
+fn list_bits(c: &CoreLimits, n: u64, index_bits: u32) -> u64 {
+    let per = c.synapses_per_block as u64;
+    let syn = (c.weight_bits + c.delay_bits + c.tag_bits + index_bits) as u64;
+    let block = |k: u64| (k * syn + c.block_header_bits).div_ceil(c.synapse_word_bits) * c.synapse_word_bits;
+    let (full, rem) = (n / per, n % per);
+    full * block(per) + if rem > 0 { block(rem) } else { 0 }
+}
+
+/// Postsynaptic sites (raster) that presynaptic site `s` reaches.
+fn targets(pr: &Projection, s: usize, out: &mut Vec<usize>) {
+    out.clear();
+    let [z, y, x] = pr.src_grid.coords(s);
+    for &(oz, _) in pr.fwd[0].of(z) {
+        for &(oy, _) in pr.fwd[1].of(y) {
+            for &(ox, _) in pr.fwd[2].of(x) {
+                out.push(pr.dst_grid.site(oz as usize, oy as usize, ox as usize));
+            }
+        }
+    }
+}
+
+/// What block `b` of population `p` uses.
+fn block_usage(
+    g: &SynapticGraph,
+    hw: &Hardware,
+    pops: &[Option<PopMap>],
+    mapped: &[bool],
+    p: usize,
+    b: usize,
+    sharing: bool,
+) -> Usage {
+    let c = &hw.core;
+    let pop = &g.pops[p];
+    let m = pops[p].as_ref().expect("shape set");
+    let (sb, gi) = (b / m.channel_groups, b % m.channel_groups);
+    let s0 = sb * m.sites_per_block;
+    let s1 = (s0 + m.sites_per_block).min(pop.grid.sites());
+    let c0 = gi * m.channels_per_block;
+    let cg = (c0 + m.channels_per_block).min(pop.channels) - c0;
+    let mut u = Usage {
+        neurons: ((s1 - s0) * cg) as u64,
+        ..Usage::default()
+    };
+    let per_core = (m.sites_per_block * m.channels_per_block).max(2);
+    let index_bits = (usize::BITS - (per_core - 1).leading_zeros()).clamp(c.index_bits_min, c.index_bits_max);
+    for &j in &pop.incoming {
+        let pr = &g.projs[j];
+        if !mapped[pr.src] {
+            continue;
+        }
+        let mut reach: hashbrown::HashMap<usize, u64> = hashbrown::HashMap::new();
+        for s in s0..s1 {
+            let [z, y, x] = pr.dst_grid.coords(s);
+            for &(iz, _) in pr.inv[0].of(z) {
+                for &(iy, _) in pr.inv[1].of(y) {
+                    for &(ix, _) in pr.inv[2].of(x) {
+                        *reach
+                            .entry(pr.src_grid.site(iz as usize, iy as usize, ix as usize))
+                            .or_default() += 1;
+                    }
+                }
+            }
+        }
+        if sharing {
+            u.input_axons += reach.len() as u64;
+            let windows = (u.neurons as usize).div_ceil(c.compartment_window) as u64;
+            u.synapse_bits +=
+                windows * (pr.kernel.volume() * pr.c_in) as u64 * list_bits(c, cg as u64, index_bits);
+        } else {
+            u.input_axons += (reach.len() * pr.c_in) as u64;
+            u.synapse_bits += reach
+                .values()
+                .map(|&t| pr.c_in as u64 * list_bits(c, t * cg as u64, index_bits))
+                .sum::<u64>();
+        }
+    }
+    let mut tg = Vec::new();
+    let mut cores = Vec::new();
+    for &j in &pop.outgoing {
+        let pr = &g.projs[j];
+        let dm = if mapped[pr.dst] { pops[pr.dst].as_ref() } else { None };
+        for s in s0..s1 {
+            let nd = match dm {
+                None => 1,
+                Some(dm) => {
+                    targets(pr, s, &mut tg);
+                    cores.clear();
+                    for &t in &tg {
+                        let base = (t / dm.sites_per_block) * dm.channel_groups;
+                        cores.extend(base..base + dm.channel_groups);
+                    }
+                    cores.sort_unstable();
+                    cores.dedup();
+                    cores.len() as u64
+                }
+            };
+            u.output_axons += if sharing {
+                nd * c.population_axon_slots as u64
+            } else {
+                nd * cg as u64
+            };
+        }
+    }
+    u
+}
+
+fn layer_report(name: &str, cores: usize, m: &PopMap, uses: &[Usage], caps: &Usage) -> LayerMap {
+    let mut max_u = [0.0f64; 4];
+    let mut mean_u = [0.0f64; 4];
+    for u in uses {
+        for i in 0..4 {
+            let r = u.get(i) as f64 / caps.get(i) as f64;
+            max_u[i] = max_u[i].max(r);
+            mean_u[i] += r / uses.len() as f64;
+        }
+    }
+    let bind = (0..4)
+        .max_by(|&a, &b| max_u[a].total_cmp(&max_u[b]))
+        .unwrap_or(0);
+    LayerMap {
+        layer: name.to_string(),
+        cores,
+        sites_per_block: m.sites_per_block,
+        channels_per_block: m.channels_per_block,
+        binding_limit: LIMITS[bind],
+        max_utilisation: max_u,
+        mean_utilisation: mean_u,
+    }
+}

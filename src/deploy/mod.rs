@@ -1,0 +1,16 @@
+//! Loihi-style deployment: the compiled network in the hardware's fixed
+//! point, partitioned onto cores, run event by event with per-core counters,
+//! network-on-chip routing, energy and latency. See `docs/deployment.md`.
+//!
+//! Files: `hw` (hardware files), `quant` (float -> fixed point), `lif_fixed`
+//! (Lava's bit-accurate LIF), `mapping` (partition and placement), `noc`
+//! (routing and hops), `sim` (the fixed-point run with its delays),
+//! `timing` (simple and detailed latency), `report`, `sanafe` (export).
+
+pub mod hw;
+pub mod lif_fixed;
+pub mod mapping;
+pub mod quant;
+pub mod noc;
+pub mod sim;
+pub mod timing;

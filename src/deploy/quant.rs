@@ -1,0 +1,319 @@
+//! Quantisation of the BatchNorm-folded float network to the hardware's
+//! fixed point, one on-chip population (layer) at a time.
+//!
+//! Contract. For a population fed by projections with float weights `w`:
+//!
+//! * mantissa scale `2^p`: `m = round(w * 2^p)` (half away from zero), then
+//!   Lava's clip to `[-256, 255]` and low-bit drop (`lif_fixed::truncate_weight`).
+//!   Rule `netx` takes lava-dl netx's choice, `p = floor(log2(min(127 / max,
+//!   128 / |min|))) + 1` (the largest weight lands in the top bit, no
+//!   clipping); `min_error` tries `p` from netx - 2 to netx + 3 and keeps the
+//!   one with the smallest sum of squared errors (it may clip a few large
+//!   weights to resolve the rest); `manual(p)` fixes it.
+//! * weight exponent `e`: a stored synapse adds `m << (6 + e)` to the current
+//!   (`>>` when `6 + e < 0`). Starting from `e = 0`, `e` is the value closest to 0
+//!   that puts the threshold mantissa `vth = 2^(p + e - 1)` in `1 ..
+//!   2^threshold_mantissa_bits - 1` and every bias in its format; the float
+//!   threshold 0.5 then equals `vth << 6` exactly.
+//! * bias: `b * 2^(p + 6 + e)` current units, stored as a signed
+//!   `bias_mantissa_bits` mantissa times `2^x`, `x` the smallest exponent that
+//!   fits (rounded half away from zero).
+//! * decays: `du = 2^decay_bits - 1` (no current memory: SpikingRTNH's LIF
+//!   has one state), `dv = round(2^decay_bits * (1 - decay))`, 3072 for 0.25.
+//!
+//! Errors name the layer: non-finite weights, a threshold or bias that no
+//! exponent in the hardware's range can represent, a soft reset or random
+//! initial potential (Loihi's LIF resets to 0 and starts at 0).
+
+use serde::Serialize;
+
+use super::hw::Hardware;
+use super::lif_fixed::{truncate_weight, FixedLif};
+use crate::error::{Error, Result};
+use crate::graph::{PopKind, SynapticGraph};
+use crate::neuron::{InitMode, ResetMode};
+
+/// How a layer's mantissa scale is chosen.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ScaleRule {
+    Netx,
+    MinError,
+    Manual(i32),
+}
+
+impl std::str::FromStr for ScaleRule {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        match s {
+            "netx" => Ok(ScaleRule::Netx),
+            "min-error" | "min_error" => Ok(ScaleRule::MinError),
+            _ => s
+                .strip_prefix("p=")
+                .and_then(|v| v.parse().ok())
+                .map(ScaleRule::Manual)
+                .ok_or_else(|| format!("`{s}` is not netx, min-error or p=<integer>")),
+        }
+    }
+}
+
+/// The rule for every layer, with per-layer overrides.
+#[derive(Debug, Clone, Default)]
+pub struct QuantOptions {
+    pub default: Option<ScaleRule>,
+    pub per_layer: Vec<(String, ScaleRule)>,
+}
+
+impl QuantOptions {
+    fn rule(&self, layer: &str) -> ScaleRule {
+        self.per_layer
+            .iter()
+            .rev()
+            .find(|(n, _)| n == layer)
+            .map(|x| x.1)
+            .or(self.default)
+            .unwrap_or(ScaleRule::Netx)
+    }
+}
+
+/// A quantised population.
+#[derive(Debug, Clone, Serialize)]
+pub struct QuantPop {
+    pub lif: FixedLif,
+    /// Effective bias per channel in current units (`mant << exp`).
+    pub bias: Vec<i64>,
+    pub scale_log2: i32,
+    pub weight_exp: i32,
+    /// Current units per float unit: `2^(p + 6 + e)`.
+    pub current_per_unit: f64,
+}
+
+/// A quantised projection: stored weights in current units, delivery layout.
+#[derive(Debug, Clone)]
+pub struct QuantProj {
+    pub weight: Vec<i32>,
+    /// The Lava mantissas (after truncation), same layout.
+    pub mantissa: Vec<i16>,
+}
+
+/// The quantisation report of one layer.
+#[derive(Debug, Clone, Serialize)]
+pub struct LayerQuant {
+    pub layer: String,
+    pub rule: ScaleRule,
+    pub scale_log2: i32,
+    pub weight_exp: i32,
+    pub vth_mant: i64,
+    pub du: u32,
+    pub dv: u32,
+    pub weights: u64,
+    pub clipped: u64,
+    pub became_zero: u64,
+    pub max_abs_error: f64,
+    pub mean_abs_error: f64,
+    /// Largest relative error of a bias (0 for exact biases).
+    pub bias_max_rel_error: f64,
+    /// Largest possible |input current| of one neuron (all inputs spiking);
+    /// above the current range it can wrap (the run counts real wraps).
+    pub worst_case_current: i64,
+    pub current_may_wrap: bool,
+}
+
+/// The quantised network: per population and projection (None off chip).
+#[derive(Debug, Clone)]
+pub struct Quantized {
+    pub pops: Vec<Option<QuantPop>>,
+    pub projs: Vec<Option<QuantProj>>,
+    pub layers: Vec<LayerQuant>,
+}
+
+fn round_half_away(x: f64) -> i64 {
+    x.round() as i64
+}
+
+/// Quantises the populations with `on_chip[p]`.
+pub fn quantize(g: &SynapticGraph, hw: &Hardware, on_chip: &[bool], opts: &QuantOptions) -> Result<Quantized> {
+    let f = &hw.format;
+    let mut pops = vec![None; g.pops.len()];
+    let mut projs = vec![None; g.projs.len()];
+    let mut layers = Vec::new();
+    for (pi, pop) in g.pops.iter().enumerate() {
+        if !on_chip[pi] {
+            continue;
+        }
+        let err = |msg: String| Error::Model {
+            at: format!("layer `{}`", pop.name),
+            msg,
+        };
+        let PopKind::Lif(lif) = pop.kind else {
+            return Err(err("only LIF layers can run on the chip".into()));
+        };
+        if lif.reset != ResetMode::Zero {
+            return Err(err("Loihi's LIF resets to 0; the model's reset = \"subtract\" cannot be deployed".into()));
+        }
+        if lif.init != InitMode::Zero {
+            return Err(err("Loihi's LIF starts at v = 0; the model's init = \"uniform\" cannot be deployed".into()));
+        }
+        let incoming: Vec<usize> = pop.incoming.clone();
+        let (mut wmax, mut wmin) = (0.0f64, 0.0f64);
+        for &j in &incoming {
+            for (i, &w) in g.projs[j].weight.iter().enumerate() {
+                if !w.is_finite() {
+                    return Err(err(format!("weight {i} of projection `{}` is {w}", g.projs[j].name)));
+                }
+                wmax = wmax.max(w as f64);
+                wmin = wmin.min(w as f64);
+            }
+        }
+        if let Some(b) = pop.bias.iter().find(|b| !b.is_finite()) {
+            return Err(err(format!("bias {b} is not finite")));
+        }
+        let netx = {
+            let s = [(127.0 / wmax), (128.0 / -wmin)]
+                .into_iter()
+                .filter(|v| v.is_finite() && *v > 0.0)
+                .fold(f64::INFINITY, f64::min);
+            if s.is_finite() {
+                s.log2().floor() as i32 + 1
+            } else {
+                0 // all weights zero: any scale is exact
+            }
+        };
+        let wb = hw.core.weight_bits;
+        let mant = |w: f32, p: i32| truncate_weight(round_half_away(w as f64 * (p as f64).exp2()), wb, true);
+        let sse = |p: i32| -> f64 {
+            incoming
+                .iter()
+                .flat_map(|&j| g.projs[j].weight.iter())
+                .map(|&w| {
+                    let e = w as f64 - mant(w, p) as f64 * (-p as f64).exp2();
+                    e * e
+                })
+                .sum()
+        };
+        let rule = opts.rule(&pop.name);
+        let p = match rule {
+            ScaleRule::Netx => netx,
+            ScaleRule::Manual(p) => p,
+            ScaleRule::MinError => {
+                let mut best = (f64::INFINITY, netx);
+                for p in netx - 2..=netx + 3 {
+                    let e = sse(p);
+                    if e < best.0 {
+                        best = (e, p);
+                    }
+                }
+                best.1
+            }
+        };
+        // Weight exponent: closest to 0 with threshold and biases representable.
+        let vth_max = (1i64 << f.threshold_mantissa_bits) - 1;
+        let bmant_max = (1i64 << (f.bias_mantissa_bits - 1)) - 1;
+        let bias_fits = |e: i32| {
+            let scale = ((p + 6 + e) as f64).exp2();
+            pop.bias
+                .iter()
+                .all(|&b| (round_half_away(b as f64 * scale) >> f.bias_exponent_max).abs() <= bmant_max)
+        };
+        let vth_of = |e: i32| -> Option<i64> {
+            let k = p + e - 1;
+            (0..=62).contains(&k).then(|| 1i64 << k).filter(|&v| v <= vth_max)
+        };
+        let mut cands: Vec<i32> = (f.weight_exponent_min..=f.weight_exponent_max).collect();
+        cands.sort_by_key(|e| (e.abs(), -e));
+        let e = cands
+            .iter()
+            .copied()
+            .find(|&e| vth_of(e).is_some() && bias_fits(e))
+            .ok_or_else(|| {
+                let needed_lo = 1 - p;
+                let needed_hi = f.threshold_mantissa_bits as i32 - p;
+                err(format!(
+                    "no weight exponent in {}..={} represents the threshold (needs {}..={} at mantissa scale 2^{p}) \
+                     and every bias in a {}-bit mantissa at exponent <= {}; largest |bias| {:.4}",
+                    f.weight_exponent_min,
+                    f.weight_exponent_max,
+                    needed_lo,
+                    needed_hi,
+                    f.bias_mantissa_bits,
+                    f.bias_exponent_max,
+                    pop.bias.iter().fold(0.0f32, |a, b| a.max(b.abs()))
+                ))
+            })?;
+        let vth = vth_of(e).expect("checked");
+        let unity = 1u32 << f.decay_bits;
+        let du = unity - 1;
+        let dv = ((unity as f64) * (1.0 - lif.decay as f64)).round() as u32;
+        let scale = ((p + 6 + e) as f64).exp2();
+        let mut bias_rel = 0.0f64;
+        let bias: Vec<i64> = pop
+            .bias
+            .iter()
+            .map(|&b| {
+                let c = round_half_away(b as f64 * scale);
+                let x = (0..=f.bias_exponent_max)
+                    .find(|&x| (c >> x).abs() <= bmant_max)
+                    .expect("bias_fits checked");
+                let m = round_half_away(c as f64 / (x as f64).exp2());
+                let eff = m << x;
+                if b != 0.0 {
+                    bias_rel = bias_rel.max(((eff as f64 / scale) - b as f64).abs() / b.abs() as f64);
+                }
+                eff
+            })
+            .collect();
+        let shift = 6 + e;
+        let (mut n, mut clipped, mut zero, mut emax, mut esum) = (0u64, 0u64, 0u64, 0.0f64, 0.0f64);
+        let mut worst = 0i64;
+        for &j in &incoming {
+            let pr = &g.projs[j];
+            let mut mants = Vec::with_capacity(pr.weight.len());
+            let mut ws = Vec::with_capacity(pr.weight.len());
+            for &w in &pr.weight {
+                let raw = round_half_away(w as f64 * (p as f64).exp2());
+                let m = truncate_weight(raw, wb, true);
+                n += 1;
+                clipped += u64::from(!(-256..=255).contains(&raw));
+                zero += u64::from(w != 0.0 && m == 0);
+                let err = (w as f64 - m as f64 * (-p as f64).exp2()).abs();
+                emax = emax.max(err);
+                esum += err;
+                mants.push(m as i16);
+                ws.push(if shift >= 0 { (m << shift) as i32 } else { (m >> -shift) as i32 });
+            }
+            // Worst case: every presynaptic input of one postsynaptic channel active.
+            let mut per_co = vec![0i64; pr.c_out];
+            for (i, &w) in ws.iter().enumerate() {
+                per_co[i % pr.c_out] += (w as i64).abs();
+            }
+            worst += per_co.into_iter().max().unwrap_or(0);
+            projs[j] = Some(QuantProj { weight: ws, mantissa: mants });
+        }
+        let lif_fixed = FixedLif::new(f, du, dv, vth);
+        layers.push(LayerQuant {
+            layer: pop.name.clone(),
+            rule,
+            scale_log2: p,
+            weight_exp: e,
+            vth_mant: vth,
+            du,
+            dv,
+            weights: n,
+            clipped,
+            became_zero: zero,
+            max_abs_error: emax,
+            mean_abs_error: if n > 0 { esum / n as f64 } else { 0.0 },
+            bias_max_rel_error: bias_rel,
+            worst_case_current: worst,
+            current_may_wrap: worst > (1i64 << (f.current_bits - 1)) - 1,
+        });
+        pops[pi] = Some(QuantPop {
+            lif: lif_fixed,
+            bias,
+            scale_log2: p,
+            weight_exp: e,
+            current_per_unit: scale,
+        });
+    }
+    Ok(Quantized { pops, projs, layers })
+}

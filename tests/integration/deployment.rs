@@ -1,0 +1,272 @@
+//! The Loihi deployment against the cross-check fixture made with Lava 0.10.0
+//! (bit-accurate CPU models) and SANA-FE 2.2.9 (Loihi preset), and against
+//! the float engine where the quantised weights are exact.
+
+use std::path::Path;
+
+use serde_json::Value;
+use spikingrtnh::deploy::hw::Hardware;
+use spikingrtnh::deploy::mapping::{CoreAddr, Mapping};
+use spikingrtnh::deploy::quant::{self, QuantOptions, ScaleRule};
+use spikingrtnh::deploy::sim::{self, Role, SimOptions, Source};
+use spikingrtnh::deploy::timing;
+use spikingrtnh::engine::pack;
+use spikingrtnh::graph::{PopKind, Population, Projection, SynapticGraph};
+use spikingrtnh::model::topology::OpName;
+use spikingrtnh::neuron::{InitMode, LifParams, ResetMode};
+use spikingrtnh::ops::{Grid, Kernel};
+
+fn fixture() -> Value {
+    let text = std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/loihi/crosscheck.json"))
+        .expect("fixture");
+    serde_json::from_str(&text).expect("fixture json")
+}
+
+fn hw(name: &str) -> Hardware {
+    Hardware::from_file(&Path::new(env!("CARGO_MANIFEST_DIR")).join("models/hw").join(name)).expect("hardware file")
+}
+
+fn matrix(v: &Value) -> Vec<Vec<i64>> {
+    v.as_array()
+        .expect("rows")
+        .iter()
+        .map(|r| r.as_array().expect("row").iter().map(|x| x.as_f64().expect("number") as i64).collect())
+        .collect()
+}
+
+fn floats(v: &Value) -> Vec<f64> {
+    v.as_array().expect("list").iter().map(|x| x.as_f64().expect("number")).collect()
+}
+
+fn lif() -> LifParams {
+    LifParams {
+        decay: 0.25,
+        threshold: 0.5,
+        reset: ResetMode::Zero,
+        init: InitMode::Zero,
+        init_high: 0.5,
+        init_seed: 0,
+    }
+}
+
+/// A chain of dense layers as 1x1x1-kernel projections on 1x1x1 grids, with
+/// float weights `w[post][pre] * scale` (the first population is a source).
+fn dense_chain(sizes: &[usize], weights: &[Vec<Vec<f32>>], biases: &[Vec<f32>]) -> SynapticGraph {
+    let g1 = Grid::new(1, 1, 1);
+    let kernel = Kernel {
+        size: [1, 1, 1],
+        stride: [1, 1, 1],
+        pad: [0, 0, 0],
+        transposed: false,
+    };
+    let mut pops: Vec<Population> = sizes
+        .iter()
+        .enumerate()
+        .map(|(i, &n)| Population {
+            name: format!("l{i}"),
+            grid: g1,
+            channels: n,
+            kind: if i == 0 { PopKind::Input } else { PopKind::Lif(lif()) },
+            bias: if i == 0 { vec![] } else { biases[i - 1].clone() },
+            bn: false,
+            incoming: vec![],
+            outgoing: vec![],
+        })
+        .collect();
+    let mut projs = Vec::new();
+    for (l, w) in weights.iter().enumerate() {
+        let (c_in, c_out) = (sizes[l], sizes[l + 1]);
+        let mut weight = vec![0.0f32; c_in * c_out];
+        for (co, row) in w.iter().enumerate() {
+            for (ci, &v) in row.iter().enumerate() {
+                weight[ci * c_out + co] = v;
+            }
+        }
+        let t: Vec<_> = (0..3).map(|a| kernel.axis_tables(a, 1, 1)).collect();
+        projs.push(Projection {
+            name: format!("l{}", l + 1),
+            op: OpName::Conv3d,
+            src: l,
+            dst: l + 1,
+            c_in,
+            c_out,
+            kernel,
+            src_grid: g1,
+            dst_grid: g1,
+            fwd: [t[0].0.clone(), t[1].0.clone(), t[2].0.clone()],
+            inv: [t[0].1.clone(), t[1].1.clone(), t[2].1.clone()],
+            direct: [vec![0], vec![0], vec![0]],
+            k_order: [vec![0], vec![0], vec![0]],
+            weight,
+        });
+        pops[l].outgoing.push(l);
+        pops[l + 1].incoming.push(l);
+    }
+    SynapticGraph {
+        name: "dense-chain".into(),
+        id: 0,
+        pops,
+        projs,
+    }
+}
+
+struct Crosscheck {
+    graph: SynapticGraph,
+    sources: Vec<Source>,
+    steps: usize,
+}
+
+fn crosscheck_network(f: &Value) -> Crosscheck {
+    let inp = &f["inputs"];
+    let to_float = |m: Vec<Vec<i64>>| -> Vec<Vec<f32>> {
+        m.into_iter().map(|r| r.into_iter().map(|v| v as f32 / 256.0).collect()).collect()
+    };
+    let w1 = to_float(matrix(&inp["w1_raw_int8"]));
+    let w2 = to_float(matrix(&inp["w2_raw_int8"]));
+    let graph = dense_chain(&[32, 16, 8], &[w1, w2], &[vec![0.0; 16], vec![0.0; 8]]);
+    let spikes = matrix(&inp["input_spikes[t][i]"]);
+    let per_step: Vec<Vec<u64>> = spikes
+        .iter()
+        .map(|r| r.iter().enumerate().filter(|(_, &s)| s == 1).map(|(i, _)| pack(0, i)).collect())
+        .collect();
+    Crosscheck {
+        graph,
+        steps: per_step.len(),
+        sources: vec![Source { pop: 0, spikes: per_step }],
+    }
+}
+
+const ROLES: [Role; 3] = [Role::Source, Role::Chip, Role::Chip];
+
+fn quantized(g: &SynapticGraph, hw: &Hardware) -> quant::Quantized {
+    // Lava's float equivalent is sum(w) / 256: a mantissa scale of 2^8.
+    let opts = QuantOptions {
+        default: Some(ScaleRule::Manual(8)),
+        per_layer: vec![],
+    };
+    quant::quantize(g, hw, &[false, true, true], &opts).expect("quantise")
+}
+
+fn addr(tile: u32, core: u32) -> CoreAddr {
+    CoreAddr { chip: 0, tile, core }
+}
+
+#[test]
+fn lava_spikes_and_potentials_exactly() {
+    let f = fixture();
+    let x = crosscheck_network(&f);
+    let hw = hw("loihi1.toml");
+    let q = quantized(&x.graph, &hw);
+    let eff = [matrix(&f["inputs"]["w1_effective"]), matrix(&f["inputs"]["w2_effective"])];
+    for (l, e) in eff.iter().enumerate() {
+        let m = &q.projs[l].as_ref().expect("quantised").mantissa;
+        let c_out = e.len();
+        for (co, row) in e.iter().enumerate() {
+            for (ci, &v) in row.iter().enumerate() {
+                assert_eq!(m[ci * c_out + co] as i64, v, "layer {} weight [{co}][{ci}]", l + 1);
+            }
+        }
+    }
+    let n = f["inputs"]["neuron"].clone();
+    let qp = q.pops[1].as_ref().expect("layer 1");
+    assert_eq!((qp.lif.du as i64, qp.lif.dv as i64, qp.lif.vth_mant), (n["du"].as_i64().unwrap(), n["dv"].as_i64().unwrap(), n["vth_mant"].as_i64().unwrap()));
+    let map = Mapping::manual(&x.graph, &hw, &[(0, addr(0, 0)), (1, addr(0, 0)), (2, addr(0, 0))], false).expect("map");
+    for threads in [1, 2] {
+        let opts = SimOptions {
+            threads,
+            chip_steps: Some(x.steps),
+            record_spikes: true,
+            record_potentials: true,
+            ..SimOptions::default()
+        };
+        let r = sim::run(&x.graph, &hw, &q, &map, &ROLES, &x.sources, x.steps, opts).expect("run");
+        let lava = &f["lava_bit_accurate"];
+        for (pop, sk, vk) in [
+            (1usize, "spikes_layer1[t][n]", "v_layer1[t][n] (int, units 2^-6 weight)"),
+            (2, "spikes_layer2[t][n]", "v_layer2[t][n] (int, units 2^-6 weight)"),
+        ] {
+            let s = matrix(&lava[sk]);
+            let v = matrix(&lava[vk]);
+            for t in 0..x.steps {
+                let got: Vec<i64> = {
+                    let mut row = vec![0i64; s[t].len()];
+                    for &k in &r.spikes.as_ref().unwrap()[pop][t] {
+                        row[(k & 0xffff_ffff) as usize] = 1;
+                    }
+                    row
+                };
+                assert_eq!(got, s[t], "layer {pop} spikes at step {}", t + 1);
+                let gv: Vec<i64> = r.potentials.as_ref().unwrap()[pop][t].iter().map(|&v| v as i64).collect();
+                assert_eq!(gv, v[t], "layer {pop} potentials at step {}", t + 1);
+            }
+        }
+    }
+}
+
+fn rel(a: f64, b: f64) -> f64 {
+    if a == b {
+        0.0
+    } else {
+        (a - b).abs() / b.abs().max(f64::MIN_POSITIVE)
+    }
+}
+
+#[test]
+fn sanafe_energy_latency_messages_and_hops() {
+    let f = fixture();
+    let x = crosscheck_network(&f);
+    let hw = hw("loihi1-sanafe.toml");
+    let q = quantized(&x.graph, &hw);
+    let runs = &f["sanafe_loihi_yaml"]["runs"];
+    let parse = |s: &str| -> CoreAddr {
+        let (t, c) = s.split_once('.').expect("tile.core");
+        addr(t.trim_start_matches("tile").parse().unwrap(), c.trim_start_matches("core").parse().unwrap())
+    };
+    let mut detailed_worst = 0.0f64;
+    for name in ["single_core/simple", "spread/simple", "single_core/detailed", "spread/detailed"] {
+        let run = &runs[name];
+        let m = &run["mapping"];
+        let placed = [(0, parse(m["in"].as_str().unwrap())), (1, parse(m["hid"].as_str().unwrap())), (2, parse(m["out"].as_str().unwrap()))];
+        let map = Mapping::manual(&x.graph, &hw, &placed, false).expect("map");
+        let opts = SimOptions {
+            threads: 2,
+            chip_steps: Some(x.steps),
+            record_messages: true,
+            ..SimOptions::default()
+        };
+        let r = sim::run(&x.graph, &hw, &q, &map, &ROLES, &x.sources, x.steps, opts).expect("run");
+        let ps = &run["per_step"];
+        let (te, se, so, ne) = (floats(&ps["total_energy_J"]), floats(&ps["synapse_energy_J"]), floats(&ps["soma_energy_J"]), floats(&ps["network_energy_J"]));
+        let lat = floats(&ps["latency_s"]);
+        let ints = |k: &str| floats(&ps[k]).into_iter().map(|v| v as u64).collect::<Vec<_>>();
+        let (fired, updated, lookups, hops, msgs) = (ints("neurons_fired_incl_inputs"), ints("neurons_updated_incl_inputs"), ints("synapse_lookups"), ints("hops"), ints("messages"));
+        assert_eq!(r.steps.len(), x.steps);
+        for (t, s) in r.steps.iter().enumerate() {
+            let c = &s.total;
+            let at = format!("{name} step {}", t + 1);
+            assert_eq!(c.spikes + c.source_spikes, fired[t], "{at}: fired");
+            assert_eq!(c.neuron_updates_active + c.source_spikes, updated[t], "{at}: updated");
+            assert_eq!(c.synaptic_ops, lookups[t], "{at}: synapse look-ups");
+            assert_eq!(c.hops_ew + c.hops_ns, hops[t], "{at}: hops");
+            assert_eq!(c.messages_out, msgs[t], "{at}: messages");
+            let e = c.priced(&hw.energy).map(|v| v * 1e-12);
+            let soma = e[0] + e[1] + e[2] + e[3];
+            let syn = e[4];
+            let net = e[5] + e[6] + e[7] + e[8] + e[9];
+            assert!(rel(soma, so[t]) < 1e-9, "{at}: soma {soma} vs {}", so[t]);
+            assert!(rel(syn, se[t]) < 1e-9, "{at}: synapse {syn} vs {}", se[t]);
+            assert!(rel(net, ne[t]) < 1e-9, "{at}: network {net} vs {}", ne[t]);
+            assert!(rel(soma + syn + net, te[t]) < 1e-9, "{at}: total energy");
+            if name.ends_with("simple") {
+                let (l, _) = timing::simple(&hw, &map, s);
+                assert!(rel(l, lat[t]) < 1e-12, "{at}: simple latency {l} vs {}", lat[t]);
+            } else {
+                let (l, _) = timing::detailed(&hw, &map, s);
+                detailed_worst = detailed_worst.max(rel(l, lat[t]));
+            }
+        }
+    }
+    // The detailed model is this project's own; it is compared, not fitted.
+    eprintln!("detailed latency vs SANA-FE detailed: max relative difference {detailed_worst:.3e}");
+    assert!(detailed_worst < 0.05, "detailed latency off by {detailed_worst}");
+}
