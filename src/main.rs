@@ -33,6 +33,8 @@ enum Command {
     Eval(cli::eval::Args),
     /// Train SpikingRTNH (or with --ann its ANN) at T = 1 with surrogate gradients.
     Train(cli::train::Args),
+    /// Deploy one frame on a Loihi-style chip: fixed point, mapping, energy, latency.
+    Deploy(cli::deploy::Args),
 }
 
 fn main() {
@@ -54,5 +56,6 @@ fn dispatch(cli: Cli) -> anyhow::Result<()> {
         Command::Show(a) => cli::show::run(a),
         Command::Eval(a) => cli::eval::run(a),
         Command::Train(a) => cli::train::run(a),
+        Command::Deploy(a) => cli::deploy::run(a),
     }
 }

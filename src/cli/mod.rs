@@ -2,6 +2,7 @@
 //! over the library. Each subcommand lives in its own file.
 
 pub mod demo;
+pub mod deploy;
 pub mod eval;
 pub mod graph;
 pub mod init_weights;

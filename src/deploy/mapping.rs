@@ -239,7 +239,10 @@ impl Mapping {
             loop {
                 let cpb = pop.channels.div_ceil(groups);
                 let groups_eff = pop.channels.div_ceil(cpb);
-                if cpb <= nmax {
+                // Fewest blocks this channel split could give (neurons limit only).
+                let bound = groups_eff * pop.grid.sites().div_ceil((nmax / cpb.max(1)).max(1));
+                let hopeless = best.as_ref().is_some_and(|b| bound >= b.blocks());
+                if cpb <= nmax && !hopeless {
                     let shape = |spb: usize| PopMap {
                         sites_per_block: spb,
                         channels_per_block: cpb,
@@ -278,14 +281,24 @@ impl Mapping {
                                     hi = mid - 1;
                                 }
                             }
+                            // Sampled blocks can miss the worst one: confirm on every block.
                             let mut spb = lo;
-                            while spb > 1 && fits(spb, false).is_err() {
-                                spb -= 1;
+                            if fits(spb, false).is_err() {
+                                let (mut a, mut b) = (1, spb - 1);
+                                while a < b {
+                                    let mid = (a + b).div_ceil(2);
+                                    if fits(mid, false).is_ok() {
+                                        a = mid;
+                                    } else {
+                                        b = mid - 1;
+                                    }
+                                }
+                                spb = a.max(1);
                             }
                             match fits(spb, false) {
                                 Ok(_) => {
                                     let cand = shape(spb);
-                                    if best.as_ref().is_none_or(|b| cand.blocks() < b.blocks()) {
+                                    if best.as_ref().map_or(true, |b| cand.blocks() < b.blocks()) {
                                         best = Some(cand);
                                     }
                                 }
@@ -399,17 +412,25 @@ fn block_usage(
         if !mapped[pr.src] {
             continue;
         }
-        let mut reach: hashbrown::HashMap<usize, u64> = hashbrown::HashMap::new();
+        // Presynaptic sites reaching the block, with how many of its sites each reaches.
+        let mut all: Vec<usize> = Vec::new();
         for s in s0..s1 {
             let [z, y, x] = pr.dst_grid.coords(s);
             for &(iz, _) in pr.inv[0].of(z) {
                 for &(iy, _) in pr.inv[1].of(y) {
                     for &(ix, _) in pr.inv[2].of(x) {
-                        *reach
-                            .entry(pr.src_grid.site(iz as usize, iy as usize, ix as usize))
-                            .or_default() += 1;
+                        all.push(pr.src_grid.site(iz as usize, iy as usize, ix as usize));
                     }
                 }
+            }
+        }
+        all.sort_unstable();
+        let mut reach: Vec<u64> = Vec::new();
+        for (i, &v) in all.iter().enumerate() {
+            if i > 0 && all[i - 1] == v {
+                *reach.last_mut().expect("non-empty") += 1;
+            } else {
+                reach.push(1);
             }
         }
         if sharing {
@@ -420,7 +441,7 @@ fn block_usage(
         } else {
             u.input_axons += (reach.len() * pr.c_in) as u64;
             u.synapse_bits += reach
-                .values()
+                .iter()
                 .map(|&t| pr.c_in as u64 * list_bits(c, t * cg as u64, index_bits))
                 .sum::<u64>();
         }

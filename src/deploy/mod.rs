@@ -14,3 +14,7 @@ pub mod quant;
 pub mod noc;
 pub mod sim;
 pub mod timing;
+pub mod host;
+pub mod frame;
+pub mod report;
+pub mod sanafe;

@@ -16,7 +16,10 @@
 //! So every projection has a delay of one step, as Lava's Dense: a
 //! population at depth `d` (sources have depth 0) sees float step `t` at
 //! chip step `t + d`, and the scheduler carries the spikes of different float
-//! steps in one chip step. Counts of step `tau` are what happens in step
+//! steps in one chip step. A population's bias is applied only in its window
+//! of chip steps `d .. d + T` (the host switches it on when the layer's first
+//! input arrives), so each layer starts from rest at its first float step, as
+//! in the float model; every mapped neuron still pays its access every step. Counts of step `tau` are what happens in step
 //! `tau`: messages, hops and synaptic ops belong to the step that sends them.
 //!
 //! Readout (non-spiking) populations run on the host: each float step `t`
@@ -302,9 +305,11 @@ pub fn run(
                     let lat = &hw.latency;
                     let mut spikes = Vec::new();
                     let mut emit = Vec::new();
+                    // The bias is on only in the layer's window of float steps.
+                    let window = tau >= depth[p] && tau < depth[p] + float_steps;
                     for (i, s) in ps.st.iter_mut().enumerate() {
                         let (site, ch) = (i / c, i % c);
-                        let bias = qp.bias[ch];
+                        let bias = if window { qp.bias[ch] } else { 0 };
                         let a = ps.a_in[i];
                         let inp = ps.input[i];
                         let core = map.core_of(p, site, ch);
@@ -432,6 +437,17 @@ fn deliver(
         }
     }
     let mesh = &hw.mesh;
+    // Stored synapses per (kernel offset, input channel, destination channel group).
+    let nnz: Vec<u32> = (0..pr.kernel.volume() * pr.c_in)
+        .flat_map(|r| {
+            let row = &w[r * c_out..(r + 1) * c_out];
+            (0..dm.channel_groups).map(move |grp| {
+                let c0 = grp * dm.channels_per_block;
+                let c1 = (c0 + dm.channels_per_block).min(c_out);
+                row[c0..c1].iter().filter(|&&v| v != 0).count() as u32
+            })
+        })
+        .collect();
     let work = |(lo, hi, a, f): (usize, usize, &mut [i32], &mut [bool])| -> (Vec<Counts>, Vec<Message>) {
         let mut cc = vec![Counts::default(); ncores];
         let mut msgs = Vec::new();
@@ -448,20 +464,16 @@ fn deliver(
                             continue;
                         }
                         let kk = pr.k_index(kz, ky, kx);
-                        let row = &w[(kk * pr.c_in + ci) * c_out..(kk * pr.c_in + ci + 1) * c_out];
+                        let r = kk * pr.c_in + ci;
+                        let row = &w[r * c_out..(r + 1) * c_out];
                         let base = (o - lo) * c_out;
+                        // Adding a zero weight changes nothing; only stored (non-zero) synapses count.
+                        for ((av, fv), &wv) in a[base..base + c_out].iter_mut().zip(&mut f[base..base + c_out]).zip(row) {
+                            *av = av.wrapping_add(wv);
+                            *fv |= wv != 0;
+                        }
                         for grp in 0..dm.channel_groups {
-                            let c0 = grp * dm.channels_per_block;
-                            let c1 = (c0 + dm.channels_per_block).min(c_out);
-                            let mut ops = 0u32;
-                            for co in c0..c1 {
-                                let wv = row[co];
-                                if wv != 0 {
-                                    a[base + co] = a[base + co].wrapping_add(wv);
-                                    f[base + co] = true;
-                                    ops += 1;
-                                }
-                            }
+                            let ops = nnz[r * dm.channel_groups + grp];
                             let core = map.block_core[dm.first_block + (o / dm.sites_per_block) * dm.channel_groups + grp];
                             match per_dst.iter_mut().find(|e| e.0 == core) {
                                 Some(e) => e.1 += ops,

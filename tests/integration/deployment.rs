@@ -270,3 +270,142 @@ fn sanafe_energy_latency_messages_and_hops() {
     eprintln!("detailed latency vs SANA-FE detailed: max relative difference {detailed_worst:.3e}");
     assert!(detailed_worst < 0.05, "detailed latency off by {detailed_worst}");
 }
+
+mod exact {
+    use super::*;
+    use spikingrtnh::deploy::frame::{DeployConfig, Deployment};
+    use spikingrtnh::deploy::timing::TimingModel;
+    use spikingrtnh::input::{self, simple::blob_points};
+    use spikingrtnh::ledger::energy::CostTable;
+    use spikingrtnh::ledger::OpKind;
+    use spikingrtnh::model::init;
+    use spikingrtnh::model::network::Network;
+    use spikingrtnh::model::topology::Topology;
+
+    const MICRO: &str = include_str!("../../models/spikingrtnh-micro.toml");
+
+    /// The micro model with every weight and bias rounded to a non-zero
+    /// multiple of 2^-5 in [-1, 1]: netx's scale 2^7 then holds them exactly
+    /// (even mantissas), and v stays a multiple of 4 through three decays.
+    pub fn exact_micro() -> (SynapticGraph, Vec<spikingrtnh::input::VoxelFrame>) {
+        let topo = Topology::from_toml(MICRO, "spikingrtnh-micro.toml").expect("micro");
+        let map = init::random_tensors(&topo, 7);
+        let net = Network::new(topo.clone(), &map).expect("network");
+        let mut g = SynapticGraph::compile(&net).expect("graph");
+        let snap = |v: f32| {
+            let r = (v * 32.0).round().clamp(-32.0, 32.0);
+            (if r == 0.0 { 1.0 } else { r }) / 32.0
+        };
+        for p in &mut g.projs {
+            p.weight.iter_mut().for_each(|w| *w = snap(*w * 4.0));
+        }
+        for p in &mut g.pops {
+            p.bias.iter_mut().for_each(|b| *b = ((*b * 32.0).round().clamp(-8.0, 8.0)) / 32.0);
+        }
+        let pts = blob_points(&topo.geometry, 400, 2, 3);
+        let inputs = input::step_inputs(&topo.geometry, &pts, 3, None, "frame").expect("inputs");
+        (g, inputs)
+    }
+
+    pub fn config(hw_file: &str, threads: usize) -> DeployConfig {
+        DeployConfig {
+            hw: hw(hw_file),
+            host_layers: vec![],
+            sharing: true,
+            quant: QuantOptions::default(),
+            timing: TimingModel::Detailed,
+            threads,
+            host_costs: CostTable::horowitz_45nm(),
+        }
+    }
+
+    #[test]
+    fn counts_equal_the_float_engine_where_weights_are_exact() {
+        let (g, inputs) = exact_micro();
+        let dep = Deployment::new(&g, config("loihi1.toml", 1)).expect("deploy");
+        for l in &dep.quant.layers {
+            assert_eq!((l.clipped, l.became_zero, l.max_abs_error), (0, 0, 0.0), "layer {} is not exact", l.layer);
+        }
+        let run = dep.run(&g, &inputs).expect("run");
+        let total_float_spikes: u64 = run.fidelity.layers.iter().map(|l| l.float_spikes).sum();
+        assert!(total_float_spikes > 100, "the frame must make the chip layers spike ({total_float_spikes})");
+        for l in &run.fidelity.layers {
+            assert_eq!(l.identical_share, 1.0, "layer {}: {} float vs {} fixed spikes", l.layer, l.float_spikes, l.fixed_spikes);
+        }
+        // Synaptic ops into on-chip layers: the float ledger's ACs (all weights are non-zero).
+        let float_ac: u64 = dep
+            .roles
+            .iter()
+            .enumerate()
+            .filter(|(_, r)| **r == Role::Chip)
+            .map(|(p, _)| run.float.ledger.layers[p].total().get(OpKind::SynapticAc))
+            .sum();
+        let fixed_ops: u64 = run.steps.iter().map(|s| s.synaptic_ops).sum();
+        assert_eq!(fixed_ops, float_ac);
+        let host_ac: u64 = dep
+            .roles
+            .iter()
+            .enumerate()
+            .filter(|(_, r)| **r == Role::HostReadout)
+            .map(|(p, _)| run.float.ledger.layers[p].total().get(OpKind::SynapticAc))
+            .sum();
+        assert_eq!(run.sim.host_acs, host_ac);
+        assert!(run.fidelity.max_head_abs_diff < 1e-5, "head differs by {}", run.fidelity.max_head_abs_diff);
+        // The same run on another thread count is identical.
+        let dep2 = Deployment::new(&g, config("loihi1.toml", 3)).expect("deploy");
+        let run2 = dep2.run(&g, &inputs).expect("run");
+        assert_eq!(run.sim.spikes, run2.sim.spikes);
+        for (a, b) in run.sim.steps.iter().zip(&run2.sim.steps) {
+            assert_eq!(a.per_core, b.per_core);
+        }
+        for (a, b) in run.steps.iter().zip(&run2.steps) {
+            assert_eq!(a.latency_s.to_bits(), b.latency_s.to_bits());
+        }
+    }
+
+    #[test]
+    fn bad_hardware_files_name_the_file_and_key() {
+        let base = std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("models/hw/loihi1.toml")).unwrap();
+        let at = Path::new("bad.toml");
+        let cases = [
+            (base.replace("neurons = 1024", "neurons = 0"), "core.neurons"),
+            (base.replace("synaptic_op = 23.6", "synaptic_op = -1.0"), "energy.synaptic_op"),
+            (base.replace("[mesh]", "[mesh]\nwarp_drive = 1"), "warp_drive"),
+            (base.replace("table = [[1, 113.0], [32, 465.0]]", "table = [[1, 113.0], [1, 465.0]]"), "barrier.table"),
+            (base.replace("current_bits = 24", "current_bits = 64"), "format.current_bits"),
+        ];
+        for (text, key) in cases {
+            let e = Hardware::from_str_at(&text, at).expect_err(key).to_string();
+            assert!(e.contains("bad.toml") && e.contains(key), "{key}: {e}");
+        }
+    }
+
+    #[test]
+    fn networks_that_cannot_fit_and_weights_that_overflow_are_errors() {
+        let (g, _) = exact_micro();
+        let mut cfg = config("loihi1.toml", 1);
+        cfg.hw.core.synapse_memory_bits = 64;
+        let e = Deployment::new(&g, cfg).expect_err("cannot fit").to_string();
+        assert!(e.contains("cannot be mapped") && e.contains("synapse_memory_bits") && e.contains("over by"), "{e}");
+        let mut cfg = config("loihi1.toml", 1);
+        cfg.hw.mesh.chips_x = 1;
+        cfg.hw.mesh.chips_y = 1;
+        cfg.hw.mesh.tiles_x = 1;
+        cfg.hw.mesh.tiles_y = 1;
+        let e = Deployment::new(&g, cfg).expect_err("too few chips").to_string();
+        assert!(e.contains("chips") && e.contains("--chips"), "{e}");
+        // Weights so small that no weight exponent represents the threshold.
+        let mut tiny = g.clone();
+        let p = tiny.pop("conv1_0").unwrap();
+        for &j in &tiny.pops[p].incoming.clone() {
+            tiny.projs[j].weight.iter_mut().for_each(|w| *w *= 1e-9);
+        }
+        let e = Deployment::new(&tiny, config("loihi1.toml", 1)).expect_err("overflow").to_string();
+        assert!(e.contains("conv1_0") && e.contains("threshold"), "{e}");
+        // A bias too large for its mantissa at the largest exponent.
+        let mut big = g.clone();
+        big.pops[p].bias[0] = 1e6;
+        let e = Deployment::new(&big, config("loihi1.toml", 1)).expect_err("bias").to_string();
+        assert!(e.contains("conv1_0") && e.contains("bias"), "{e}");
+    }
+}

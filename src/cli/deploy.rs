@@ -1,0 +1,168 @@
+//! `spikingrtnh deploy`: one frame on a Loihi-style chip (fixed point, core
+//! mapping, network-on-chip, energy and latency), beside the float run.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{bail, Context};
+
+use spikingrtnh::data::points::read_points;
+use spikingrtnh::deploy::frame::{DeployConfig, Deployment};
+use spikingrtnh::deploy::hw::Hardware;
+use spikingrtnh::deploy::quant::{QuantOptions, ScaleRule};
+use spikingrtnh::deploy::report::{write_placement_png, DeployReport, Detections};
+use spikingrtnh::deploy::sanafe;
+use spikingrtnh::deploy::timing::TimingModel;
+use spikingrtnh::detect::above_score;
+use spikingrtnh::engine::{EngineKind, RunOptions};
+use spikingrtnh::pipeline::{FrameOptions, Plan};
+
+/// Options shared by `deploy` and `eval --deploy`.
+#[derive(clap::Args, Debug, Clone)]
+pub struct DeployArgs {
+    /// Exponent rule of every layer: netx, min-error or p=<mantissa scale log2>.
+    #[arg(long, default_value = "netx")]
+    pub quant: String,
+    /// Per-layer exponent rule, `NAME=RULE` (repeatable).
+    #[arg(long = "quant-layer")]
+    pub quant_layer: Vec<String>,
+    /// Layers run on the host, comma-separated (default: those fed by the voxel grid).
+    #[arg(long, value_delimiter = ',')]
+    pub host_layers: Vec<String>,
+    /// Store every synapse per presynaptic neuron (no population-axon weight sharing).
+    #[arg(long)]
+    pub no_sharing: bool,
+    /// Chips on the board (overrides the hardware file's mesh, arranged near-square).
+    #[arg(long)]
+    pub chips: Option<usize>,
+    /// Host cost table (TOML `[energy]`); default: the 45 nm MAC/AC model.
+    #[arg(long)]
+    pub host_costs: Option<PathBuf>,
+}
+
+impl DeployArgs {
+    /// The deployment settings for hardware file `hw`.
+    pub fn config(&self, hw_path: &Path, timing: TimingModel, threads: usize) -> anyhow::Result<DeployConfig> {
+        let mut hw = Hardware::from_file(hw_path)?;
+        if let Some(n) = self.chips {
+            if n == 0 {
+                bail!("--chips must be at least 1");
+            }
+            let y = (n as f64).sqrt().floor().max(1.0) as usize;
+            hw.mesh.chips_y = y;
+            hw.mesh.chips_x = n.div_ceil(y);
+        }
+        let parse = |s: &str, flag: &str| -> anyhow::Result<ScaleRule> {
+            s.parse::<ScaleRule>().map_err(|e| anyhow::anyhow!("{flag}: {e}"))
+        };
+        let mut quant = QuantOptions {
+            default: Some(parse(&self.quant, "--quant")?),
+            per_layer: vec![],
+        };
+        for q in &self.quant_layer {
+            let Some((name, rule)) = q.split_once('=') else {
+                bail!("--quant-layer `{q}`: expected NAME=RULE");
+            };
+            quant.per_layer.push((name.to_string(), parse(rule, "--quant-layer")?));
+        }
+        Ok(DeployConfig {
+            hw,
+            host_layers: self.host_layers.clone(),
+            sharing: !self.no_sharing,
+            quant,
+            timing,
+            threads,
+            host_costs: super::run::load_costs(self.host_costs.as_deref())?,
+        })
+    }
+}
+
+/// Arguments of `spikingrtnh deploy`.
+#[derive(clap::Args, Debug)]
+pub struct Args {
+    /// Model file (TOML).
+    #[arg(long)]
+    pub model: PathBuf,
+    /// Checkpoint (safetensors).
+    #[arg(long)]
+    pub weights: PathBuf,
+    /// Radar points (.npy).
+    #[arg(long)]
+    pub points: PathBuf,
+    /// Hardware file, e.g. models/hw/loihi1.toml.
+    #[arg(long)]
+    pub hw: PathBuf,
+    /// Time steps T.
+    #[arg(long, default_value_t = 1)]
+    pub steps: usize,
+    /// BTI density ratio r.
+    #[arg(long)]
+    pub ratio: Option<f64>,
+    /// Latency model.
+    #[arg(long, value_enum, default_value = "simple")]
+    pub timing: TimingModel,
+    /// Write the JSON report here.
+    #[arg(long)]
+    pub report: Option<PathBuf>,
+    /// Draw the mesh with per-core load (PNG).
+    #[arg(long)]
+    pub placement: Option<PathBuf>,
+    /// Write SANA-FE 2.2.9 `arch.yaml` and `net.yaml` into this directory.
+    #[arg(long)]
+    pub export_sanafe: Option<PathBuf>,
+    /// Worker threads (results do not depend on it); default: all cores.
+    #[arg(long)]
+    pub threads: Option<usize>,
+    #[command(flatten)]
+    pub deploy: DeployArgs,
+}
+
+pub fn run(a: Args) -> anyhow::Result<()> {
+    let threads = a
+        .threads
+        .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
+        .max(1);
+    let plan = Plan::load(&a.model, &a.weights, false)?;
+    let cfg = a.deploy.config(&a.hw, a.timing, threads)?;
+    let t0 = Instant::now();
+    let dep = Deployment::new(&plan.graph, cfg).with_context(|| format!("deploying {} on {}", a.model.display(), a.hw.display()))?;
+    let t_map = t0.elapsed().as_secs_f64();
+    let points = read_points(&a.points)?;
+    let opts = FrameOptions {
+        steps: a.steps,
+        ratio: a.ratio,
+        engine: EngineKind::Event,
+        run: RunOptions {
+            threads,
+            record_spikes: true,
+        },
+    };
+    let inputs = plan.inputs(&points, &opts, &a.points.display().to_string())?;
+    let t1 = Instant::now();
+    let run = dep.run(&plan.graph, &inputs)?;
+    let t_run = t1.elapsed().as_secs_f64();
+    let decoder = plan.decoder()?;
+    let thr = decoder.spec().eval_score_threshold;
+    let dets = Detections {
+        float: above_score(&decoder.decode(&run.float.head)?, thr).len(),
+        fixed: above_score(&decoder.decode(&run.sim.head)?, thr).len(),
+    };
+    let report = DeployReport::new(&dep, &run, &a.hw, Some(dets));
+    print!("{}", report.table());
+    println!(
+        "wall time: mapping {t_map:.2} s, float run + fixed-point run {t_run:.2} s ({threads} threads)"
+    );
+    if let Some(p) = &a.report {
+        report.write(p)?;
+        println!("wrote {}", p.display());
+    }
+    if let Some(p) = &a.placement {
+        write_placement_png(p, &dep, &run)?;
+        println!("wrote {}", p.display());
+    }
+    if let Some(d) = &a.export_sanafe {
+        sanafe::export(d, &plan.graph, &dep, &run)?;
+        println!("wrote {}/arch.yaml and {}/net.yaml", d.display(), d.display());
+    }
+    Ok(())
+}

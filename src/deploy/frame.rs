@@ -1,0 +1,349 @@
+//! One frame deployed: the float run (which also computes the host layers),
+//! the fixed-point chip run, energy, latency and fidelity.
+//!
+//! Contract: `Deployment::new` fixes the roles (`host`), quantises the
+//! on-chip layers (`quant`) and maps sources and on-chip layers (`mapping`)
+//! once per network; `Deployment::run` runs one frame's voxel inputs. Chip
+//! energy per step is the step's counts priced by the hardware file; host
+//! energy is the host layers' float ledger plus the readouts' accumulations,
+//! priced by the host cost table. Latency per frame is the sum of the chip
+//! steps' latencies (the host is assumed to overlap with the chip). Fidelity
+//! compares, per on-chip layer, the fixed-point spikes of float step `t`
+//! (chip step `t + depth`) with the float engine's: identical spikes over
+//! the union of both.
+
+use std::collections::BTreeMap;
+
+use serde::Serialize;
+
+use super::hw::{EventCosts, Hardware};
+use super::mapping::Mapping;
+use super::quant::{self, QuantOptions, Quantized};
+use super::sim::{self, Role, SimOptions, SimResult, Source};
+use super::timing::{self, TimingModel};
+use crate::engine::{self, EngineKind, RunOptions, RunResult};
+use crate::error::Result;
+use crate::graph::SynapticGraph;
+use crate::input::VoxelFrame;
+use crate::ledger::energy::CostTable;
+
+/// Settings of a deployment.
+#[derive(Debug, Clone)]
+pub struct DeployConfig {
+    pub hw: Hardware,
+    /// Layers run on the host (empty: the layers fed by the voxel grid).
+    pub host_layers: Vec<String>,
+    /// Convolutional weight sharing through population axons.
+    pub sharing: bool,
+    pub quant: QuantOptions,
+    pub timing: TimingModel,
+    pub threads: usize,
+    /// Prices of the host's work.
+    pub host_costs: CostTable,
+}
+
+/// A network prepared for one hardware.
+#[derive(Debug, Clone)]
+pub struct Deployment {
+    pub cfg: DeployConfig,
+    pub roles: Vec<Role>,
+    pub quant: Quantized,
+    pub mapping: Mapping,
+}
+
+/// One chip step of the report.
+#[derive(Debug, Clone, Serialize)]
+pub struct StepReport {
+    pub energy_j: f64,
+    pub latency_s: f64,
+    pub latency_simple_s: f64,
+    pub synaptic_ops: u64,
+    pub neuron_updates_active: u64,
+    pub neuron_updates_inactive: u64,
+    pub spikes: u64,
+    pub source_spikes: u64,
+    pub messages: u64,
+    pub hops: u64,
+    pub chip_hops: u64,
+    /// The layer of the slowest core.
+    pub critical_layer: String,
+}
+
+/// Totals of a frame.
+#[derive(Debug, Clone, Serialize)]
+pub struct Totals {
+    pub energy_j: f64,
+    pub chip_energy_j: f64,
+    pub host_energy_j: f64,
+    pub latency_s: f64,
+    pub frames_per_s: f64,
+    pub energy_by_kind: BTreeMap<String, f64>,
+    pub chip_steps: usize,
+    pub current_wraps: u64,
+    pub voltage_saturations: u64,
+}
+
+/// Per on-chip (or source) layer.
+#[derive(Debug, Clone, Serialize)]
+pub struct LayerRun {
+    pub layer: String,
+    pub role: Role,
+    pub depth: usize,
+    pub cores: usize,
+    pub binding_limit: String,
+    /// Synaptic ops on its cores (into the layer).
+    pub synaptic_ops: u64,
+    /// Messages and hops out of its cores.
+    pub messages: u64,
+    pub hops: u64,
+    pub energy_j: f64,
+    /// Share of the frame's latency in steps where one of its cores was the slowest.
+    pub latency_share: f64,
+}
+
+/// Fixed point against float, per layer.
+#[derive(Debug, Clone, Serialize)]
+pub struct LayerFidelity {
+    pub layer: String,
+    pub float_spikes: u64,
+    pub fixed_spikes: u64,
+    /// |float and fixed| / |float or fixed| (1 when neither spikes).
+    pub identical_share: f64,
+}
+
+/// Fidelity of a frame.
+#[derive(Debug, Clone, Serialize)]
+pub struct Fidelity {
+    pub layers: Vec<LayerFidelity>,
+    pub max_head_abs_diff: f64,
+}
+
+/// A frame's deployment run.
+#[derive(Debug, Clone)]
+pub struct FrameRun {
+    pub float: RunResult,
+    pub sim: SimResult,
+    pub steps: Vec<StepReport>,
+    pub totals: Totals,
+    pub layers: Vec<LayerRun>,
+    pub fidelity: Fidelity,
+}
+
+impl Deployment {
+    /// Roles, quantisation and mapping of `g`.
+    pub fn new(g: &SynapticGraph, cfg: DeployConfig) -> Result<Self> {
+        let roles = super::host::roles(g, &cfg.host_layers)?;
+        let on_chip: Vec<bool> = roles.iter().map(|r| *r == Role::Chip).collect();
+        let quant = quant::quantize(g, &cfg.hw, &on_chip, &cfg.quant)?;
+        let mapped: Vec<bool> = roles.iter().map(|r| matches!(r, Role::Chip | Role::Source)).collect();
+        let mapping = Mapping::auto(g, &cfg.hw, &mapped, cfg.sharing)?;
+        Ok(Deployment {
+            cfg,
+            roles,
+            quant,
+            mapping,
+        })
+    }
+
+    /// Core -> population of its first block.
+    fn core_pop(&self) -> Vec<usize> {
+        let mut cp = vec![usize::MAX; self.mapping.cores.len()];
+        for (p, m) in self.mapping.pops.iter().enumerate() {
+            if let Some(m) = m {
+                for b in 0..m.blocks() {
+                    let c = self.mapping.block_core[m.first_block + b];
+                    if cp[c] == usize::MAX {
+                        cp[c] = p;
+                    }
+                }
+            }
+        }
+        cp
+    }
+
+    /// Runs one frame.
+    pub fn run(&self, g: &SynapticGraph, inputs: &[VoxelFrame]) -> Result<FrameRun> {
+        let hw = &self.cfg.hw;
+        let float = engine::run(
+            g,
+            inputs,
+            EngineKind::Event,
+            RunOptions {
+                threads: self.cfg.threads,
+                record_spikes: true,
+            },
+        )?;
+        let rec = float.spikes.as_ref().expect("recorded");
+        let sources: Vec<Source> = (0..g.pops.len())
+            .filter(|&p| self.roles[p] == Role::Source)
+            .map(|p| Source {
+                pop: p,
+                spikes: rec.per_pop[p].clone(),
+            })
+            .collect();
+        let detailed = self.cfg.timing == TimingModel::Detailed;
+        let r = sim::run(
+            g,
+            hw,
+            &self.quant,
+            &self.mapping,
+            &self.roles,
+            &sources,
+            inputs.len(),
+            SimOptions {
+                threads: self.cfg.threads,
+                chip_steps: None,
+                record_spikes: true,
+                record_potentials: false,
+                record_messages: detailed,
+            },
+        )?;
+        let core_pop = self.core_pop();
+        let names: Vec<&str> = EventCosts::named(&hw.energy).map(|x| x.0).to_vec();
+        let mut by_kind: BTreeMap<String, f64> = names.iter().map(|n| (n.to_string(), 0.0)).collect();
+        let mut steps = Vec::new();
+        let mut crit_latency = vec![0.0f64; g.pops.len()];
+        for s in &r.steps {
+            let e = s.total.priced(&hw.energy);
+            for (n, v) in names.iter().zip(e) {
+                *by_kind.get_mut(*n).expect("key") += v * 1e-12;
+            }
+            let (simple, sc) = timing::simple(hw, &self.mapping, s);
+            let (lat, core) = if detailed {
+                timing::detailed(hw, &self.mapping, s)
+            } else {
+                (simple, sc)
+            };
+            let cp = core_pop.get(core).copied().unwrap_or(usize::MAX);
+            if cp != usize::MAX {
+                crit_latency[cp] += lat;
+            }
+            let t = &s.total;
+            steps.push(StepReport {
+                energy_j: e.iter().sum::<f64>() * 1e-12,
+                latency_s: lat,
+                latency_simple_s: simple,
+                synaptic_ops: t.synaptic_ops,
+                neuron_updates_active: t.neuron_updates_active,
+                neuron_updates_inactive: t.neuron_updates_inactive,
+                spikes: t.spikes,
+                source_spikes: t.source_spikes,
+                messages: t.messages_out,
+                hops: t.hops_ew + t.hops_ns,
+                chip_hops: t.chip_hops,
+                critical_layer: if cp == usize::MAX { String::new() } else { g.pops[cp].name.clone() },
+            });
+        }
+        let chip_energy: f64 = steps.iter().map(|s| s.energy_j).sum();
+        let host_costs = &self.cfg.host_costs;
+        let mut host_energy = host_costs.ac_pj * r.host_acs as f64 * 1e-12;
+        for (p, role) in self.roles.iter().enumerate() {
+            if matches!(role, Role::Source | Role::Off) && p > 0 {
+                host_energy += host_costs.joules(&float.ledger.layers[p].total());
+            }
+        }
+        let latency: f64 = steps.iter().map(|s| s.latency_s).sum();
+        // Per layer.
+        let mut layers = Vec::new();
+        for (p, role) in self.roles.iter().enumerate() {
+            if !matches!(role, Role::Chip | Role::Source) {
+                continue;
+            }
+            let (mut syn, mut msg, mut hops, mut en) = (0u64, 0u64, 0u64, 0.0f64);
+            for s in &r.steps {
+                for (c, cc) in s.per_core.iter().enumerate() {
+                    if core_pop[c] == p {
+                        syn += cc.synaptic_ops;
+                        msg += cc.messages_out;
+                        hops += cc.hops_ew + cc.hops_ns;
+                        en += cc.priced(&hw.energy).iter().sum::<f64>() * 1e-12;
+                    }
+                }
+            }
+            let lm = self.mapping.layers.iter().find(|l| l.layer == g.pops[p].name);
+            layers.push(LayerRun {
+                layer: g.pops[p].name.clone(),
+                role: *role,
+                depth: r.depth[p],
+                cores: lm.map_or(0, |l| l.cores),
+                binding_limit: lm.map_or(String::new(), |l| l.binding_limit.to_string()),
+                synaptic_ops: syn,
+                messages: msg,
+                hops,
+                energy_j: en,
+                latency_share: if latency > 0.0 { crit_latency[p] / latency } else { 0.0 },
+            });
+        }
+        // Fidelity.
+        let fixed = r.spikes.as_ref().expect("recorded");
+        let mut fl = Vec::new();
+        for (p, role) in self.roles.iter().enumerate() {
+            if *role != Role::Chip {
+                continue;
+            }
+            let (mut both, mut union, mut nf, mut nx) = (0u64, 0u64, 0u64, 0u64);
+            for t in 0..inputs.len() {
+                let a = &rec.per_pop[p][t];
+                let b = fixed[p].get(t + r.depth[p]).map_or(&[][..], |v| &v[..]);
+                let common = sorted_common(a, b);
+                both += common;
+                union += a.len() as u64 + b.len() as u64 - common;
+                nf += a.len() as u64;
+                nx += b.len() as u64;
+            }
+            fl.push(LayerFidelity {
+                layer: g.pops[p].name.clone(),
+                float_spikes: nf,
+                fixed_spikes: nx,
+                identical_share: if union == 0 { 1.0 } else { both as f64 / union as f64 },
+            });
+        }
+        let mut max_diff = 0.0f64;
+        for m in &r.head.maps {
+            if let Some(f) = float.head.map(&m.name) {
+                for (a, b) in m.data.iter().zip(&f.data) {
+                    max_diff = max_diff.max((a - b).abs() as f64);
+                }
+            }
+        }
+        let totals = Totals {
+            energy_j: chip_energy + host_energy,
+            chip_energy_j: chip_energy,
+            host_energy_j: host_energy,
+            latency_s: latency,
+            frames_per_s: if latency > 0.0 { 1.0 / latency } else { 0.0 },
+            energy_by_kind: by_kind,
+            chip_steps: r.steps.len(),
+            current_wraps: r.current_wraps,
+            voltage_saturations: r.voltage_saturations,
+        };
+        Ok(FrameRun {
+            float,
+            sim: r,
+            steps,
+            totals,
+            layers,
+            fidelity: Fidelity {
+                layers: fl,
+                max_head_abs_diff: max_diff,
+            },
+        })
+    }
+}
+
+/// Elements common to two ascending lists.
+fn sorted_common(a: &[u64], b: &[u64]) -> u64 {
+    let (mut i, mut j, mut n) = (0, 0, 0u64);
+    while i < a.len() && j < b.len() {
+        match a[i].cmp(&b[j]) {
+            std::cmp::Ordering::Less => i += 1,
+            std::cmp::Ordering::Greater => j += 1,
+            std::cmp::Ordering::Equal => {
+                n += 1;
+                i += 1;
+                j += 1;
+            }
+        }
+    }
+    n
+}
