@@ -166,3 +166,74 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     }
     Ok(())
 }
+
+/// `eval --deploy HW`: every frame of a split through the float engine and
+/// the fixed-point deployment; prints the float AP table and the deployment
+/// totals, and returns the fixed-point AP report.
+#[allow(clippy::too_many_arguments)]
+pub fn eval_split(
+    plan: &Plan,
+    frames: &[spikingrtnh::data::layout::FrameRef],
+    hw: &Path,
+    args: &DeployArgs,
+    steps: usize,
+    ratio: Option<f64>,
+    cfg: &spikingrtnh::eval::EvalConfig,
+) -> anyhow::Result<spikingrtnh::eval::report::EvalReport> {
+    use spikingrtnh::eval::report::{format_table, EvalReport};
+    use spikingrtnh::eval::split::ground_truth;
+    let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let dep = Deployment::new(&plan.graph, args.config(hw, TimingModel::Simple, threads)?)
+        .with_context(|| format!("deploying on {}", hw.display()))?;
+    let decoder = plan.decoder()?;
+    let thr = decoder.spec().eval_score_threshold;
+    let opts = FrameOptions {
+        steps,
+        ratio,
+        engine: EngineKind::Event,
+        run: RunOptions {
+            threads,
+            record_spikes: true,
+        },
+    };
+    let bar = indicatif::ProgressBar::new(frames.len() as u64);
+    let (mut dt_float, mut dt_fixed) = (Vec::new(), Vec::new());
+    let (mut chip_j, mut host_j, mut lat, mut same, mut n_same) = (0.0, 0.0, 0.0, 0.0, 0usize);
+    for f in frames {
+        let at = format!("{},{}", f.seq, f.name);
+        let points = read_points(&f.points_path)?;
+        let inputs = plan.inputs(&points, &opts, &at)?;
+        let run = dep.run(&plan.graph, &inputs).with_context(|| format!("frame {at}"))?;
+        dt_float.push(above_score(&decoder.decode(&run.float.head)?, thr));
+        dt_fixed.push(above_score(&decoder.decode(&run.sim.head)?, thr));
+        chip_j += run.totals.chip_energy_j;
+        host_j += run.totals.host_energy_j;
+        lat += run.totals.latency_s;
+        for l in &run.fidelity.layers {
+            same += l.identical_share;
+            n_same += 1;
+        }
+        bar.inc(1);
+    }
+    bar.finish();
+    let gt = ground_truth(frames);
+    let n = frames.len().max(1) as f64;
+    println!("float engine (same frames):");
+    print!("{}", format_table(&spikingrtnh::eval::evaluate(&gt, &dt_float, cfg)?));
+    println!(
+        "deployment on {}: {} chips, {} cores; per frame: chip {:.4e} J + host {:.4e} J, latency {:.4e} s; \
+         mean identical spikes per layer {:.2}%",
+        dep.cfg.hw.name,
+        dep.mapping.chips,
+        dep.mapping.cores.len(),
+        chip_j / n,
+        host_j / n,
+        lat / n,
+        100.0 * same / n_same.max(1) as f64
+    );
+    println!("fixed point:");
+    Ok(EvalReport {
+        table: spikingrtnh::eval::evaluate(&gt, &dt_fixed, cfg)?,
+        energy: None,
+    })
+}

@@ -103,6 +103,12 @@ pub struct Args {
     /// Mode B: energy cost table (TOML `[energy]`); default 45 nm MAC/AC.
     #[arg(long)]
     pub costs: Option<PathBuf>,
+    /// Mode B: score the fixed-point deployment on this hardware file (e.g.
+    /// models/hw/loihi1.toml) beside the float run; no per-frame files.
+    #[arg(long, conflicts_with = "ann")]
+    pub deploy: Option<PathBuf>,
+    #[command(flatten)]
+    pub deploy_opts: super::deploy::DeployArgs,
 }
 
 fn eval_config(a: &Args) -> EvalConfig {
@@ -187,6 +193,9 @@ fn run_model(
     let engine_kind = super::run::pick_engine(args.engine, args.ann);
     let frames = load_split(layout, &args.split, &roi)
         .with_context(|| format!("reading split `{}` of {}", args.split, args.data.display()))?;
+    if let Some(hw) = &args.deploy {
+        return super::deploy::eval_split(&plan, &frames, hw, &args.deploy_opts, args.steps, args.ratio, cfg);
+    }
     let jobs = args
         .jobs
         .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))

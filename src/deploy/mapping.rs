@@ -14,8 +14,9 @@
 //!   block form lists of at most `synapses_per_block` synapses, each list
 //!   costing `n x (weight + delay + tag + index bits) + header` bits rounded
 //!   up to whole words; with sharing, the kernel is stored once per
-//!   compartment window: `windows x kernel volume x c_in` lists of the
-//!   block's channels. Index bits are `ceil(log2(neurons per core))`, clamped;
+//!   compartment window: `windows x (kernel offsets the block's sites use)
+//!   x c_in` lists of the block's channels (a strided transposed conv's
+//!   site uses only its phase's offsets). Index bits are `ceil(log2(neurons per core))`, clamped;
 //! * output axons: per neuron and outgoing projection, one axon per distinct
 //!   destination core (or, with sharing, `population_axon_slots` per
 //!   presynaptic site and destination core); spikes to the host count as one
@@ -414,12 +415,14 @@ fn block_usage(
         }
         // Presynaptic sites reaching the block, with how many of its sites each reaches.
         let mut all: Vec<usize> = Vec::new();
+        let mut used_k = vec![false; pr.kernel.volume()];
         for s in s0..s1 {
             let [z, y, x] = pr.dst_grid.coords(s);
-            for &(iz, _) in pr.inv[0].of(z) {
-                for &(iy, _) in pr.inv[1].of(y) {
-                    for &(ix, _) in pr.inv[2].of(x) {
+            for &(iz, kz) in pr.inv[0].of(z) {
+                for &(iy, ky) in pr.inv[1].of(y) {
+                    for &(ix, kx) in pr.inv[2].of(x) {
                         all.push(pr.src_grid.site(iz as usize, iy as usize, ix as usize));
+                        used_k[pr.k_index(kz, ky, kx)] = true;
                     }
                 }
             }
@@ -436,8 +439,8 @@ fn block_usage(
         if sharing {
             u.input_axons += reach.len() as u64;
             let windows = (u.neurons as usize).div_ceil(c.compartment_window) as u64;
-            u.synapse_bits +=
-                windows * (pr.kernel.volume() * pr.c_in) as u64 * list_bits(c, cg as u64, index_bits);
+            let k_used = used_k.iter().filter(|&&b| b).count();
+            u.synapse_bits += windows * (k_used * pr.c_in) as u64 * list_bits(c, cg as u64, index_bits);
         } else {
             u.input_axons += (reach.len() * pr.c_in) as u64;
             u.synapse_bits += reach

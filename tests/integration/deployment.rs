@@ -266,9 +266,9 @@ fn sanafe_energy_latency_messages_and_hops() {
             }
         }
     }
-    // The detailed model is this project's own; it is compared, not fitted.
+    // The detailed model (integer picoseconds, FIFO links and synapse units) reproduces SANA-FE's.
     eprintln!("detailed latency vs SANA-FE detailed: max relative difference {detailed_worst:.3e}");
-    assert!(detailed_worst < 0.05, "detailed latency off by {detailed_worst}");
+    assert!(detailed_worst < 1e-12, "detailed latency off by {detailed_worst}");
 }
 
 mod exact {
