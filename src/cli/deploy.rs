@@ -42,7 +42,12 @@ pub struct DeployArgs {
 
 impl DeployArgs {
     /// The deployment settings for hardware file `hw`.
-    pub fn config(&self, hw_path: &Path, timing: TimingModel, threads: usize) -> anyhow::Result<DeployConfig> {
+    pub fn config(
+        &self,
+        hw_path: &Path,
+        timing: TimingModel,
+        threads: usize,
+    ) -> anyhow::Result<DeployConfig> {
         let mut hw = Hardware::from_file(hw_path)?;
         if let Some(n) = self.chips {
             if n == 0 {
@@ -53,17 +58,21 @@ impl DeployArgs {
             hw.mesh.chips_x = n.div_ceil(y);
         }
         let parse = |s: &str, flag: &str| -> anyhow::Result<ScaleRule> {
-            s.parse::<ScaleRule>().map_err(|e| anyhow::anyhow!("{flag}: {e}"))
+            s.parse::<ScaleRule>()
+                .map_err(|e| anyhow::anyhow!("{flag}: {e}"))
         };
         let mut quant = QuantOptions {
             default: Some(parse(&self.quant, "--quant")?),
             per_layer: vec![],
+            lava_truncation: false,
         };
         for q in &self.quant_layer {
             let Some((name, rule)) = q.split_once('=') else {
                 bail!("--quant-layer `{q}`: expected NAME=RULE");
             };
-            quant.per_layer.push((name.to_string(), parse(rule, "--quant-layer")?));
+            quant
+                .per_layer
+                .push((name.to_string(), parse(rule, "--quant-layer")?));
         }
         Ok(DeployConfig {
             hw,
@@ -125,7 +134,8 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let plan = Plan::load(&a.model, &a.weights, false)?;
     let cfg = a.deploy.config(&a.hw, a.timing, threads)?;
     let t0 = Instant::now();
-    let dep = Deployment::new(&plan.graph, cfg).with_context(|| format!("deploying {} on {}", a.model.display(), a.hw.display()))?;
+    let dep = Deployment::new(&plan.graph, cfg)
+        .with_context(|| format!("deploying {} on {}", a.model.display(), a.hw.display()))?;
     let t_map = t0.elapsed().as_secs_f64();
     let points = read_points(&a.points)?;
     let opts = FrameOptions {
@@ -162,7 +172,11 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     }
     if let Some(d) = &a.export_sanafe {
         sanafe::export(d, &plan.graph, &dep, &run)?;
-        println!("wrote {}/arch.yaml and {}/net.yaml", d.display(), d.display());
+        println!(
+            "wrote {}/arch.yaml and {}/net.yaml",
+            d.display(),
+            d.display()
+        );
     }
     Ok(())
 }
@@ -203,7 +217,9 @@ pub fn eval_split(
         let at = format!("{},{}", f.seq, f.name);
         let points = read_points(&f.points_path)?;
         let inputs = plan.inputs(&points, &opts, &at)?;
-        let run = dep.run(&plan.graph, &inputs).with_context(|| format!("frame {at}"))?;
+        let run = dep
+            .run(&plan.graph, &inputs)
+            .with_context(|| format!("frame {at}"))?;
         dt_float.push(above_score(&decoder.decode(&run.float.head)?, thr));
         dt_fixed.push(above_score(&decoder.decode(&run.sim.head)?, thr));
         chip_j += run.totals.chip_energy_j;
@@ -219,7 +235,10 @@ pub fn eval_split(
     let gt = ground_truth(frames);
     let n = frames.len().max(1) as f64;
     println!("float engine (same frames):");
-    print!("{}", format_table(&spikingrtnh::eval::evaluate(&gt, &dt_float, cfg)?));
+    print!(
+        "{}",
+        format_table(&spikingrtnh::eval::evaluate(&gt, &dt_float, cfg)?)
+    );
     println!(
         "deployment on {}: {} chips, {} cores; per frame: chip {:.4e} J + host {:.4e} J, latency {:.4e} s; \
          mean identical spikes per layer {:.2}%",

@@ -194,7 +194,15 @@ fn run_model(
     let frames = load_split(layout, &args.split, &roi)
         .with_context(|| format!("reading split `{}` of {}", args.split, args.data.display()))?;
     if let Some(hw) = &args.deploy {
-        return super::deploy::eval_split(&plan, &frames, hw, &args.deploy_opts, args.steps, args.ratio, cfg);
+        return super::deploy::eval_split(
+            &plan,
+            &frames,
+            hw,
+            &args.deploy_opts,
+            args.steps,
+            args.ratio,
+            cfg,
+        );
     }
     let jobs = args
         .jobs

@@ -135,7 +135,10 @@ impl Deployment {
         let roles = super::host::roles(g, &cfg.host_layers)?;
         let on_chip: Vec<bool> = roles.iter().map(|r| *r == Role::Chip).collect();
         let quant = quant::quantize(g, &cfg.hw, &on_chip, &cfg.quant)?;
-        let mapped: Vec<bool> = roles.iter().map(|r| matches!(r, Role::Chip | Role::Source)).collect();
+        let mapped: Vec<bool> = roles
+            .iter()
+            .map(|r| matches!(r, Role::Chip | Role::Source))
+            .collect();
         let mapping = Mapping::auto(g, &cfg.hw, &mapped, cfg.sharing)?;
         Ok(Deployment {
             cfg,
@@ -200,7 +203,8 @@ impl Deployment {
         )?;
         let core_pop = self.core_pop();
         let names: Vec<&str> = EventCosts::named(&hw.energy).map(|x| x.0).to_vec();
-        let mut by_kind: BTreeMap<String, f64> = names.iter().map(|n| (n.to_string(), 0.0)).collect();
+        let mut by_kind: BTreeMap<String, f64> =
+            names.iter().map(|n| (n.to_string(), 0.0)).collect();
         let mut steps = Vec::new();
         let mut crit_latency = vec![0.0f64; g.pops.len()];
         for s in &r.steps {
@@ -231,7 +235,11 @@ impl Deployment {
                 messages: t.messages_out,
                 hops: t.hops_ew + t.hops_ns,
                 chip_hops: t.chip_hops,
-                critical_layer: if cp == usize::MAX { String::new() } else { g.pops[cp].name.clone() },
+                critical_layer: if cp == usize::MAX {
+                    String::new()
+                } else {
+                    g.pops[cp].name.clone()
+                },
             });
         }
         let chip_energy: f64 = steps.iter().map(|s| s.energy_j).sum();
@@ -260,7 +268,11 @@ impl Deployment {
                     }
                 }
             }
-            let lm = self.mapping.layers.iter().find(|l| l.layer == g.pops[p].name);
+            let lm = self
+                .mapping
+                .layers
+                .iter()
+                .find(|l| l.layer == g.pops[p].name);
             layers.push(LayerRun {
                 layer: g.pops[p].name.clone(),
                 role: *role,
@@ -271,7 +283,11 @@ impl Deployment {
                 messages: msg,
                 hops,
                 energy_j: en,
-                latency_share: if latency > 0.0 { crit_latency[p] / latency } else { 0.0 },
+                latency_share: if latency > 0.0 {
+                    crit_latency[p] / latency
+                } else {
+                    0.0
+                },
             });
         }
         // Fidelity.
@@ -295,7 +311,11 @@ impl Deployment {
                 layer: g.pops[p].name.clone(),
                 float_spikes: nf,
                 fixed_spikes: nx,
-                identical_share: if union == 0 { 1.0 } else { both as f64 / union as f64 },
+                identical_share: if union == 0 {
+                    1.0
+                } else {
+                    both as f64 / union as f64
+                },
             });
         }
         let mut max_diff = 0.0f64;

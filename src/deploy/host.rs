@@ -19,7 +19,10 @@ use crate::graph::{PopKind, SynapticGraph};
 pub fn roles(g: &SynapticGraph, host_layers: &[String]) -> Result<Vec<Role>> {
     for n in host_layers {
         if g.pop(n).is_none() {
-            return Err(Error::Config(format!("--host-layers: no layer `{n}` in model `{}`", g.name)));
+            return Err(Error::Config(format!(
+                "--host-layers: no layer `{n}` in model `{}`",
+                g.name
+            )));
         }
     }
     let default: Vec<String>;
@@ -52,8 +55,7 @@ pub fn roles(g: &SynapticGraph, host_layers: &[String]) -> Result<Vec<Role>> {
                 }) {
                     return Err(Error::Config(format!(
                         "--host-layers: host layer `{}` is fed by on-chip layer `{}`",
-                        pop.name,
-                        g.pops[g.projs[j].src].name
+                        pop.name, g.pops[g.projs[j].src].name
                     )));
                 }
                 let feeds_chip = pop.outgoing.iter().any(|&j| {

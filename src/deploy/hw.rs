@@ -195,7 +195,9 @@ impl Hardware {
     }
 
     fn validate(&self, path: &Path) -> Result<()> {
-        let bad = |key: &str, msg: String| Error::format(PathBuf::from(path), format!("key `{key}`: {msg}"));
+        let bad = |key: &str, msg: String| {
+            Error::format(PathBuf::from(path), format!("key `{key}`: {msg}"))
+        };
         let positive = [
             ("mesh.tiles_x", self.mesh.tiles_x),
             ("mesh.tiles_y", self.mesh.tiles_y),
@@ -205,7 +207,10 @@ impl Hardware {
             ("core.neurons", self.core.neurons),
             ("core.input_axons", self.core.input_axons),
             ("core.output_axons", self.core.output_axons),
-            ("core.population_axon_slots", self.core.population_axon_slots),
+            (
+                "core.population_axon_slots",
+                self.core.population_axon_slots,
+            ),
             ("core.synapses_per_block", self.core.synapses_per_block),
             ("core.compartment_window", self.core.compartment_window),
             ("core.decay_profiles", self.core.decay_profiles),
@@ -217,7 +222,9 @@ impl Hardware {
                 return Err(bad(k, "must be at least 1".into()));
             }
         }
-        if self.core.synapse_word_bits == 0 || self.core.synapse_memory_bits < self.core.synapse_word_bits {
+        if self.core.synapse_word_bits == 0
+            || self.core.synapse_memory_bits < self.core.synapse_word_bits
+        {
             return Err(bad(
                 "core.synapse_memory_bits",
                 format!(
@@ -227,7 +234,10 @@ impl Hardware {
             ));
         }
         if !(1..=16).contains(&self.core.weight_bits) {
-            return Err(bad("core.weight_bits", format!("{} is not in 1..=16", self.core.weight_bits)));
+            return Err(bad(
+                "core.weight_bits",
+                format!("{} is not in 1..=16", self.core.weight_bits),
+            ));
         }
         if self.core.index_bits_min > self.core.index_bits_max || self.core.index_bits_max > 32 {
             return Err(bad(
@@ -239,13 +249,19 @@ impl Hardware {
             ));
         }
         let f = &self.format;
-        for (k, v) in [("format.current_bits", f.current_bits), ("format.voltage_bits", f.voltage_bits)] {
+        for (k, v) in [
+            ("format.current_bits", f.current_bits),
+            ("format.voltage_bits", f.voltage_bits),
+        ] {
             if !(8..=31).contains(&v) {
                 return Err(bad(k, format!("{v} is not in 8..=31")));
             }
         }
         if !(1..=20).contains(&f.decay_bits) {
-            return Err(bad("format.decay_bits", format!("{} is not in 1..=20", f.decay_bits)));
+            return Err(bad(
+                "format.decay_bits",
+                format!("{} is not in 1..=20", f.decay_bits),
+            ));
         }
         if !(1..=30).contains(&f.threshold_mantissa_bits) || f.threshold_shift > 16 {
             return Err(bad(
@@ -265,7 +281,10 @@ impl Hardware {
                 ),
             ));
         }
-        if f.weight_exponent_min > f.weight_exponent_max || f.weight_exponent_min < -16 || f.weight_exponent_max > 16 {
+        if f.weight_exponent_min > f.weight_exponent_max
+            || f.weight_exponent_min < -16
+            || f.weight_exponent_max > 16
+        {
             return Err(bad(
                 "format.weight_exponent_min",
                 format!(
@@ -277,24 +296,37 @@ impl Hardware {
         for (section, c) in [("energy", &self.energy), ("latency", &self.latency)] {
             for (k, v) in c.named() {
                 if !v.is_finite() || v < 0.0 {
-                    return Err(bad(&format!("{section}.{k}"), format!("{v} must be finite and >= 0")));
+                    return Err(bad(
+                        &format!("{section}.{k}"),
+                        format!("{v} must be finite and >= 0"),
+                    ));
                 }
             }
         }
         let t = &self.barrier.table;
         if t.is_empty() || t[0][0] != 1.0 {
-            return Err(bad("barrier.table", "needs rows [tiles, ns] starting at 1 tile".into()));
+            return Err(bad(
+                "barrier.table",
+                "needs rows [tiles, ns] starting at 1 tile".into(),
+            ));
         }
         for (i, r) in t.iter().enumerate() {
             if !r[1].is_finite() || r[1] < 0.0 || (i > 0 && r[0] <= t[i - 1][0]) {
                 return Err(bad(
                     "barrier.table",
-                    format!("row {} {:?}: tiles must ascend and ns be finite and >= 0", i + 1, r),
+                    format!(
+                        "row {} {:?}: tiles must ascend and ns be finite and >= 0",
+                        i + 1,
+                        r
+                    ),
                 ));
             }
         }
         if !self.barrier.per_extra_chip_ns.is_finite() || self.barrier.per_extra_chip_ns < 0.0 {
-            return Err(bad("barrier.per_extra_chip_ns", "must be finite and >= 0".into()));
+            return Err(bad(
+                "barrier.per_extra_chip_ns",
+                "must be finite and >= 0".into(),
+            ));
         }
         Ok(())
     }

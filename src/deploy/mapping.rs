@@ -61,11 +61,21 @@ pub struct Usage {
     pub synapse_bits: u64,
 }
 
-pub const LIMITS: [&str; 4] = ["neurons", "input_axons", "output_axons", "synapse_memory_bits"];
+pub const LIMITS: [&str; 4] = [
+    "neurons",
+    "input_axons",
+    "output_axons",
+    "synapse_memory_bits",
+];
 
 impl Usage {
     fn get(&self, i: usize) -> u64 {
-        [self.neurons, self.input_axons, self.output_axons, self.synapse_bits][i]
+        [
+            self.neurons,
+            self.input_axons,
+            self.output_axons,
+            self.synapse_bits,
+        ][i]
     }
     fn max(&self, o: &Usage) -> Usage {
         Usage {
@@ -85,7 +95,9 @@ impl Usage {
     }
     /// The first limit exceeded, with the used and allowed values.
     fn exceeds(&self, caps: &Usage) -> Option<(usize, u64, u64)> {
-        (0..4).find(|&i| self.get(i) > caps.get(i)).map(|i| (i, self.get(i), caps.get(i)))
+        (0..4)
+            .find(|&i| self.get(i) > caps.get(i))
+            .map(|i| (i, self.get(i), caps.get(i)))
     }
 }
 
@@ -149,7 +161,12 @@ impl Mapping {
         self.block_core[m.first_block + m.block_of(site, ch)]
     }
 
-    fn finish(pops: Vec<Option<PopMap>>, addrs: Vec<CoreAddr>, layers: Vec<LayerMap>, sharing: bool) -> Mapping {
+    fn finish(
+        pops: Vec<Option<PopMap>>,
+        addrs: Vec<CoreAddr>,
+        layers: Vec<LayerMap>,
+        sharing: bool,
+    ) -> Mapping {
         let mut cores = addrs.clone();
         cores.sort();
         cores.dedup();
@@ -159,7 +176,11 @@ impl Mapping {
             .collect();
         let mut tiles: Vec<(u32, u32)> = cores.iter().map(|a| (a.chip, a.tile)).collect();
         tiles.dedup();
-        let chips = cores.iter().map(|a| a.chip).max().map_or(0, |c| c as usize + 1);
+        let chips = cores
+            .iter()
+            .map(|a| a.chip)
+            .max()
+            .map_or(0, |c| c as usize + 1);
         Mapping {
             pops,
             block_core,
@@ -173,7 +194,12 @@ impl Mapping {
 
     /// A hand-made mapping: each listed population is one block on the given
     /// core (several populations may share a core). Limits are checked.
-    pub fn manual(g: &SynapticGraph, hw: &Hardware, placed: &[(usize, CoreAddr)], sharing: bool) -> Result<Mapping> {
+    pub fn manual(
+        g: &SynapticGraph,
+        hw: &Hardware,
+        placed: &[(usize, CoreAddr)],
+        sharing: bool,
+    ) -> Result<Mapping> {
         let mut pops = vec![None; g.pops.len()];
         let mut addrs = Vec::new();
         let mut per_core: std::collections::BTreeMap<CoreAddr, Usage> = Default::default();
@@ -191,7 +217,10 @@ impl Mapping {
                 || a.tile as usize >= hw.mesh.tiles_per_chip()
                 || a.core as usize >= hw.mesh.cores_per_tile
             {
-                return Err(Error::Config(format!("layer `{}`: core {a} is not on the board", pop.name)));
+                return Err(Error::Config(format!(
+                    "layer `{}`: core {a} is not on the board",
+                    pop.name
+                )));
             }
             pops[p] = Some(m);
             addrs.push(a);
@@ -220,13 +249,24 @@ impl Mapping {
         }
         for &(p, a) in placed {
             let u = per_core[&a];
-            layers.push(layer_report(&g.pops[p].name, 1, pops[p].as_ref().expect("set"), &[u], &caps));
+            layers.push(layer_report(
+                &g.pops[p].name,
+                1,
+                pops[p].as_ref().expect("set"),
+                &[u],
+                &caps,
+            ));
         }
         Ok(Mapping::finish(pops, addrs, layers, sharing))
     }
 
     /// Partitions and places the populations with `mapped[p]`.
-    pub fn auto(g: &SynapticGraph, hw: &Hardware, mapped: &[bool], sharing: bool) -> Result<Mapping> {
+    pub fn auto(
+        g: &SynapticGraph,
+        hw: &Hardware,
+        mapped: &[bool],
+        sharing: bool,
+    ) -> Result<Mapping> {
         let mut pops: Vec<Option<PopMap>> = vec![None; g.pops.len()];
         let caps = Usage::caps(&hw.core);
         let mut reports: Vec<Option<LayerMap>> = vec![None; g.pops.len()];
@@ -251,24 +291,31 @@ impl Mapping {
                         site_blocks: pop.grid.sites().div_ceil(spb),
                         first_block: 0,
                     };
-                    let fits = |spb: usize, sample: bool| -> std::result::Result<Usage, (usize, u64, u64)> {
-                        let mut trial = pops.clone();
-                        trial[p] = Some(shape(spb));
-                        let m = trial[p].as_ref().expect("set");
-                        let nb = m.blocks();
-                        let step = if sample { (nb / 48).max(1) } else { 1 };
-                        let mut worst = Usage::default();
-                        let mut b = 0;
-                        while b < nb {
-                            let u = block_usage(g, hw, &trial, mapped, p, b, sharing);
-                            if let Some(x) = u.exceeds(&caps) {
-                                return Err(x);
+                    let fits =
+                        |spb: usize,
+                         sample: bool|
+                         -> std::result::Result<Usage, (usize, u64, u64)> {
+                            let mut trial = pops.clone();
+                            trial[p] = Some(shape(spb));
+                            let m = trial[p].as_ref().expect("set");
+                            let nb = m.blocks();
+                            let step = if sample { (nb / 48).max(1) } else { 1 };
+                            let mut worst = Usage::default();
+                            let mut b = 0;
+                            while b < nb {
+                                let u = block_usage(g, hw, &trial, mapped, p, b, sharing);
+                                if let Some(x) = u.exceeds(&caps) {
+                                    return Err(x);
+                                }
+                                worst = worst.max(&u);
+                                b = if b + step >= nb && b != nb - 1 {
+                                    nb - 1
+                                } else {
+                                    b + step
+                                };
                             }
-                            worst = worst.max(&u);
-                            b = if b + step >= nb && b != nb - 1 { nb - 1 } else { b + step };
-                        }
-                        Ok(worst)
-                    };
+                            Ok(worst)
+                        };
                     let hi = (nmax / cpb).max(1).min(pop.grid.sites());
                     match fits(1, true) {
                         Err(x) => failure = Some(x),
@@ -355,10 +402,17 @@ impl Mapping {
         }
         for p in 0..g.pops.len() {
             let Some(m) = pops[p].as_ref() else { continue };
-            let uses: Vec<Usage> = (0..m.blocks()).map(|b| block_usage(g, hw, &pops, mapped, p, b, sharing)).collect();
+            let uses: Vec<Usage> = (0..m.blocks())
+                .map(|b| block_usage(g, hw, &pops, mapped, p, b, sharing))
+                .collect();
             reports[p] = Some(layer_report(&g.pops[p].name, m.blocks(), m, &uses, &caps));
         }
-        Ok(Mapping::finish(pops, addrs, reports.into_iter().flatten().collect(), sharing))
+        Ok(Mapping::finish(
+            pops,
+            addrs,
+            reports.into_iter().flatten().collect(),
+            sharing,
+        ))
     }
 }
 
@@ -366,7 +420,9 @@ impl Mapping {
 fn list_bits(c: &CoreLimits, n: u64, index_bits: u32) -> u64 {
     let per = c.synapses_per_block as u64;
     let syn = (c.weight_bits + c.delay_bits + c.tag_bits + index_bits) as u64;
-    let block = |k: u64| (k * syn + c.block_header_bits).div_ceil(c.synapse_word_bits) * c.synapse_word_bits;
+    let block = |k: u64| {
+        (k * syn + c.block_header_bits).div_ceil(c.synapse_word_bits) * c.synapse_word_bits
+    };
     let (full, rem) = (n / per, n % per);
     full * block(per) + if rem > 0 { block(rem) } else { 0 }
 }
@@ -407,7 +463,8 @@ fn block_usage(
         ..Usage::default()
     };
     let per_core = (m.sites_per_block * m.channels_per_block).max(2);
-    let index_bits = (usize::BITS - (per_core - 1).leading_zeros()).clamp(c.index_bits_min, c.index_bits_max);
+    let index_bits =
+        (usize::BITS - (per_core - 1).leading_zeros()).clamp(c.index_bits_min, c.index_bits_max);
     for &j in &pop.incoming {
         let pr = &g.projs[j];
         if !mapped[pr.src] {
@@ -440,7 +497,8 @@ fn block_usage(
             u.input_axons += reach.len() as u64;
             let windows = (u.neurons as usize).div_ceil(c.compartment_window) as u64;
             let k_used = used_k.iter().filter(|&&b| b).count();
-            u.synapse_bits += windows * (k_used * pr.c_in) as u64 * list_bits(c, cg as u64, index_bits);
+            u.synapse_bits +=
+                windows * (k_used * pr.c_in) as u64 * list_bits(c, cg as u64, index_bits);
         } else {
             u.input_axons += (reach.len() * pr.c_in) as u64;
             u.synapse_bits += reach
@@ -453,7 +511,11 @@ fn block_usage(
     let mut cores = Vec::new();
     for &j in &pop.outgoing {
         let pr = &g.projs[j];
-        let dm = if mapped[pr.dst] { pops[pr.dst].as_ref() } else { None };
+        let dm = if mapped[pr.dst] {
+            pops[pr.dst].as_ref()
+        } else {
+            None
+        };
         for s in s0..s1 {
             let nd = match dm {
                 None => 1,

@@ -7,14 +7,14 @@
 //! (routing and hops), `sim` (the fixed-point run with its delays),
 //! `timing` (simple and detailed latency), `report`, `sanafe` (export).
 
+pub mod frame;
+pub mod host;
 pub mod hw;
 pub mod lif_fixed;
 pub mod mapping;
-pub mod quant;
 pub mod noc;
-pub mod sim;
-pub mod timing;
-pub mod host;
-pub mod frame;
+pub mod quant;
 pub mod report;
 pub mod sanafe;
+pub mod sim;
+pub mod timing;

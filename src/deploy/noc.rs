@@ -53,12 +53,18 @@ pub fn path(m: &Mesh, a: CoreAddr, b: CoreAddr, out: &mut Vec<(Link, bool)>) {
     let (tx, ty) = (m.tiles_x as i64, m.tiles_y as i64);
     while x != bx {
         let nx = if bx > x { x + 1 } else { x - 1 };
-        out.push(((x as u32, y as u32, if bx > x { 0 } else { 1 }), x / tx != nx / tx));
+        out.push((
+            (x as u32, y as u32, if bx > x { 0 } else { 1 }),
+            x / tx != nx / tx,
+        ));
         x = nx;
     }
     while y != by {
         let ny = if by > y { y + 1 } else { y - 1 };
-        out.push(((x as u32, y as u32, if by > y { 2 } else { 3 }), y / ty != ny / ty));
+        out.push((
+            (x as u32, y as u32, if by > y { 2 } else { 3 }),
+            y / ty != ny / ty,
+        ));
         y = ny;
     }
 }
@@ -78,19 +84,44 @@ mod tests {
     }
 
     fn at(chip: u32, tile: u32) -> CoreAddr {
-        CoreAddr { chip, tile, core: 0 }
+        CoreAddr {
+            chip,
+            tile,
+            core: 0,
+        }
     }
 
     #[test]
     fn hops_by_hand() {
         let m = mesh();
         // Tile 5 is at (1, 1): one hop east, one north.
-        assert_eq!(route(&m, at(0, 0), at(0, 5)), Hops { ew: 1, ns: 1, chip: 0 });
+        assert_eq!(
+            route(&m, at(0, 0), at(0, 5)),
+            Hops {
+                ew: 1,
+                ns: 1,
+                chip: 0
+            }
+        );
         assert_eq!(route(&m, at(0, 0), at(0, 0)), Hops::default());
         // Chip 2 sits at chip (1, 0): tile 0 there is global (8, 0).
-        assert_eq!(route(&m, at(0, 31), at(2, 0)), Hops { ew: 1, ns: 3, chip: 1 });
+        assert_eq!(
+            route(&m, at(0, 31), at(2, 0)),
+            Hops {
+                ew: 1,
+                ns: 3,
+                chip: 1
+            }
+        );
         // Chip 3 at (1, 1): global (8, 4); from (0, 0) 8 east, 4 north, 2 crossings.
-        assert_eq!(route(&m, at(0, 0), at(3, 0)), Hops { ew: 8, ns: 4, chip: 2 });
+        assert_eq!(
+            route(&m, at(0, 0), at(3, 0)),
+            Hops {
+                ew: 8,
+                ns: 4,
+                chip: 2
+            }
+        );
         let mut p = Vec::new();
         path(&m, at(0, 0), at(3, 0), &mut p);
         assert_eq!(p.len(), 12);

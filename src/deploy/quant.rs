@@ -3,8 +3,12 @@
 //!
 //! Contract. For a population fed by projections with float weights `w`:
 //!
-//! * mantissa scale `2^p`: `m = round(w * 2^p)` (half away from zero), then
-//!   Lava's clip to `[-256, 255]` and low-bit drop (`lif_fixed::truncate_weight`).
+//! * mantissa scale `2^p`: `m = round(w * 2^p)` to the nearest mantissa the
+//!   hardware stores (a multiple of `2^(8 - weight_bits + 1)`, half away from
+//!   zero), then Lava's clip to `[-256, 255]` and low-bit drop
+//!   (`lif_fixed::truncate_weight`), a no-op on such mantissas. With
+//!   `lava_truncation` it rounds to integers and the drop floors them, as
+//!   Lava does with given integer weights.
 //!   Rule `netx` takes lava-dl netx's choice, `p = floor(log2(min(127 / max,
 //!   128 / |min|))) + 1` (the largest weight lands in the top bit, no
 //!   clipping); `min_error` tries `p` from netx - 2 to netx + 3 and keeps the
@@ -62,6 +66,11 @@ impl std::str::FromStr for ScaleRule {
 pub struct QuantOptions {
     pub default: Option<ScaleRule>,
     pub per_layer: Vec<(String, ScaleRule)>,
+    /// Round straight to the mantissas the hardware stores (the default,
+    /// unbiased), instead of rounding to integers and letting Lava's low-bit
+    /// drop floor them (`lava_truncation`, which biases every weight down by
+    /// half a stored step on average; the cross-check fixture uses it).
+    pub lava_truncation: bool,
 }
 
 impl QuantOptions {
@@ -132,7 +141,12 @@ fn round_half_away(x: f64) -> i64 {
 }
 
 /// Quantises the populations with `on_chip[p]`.
-pub fn quantize(g: &SynapticGraph, hw: &Hardware, on_chip: &[bool], opts: &QuantOptions) -> Result<Quantized> {
+pub fn quantize(
+    g: &SynapticGraph,
+    hw: &Hardware,
+    on_chip: &[bool],
+    opts: &QuantOptions,
+) -> Result<Quantized> {
     let f = &hw.format;
     let mut pops = vec![None; g.pops.len()];
     let mut projs = vec![None; g.projs.len()];
@@ -149,17 +163,26 @@ pub fn quantize(g: &SynapticGraph, hw: &Hardware, on_chip: &[bool], opts: &Quant
             return Err(err("only LIF layers can run on the chip".into()));
         };
         if lif.reset != ResetMode::Zero {
-            return Err(err("Loihi's LIF resets to 0; the model's reset = \"subtract\" cannot be deployed".into()));
+            return Err(err(
+                "Loihi's LIF resets to 0; the model's reset = \"subtract\" cannot be deployed"
+                    .into(),
+            ));
         }
         if lif.init != InitMode::Zero {
-            return Err(err("Loihi's LIF starts at v = 0; the model's init = \"uniform\" cannot be deployed".into()));
+            return Err(err(
+                "Loihi's LIF starts at v = 0; the model's init = \"uniform\" cannot be deployed"
+                    .into(),
+            ));
         }
         let incoming: Vec<usize> = pop.incoming.clone();
         let (mut wmax, mut wmin) = (0.0f64, 0.0f64);
         for &j in &incoming {
             for (i, &w) in g.projs[j].weight.iter().enumerate() {
                 if !w.is_finite() {
-                    return Err(err(format!("weight {i} of projection `{}` is {w}", g.projs[j].name)));
+                    return Err(err(format!(
+                        "weight {i} of projection `{}` is {w}",
+                        g.projs[j].name
+                    )));
                 }
                 wmax = wmax.max(w as f64);
                 wmin = wmin.min(w as f64);
@@ -180,7 +203,17 @@ pub fn quantize(g: &SynapticGraph, hw: &Hardware, on_chip: &[bool], opts: &Quant
             }
         };
         let wb = hw.core.weight_bits;
-        let mant = |w: f32, p: i32| truncate_weight(round_half_away(w as f64 * (p as f64).exp2()), wb, true);
+        // The stored grid: Lava keeps multiples of 2^drop.
+        let step = (1i64 << (8i64 - wb as i64 + 1).max(0)) as f64;
+        let raw_of = |w: f32, p: i32| -> i64 {
+            let x = w as f64 * (p as f64).exp2();
+            if opts.lava_truncation {
+                round_half_away(x)
+            } else {
+                round_half_away(x / step) * step as i64
+            }
+        };
+        let mant = |w: f32, p: i32| truncate_weight(raw_of(w, p), wb, true);
         let sse = |p: i32| -> f64 {
             incoming
                 .iter()
@@ -211,13 +244,16 @@ pub fn quantize(g: &SynapticGraph, hw: &Hardware, on_chip: &[bool], opts: &Quant
         let bmant_max = (1i64 << (f.bias_mantissa_bits - 1)) - 1;
         let bias_fits = |e: i32| {
             let scale = ((p + 6 + e) as f64).exp2();
-            pop.bias
-                .iter()
-                .all(|&b| (round_half_away(b as f64 * scale) >> f.bias_exponent_max).abs() <= bmant_max)
+            pop.bias.iter().all(|&b| {
+                (round_half_away(b as f64 * scale) >> f.bias_exponent_max).abs() <= bmant_max
+            })
         };
         let vth_of = |e: i32| -> Option<i64> {
             let k = p + e - 1;
-            (0..=62).contains(&k).then(|| 1i64 << k).filter(|&v| v <= vth_max)
+            (0..=62)
+                .contains(&k)
+                .then(|| 1i64 << k)
+                .filter(|&v| v <= vth_max)
         };
         let mut cands: Vec<i32> = (f.weight_exponent_min..=f.weight_exponent_max).collect();
         cands.sort_by_key(|e| (e.abs(), -e));
@@ -257,7 +293,8 @@ pub fn quantize(g: &SynapticGraph, hw: &Hardware, on_chip: &[bool], opts: &Quant
                 let m = round_half_away(c as f64 / (x as f64).exp2());
                 let eff = m << x;
                 if b != 0.0 {
-                    bias_rel = bias_rel.max(((eff as f64 / scale) - b as f64).abs() / b.abs() as f64);
+                    bias_rel =
+                        bias_rel.max(((eff as f64 / scale) - b as f64).abs() / b.abs() as f64);
                 }
                 eff
             })
@@ -270,7 +307,7 @@ pub fn quantize(g: &SynapticGraph, hw: &Hardware, on_chip: &[bool], opts: &Quant
             let mut mants = Vec::with_capacity(pr.weight.len());
             let mut ws = Vec::with_capacity(pr.weight.len());
             for &w in &pr.weight {
-                let raw = round_half_away(w as f64 * (p as f64).exp2());
+                let raw = raw_of(w, p);
                 let m = truncate_weight(raw, wb, true);
                 n += 1;
                 clipped += u64::from(!(-256..=255).contains(&raw));
@@ -279,7 +316,11 @@ pub fn quantize(g: &SynapticGraph, hw: &Hardware, on_chip: &[bool], opts: &Quant
                 emax = emax.max(err);
                 esum += err;
                 mants.push(m as i16);
-                ws.push(if shift >= 0 { (m << shift) as i32 } else { (m >> -shift) as i32 });
+                ws.push(if shift >= 0 {
+                    (m << shift) as i32
+                } else {
+                    (m >> -shift) as i32
+                });
             }
             // Worst case: every presynaptic input of one postsynaptic channel active.
             let mut per_co = vec![0i64; pr.c_out];
@@ -287,7 +328,10 @@ pub fn quantize(g: &SynapticGraph, hw: &Hardware, on_chip: &[bool], opts: &Quant
                 per_co[i % pr.c_out] += (w as i64).abs();
             }
             worst += per_co.into_iter().max().unwrap_or(0);
-            projs[j] = Some(QuantProj { weight: ws, mantissa: mants });
+            projs[j] = Some(QuantProj {
+                weight: ws,
+                mantissa: mants,
+            });
         }
         let lif_fixed = FixedLif::new(f, du, dv, vth);
         layers.push(LayerQuant {
@@ -315,5 +359,9 @@ pub fn quantize(g: &SynapticGraph, hw: &Hardware, on_chip: &[bool], opts: &Quant
             current_per_unit: scale,
         });
     }
-    Ok(Quantized { pops, projs, layers })
+    Ok(Quantized {
+        pops,
+        projs,
+        layers,
+    })
 }

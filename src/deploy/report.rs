@@ -69,7 +69,12 @@ pub struct FidelitySection {
 }
 
 impl DeployReport {
-    pub fn new(dep: &Deployment, run: &FrameRun, hw_file: &Path, detections: Option<Detections>) -> Self {
+    pub fn new(
+        dep: &Deployment,
+        run: &FrameRun,
+        hw_file: &Path,
+        detections: Option<Detections>,
+    ) -> Self {
         let hw = &dep.cfg.hw;
         DeployReport {
             hardware: HardwareInfo {
@@ -99,18 +104,31 @@ impl DeployReport {
 
     /// Writes the report as pretty JSON, atomically.
     pub fn write(&self, path: &Path) -> Result<()> {
-        let text = serde_json::to_string_pretty(self).map_err(|e| Error::format(path, e.to_string()))?;
+        let text =
+            serde_json::to_string_pretty(self).map_err(|e| Error::format(path, e.to_string()))?;
         crate::io::write_atomic(path, text.as_bytes())
     }
 
     /// The printed tables.
     pub fn table(&self) -> String {
         let mut s = String::new();
-        let _ = writeln!(s, "hardware {} ({})", self.hardware.name, self.hardware.source);
+        let _ = writeln!(
+            s,
+            "hardware {} ({})",
+            self.hardware.name, self.hardware.source
+        );
         let _ = writeln!(
             s,
             "\n{:<16} {:>6} {:>6} {:>20} {:>14} {:>12} {:>12} {:>12} {:>8}",
-            "layer", "depth", "cores", "binding limit", "synaptic ops", "messages", "hops", "energy J", "latency"
+            "layer",
+            "depth",
+            "cores",
+            "binding limit",
+            "synaptic ops",
+            "messages",
+            "hops",
+            "energy J",
+            "latency"
         );
         for l in &self.layers {
             let _ = writeln!(
@@ -190,9 +208,17 @@ impl DeployReport {
                 100.0 * l.identical_share
             );
         }
-        let _ = writeln!(s, "max head difference {:.4e}", self.fidelity.spikes.max_head_abs_diff);
+        let _ = writeln!(
+            s,
+            "max head difference {:.4e}",
+            self.fidelity.spikes.max_head_abs_diff
+        );
         if let Some(d) = &self.fidelity.detections {
-            let _ = writeln!(s, "detections above the eval threshold: float {}, fixed point {}", d.float, d.fixed);
+            let _ = writeln!(
+                s,
+                "detections above the eval threshold: float {}, fixed point {}",
+                d.float, d.fixed
+            );
         }
         s
     }
@@ -207,7 +233,10 @@ pub fn write_placement_png(path: &Path, dep: &Deployment, run: &FrameRun) -> Res
     // Chip columns in use (chips fill column by column: chip c at (c / chips_y, c % chips_y)).
     let cols = chips_used.div_ceil(m.chips_y).max(1);
     let rows = if cols > 1 { m.chips_y } else { chips_used };
-    let side = (1..=m.cores_per_tile).take_while(|s| s * s <= m.cores_per_tile).last().unwrap_or(1);
+    let side = (1..=m.cores_per_tile)
+        .take_while(|s| s * s <= m.cores_per_tile)
+        .last()
+        .unwrap_or(1);
     let side_y = m.cores_per_tile.div_ceil(side);
     let px = 2usize;
     let (tw, th) = (side * px, side_y * px);
@@ -220,7 +249,10 @@ pub fn write_placement_png(path: &Path, dep: &Deployment, run: &FrameRun) -> Res
     let mut load = vec![0u64; map.cores.len()];
     for s in &run.sim.steps {
         for (l, c) in load.iter_mut().zip(&s.per_core) {
-            *l += c.synaptic_ops + c.neuron_updates_active + c.neuron_updates_inactive + c.source_spikes;
+            *l += c.synaptic_ops
+                + c.neuron_updates_active
+                + c.neuron_updates_inactive
+                + c.source_spikes;
         }
     }
     let max = load.iter().copied().max().unwrap_or(1).max(1) as f64;
@@ -231,7 +263,10 @@ pub fn write_placement_png(path: &Path, dep: &Deployment, run: &FrameRun) -> Res
         }
     };
     for chip in 0..cols * rows {
-        let (cx, cy) = (chip / m.chips_y.min(rows).max(1), chip % m.chips_y.min(rows).max(1));
+        let (cx, cy) = (
+            chip / m.chips_y.min(rows).max(1),
+            chip % m.chips_y.min(rows).max(1),
+        );
         for tile in 0..m.tiles_per_chip() {
             let (x, y) = (tile / m.tiles_y, tile % m.tiles_y);
             for core in 0..m.cores_per_tile {
@@ -253,7 +288,11 @@ pub fn write_placement_png(path: &Path, dep: &Deployment, run: &FrameRun) -> Res
         let ox = 1 + cx * (m.tiles_x * tw + 1) + x * tw + (core % side) * px;
         let oy = 1 + cy * (m.tiles_y * th + 1) + y * th + (core / side) * px;
         let t = ((load[i] as f64 + 1.0).ln() / (max + 1.0).ln()).clamp(0.0, 1.0);
-        let c = [(30.0 + 225.0 * t) as u8, (30.0 + 200.0 * t) as u8, (140.0 * (1.0 - t)) as u8 + 20];
+        let c = [
+            (30.0 + 225.0 * t) as u8,
+            (30.0 + 200.0 * t) as u8,
+            (140.0 * (1.0 - t)) as u8 + 20,
+        ];
         for dx in 0..px {
             for dy in 0..px {
                 paint(ox + dx, oy + dy, c);

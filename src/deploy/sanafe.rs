@@ -48,9 +48,20 @@ pub fn export(dir: &Path, g: &SynapticGraph, dep: &Deployment, run: &FrameRun) -
     let ns = |v: f64| format!("{:e}", v * 1e-9);
     let mut arch = String::new();
     use std::fmt::Write as _;
-    let _ = writeln!(arch, "# Exported by spikingrtnh from hardware file `{}` ({}).", hw.name, hw.source);
-    let _ = writeln!(arch, "architecture:\n  name: {}\n  attributes:\n    topology: mesh", hw.name);
-    let _ = writeln!(arch, "    width: {w}\n    height: {h}\n    link_buffer_size: 16\n    sync_model: table");
+    let _ = writeln!(
+        arch,
+        "# Exported by spikingrtnh from hardware file `{}` ({}).",
+        hw.name, hw.source
+    );
+    let _ = writeln!(
+        arch,
+        "architecture:\n  name: {}\n  attributes:\n    topology: mesh",
+        hw.name
+    );
+    let _ = writeln!(
+        arch,
+        "    width: {w}\n    height: {h}\n    link_buffer_size: 16\n    sync_model: table"
+    );
     let rows: Vec<String> = hw
         .barrier
         .table
@@ -58,11 +69,29 @@ pub fn export(dir: &Path, g: &SynapticGraph, dep: &Deployment, run: &FrameRun) -
         .map(|r| format!("{}: {:e}", r[0] as u64, r[1] * 1e-9))
         .collect();
     let _ = writeln!(arch, "    latency_sync: {{ {} }}", rows.join(", "));
-    let _ = writeln!(arch, "  tile:\n    - name: tile[0..{}]\n      attributes:", tiles - 1);
-    for (d, en, la) in [("north", e.hop_ns, l.hop_ns), ("east", e.hop_ew, l.hop_ew), ("south", e.hop_ns, l.hop_ns), ("west", e.hop_ew, l.hop_ew)] {
-        let _ = writeln!(arch, "        energy_{d}_hop: {}\n        latency_{d}_hop: {}", pj(en), ns(la));
+    let _ = writeln!(
+        arch,
+        "  tile:\n    - name: tile[0..{}]\n      attributes:",
+        tiles - 1
+    );
+    for (d, en, la) in [
+        ("north", e.hop_ns, l.hop_ns),
+        ("east", e.hop_ew, l.hop_ew),
+        ("south", e.hop_ns, l.hop_ns),
+        ("west", e.hop_ew, l.hop_ew),
+    ] {
+        let _ = writeln!(
+            arch,
+            "        energy_{d}_hop: {}\n        latency_{d}_hop: {}",
+            pj(en),
+            ns(la)
+        );
     }
-    let _ = writeln!(arch, "      core:\n        - name: core[0..{}]\n          attributes:", m.cores_per_tile - 1);
+    let _ = writeln!(
+        arch,
+        "      core:\n        - name: core[0..{}]\n          attributes:",
+        m.cores_per_tile - 1
+    );
     let _ = writeln!(arch, "            buffer_position: soma\n            buffer_inside_unit: false\n            max_neurons_supported: {}", hw.core.neurons);
     let _ = writeln!(arch, "          axon_in:\n            - name: axon_in\n              attributes:\n                energy_message_in: {}\n                latency_message_in: {}", pj(e.message_in), ns(l.message_in));
     let _ = writeln!(arch, "          soma:\n            - name: lif\n              attributes:\n                model: leaky_integrate_fire");
@@ -72,7 +101,14 @@ pub fn export(dir: &Path, g: &SynapticGraph, dep: &Deployment, run: &FrameRun) -
         pj(e.neuron_access), ns(l.neuron_access), pj(e.neuron_update_active), ns(l.neuron_update_active), pj(e.spike), ns(l.spike)
     );
     let _ = writeln!(arch, "            - name: inputs[0..{}]\n              attributes:\n                model: input", hw.core.neurons - 1);
-    for k in ["energy_access_neuron", "latency_access_neuron", "energy_update_neuron", "latency_update_neuron", "energy_spike_out", "latency_spike_out"] {
+    for k in [
+        "energy_access_neuron",
+        "latency_access_neuron",
+        "energy_update_neuron",
+        "latency_update_neuron",
+        "energy_spike_out",
+        "latency_spike_out",
+    ] {
         let _ = writeln!(arch, "                {k}: 0.0");
     }
     let _ = writeln!(arch, "          dendrite:\n            - name: dendrites\n              attributes:\n                model: accumulator\n                energy_update: 0.0\n                latency_update: 0.0");
@@ -84,13 +120,21 @@ pub fn export(dir: &Path, g: &SynapticGraph, dep: &Deployment, run: &FrameRun) -
     let unit = (-shift as f64).exp2();
     let steps = run.sim.float_steps;
     let fill = |out: &mut dyn Write| -> std::io::Result<()> {
-        writeln!(out, "# Exported by spikingrtnh: `{}` on `{}`, {} input steps.", g.name, hw.name, steps)?;
+        writeln!(
+            out,
+            "# Exported by spikingrtnh: `{}` on `{}`, {} input steps.",
+            g.name, hw.name, steps
+        )?;
         writeln!(out, "network:\n  name: {}\n  groups:", g.name)?;
         for (p, role) in dep.roles.iter().enumerate() {
             let pop = &g.pops[p];
             match role {
                 Role::Source => {
-                    writeln!(out, "    - name: {}\n      attributes: [log_spikes: true]\n      neurons:", pop.name)?;
+                    writeln!(
+                        out,
+                        "    - name: {}\n      attributes: [log_spikes: true]\n      neurons:",
+                        pop.name
+                    )?;
                     let src = run.float.spikes.as_ref().map(|r| &r.per_pop[p]);
                     let mut trains = vec![vec![0u8; steps]; pop.neurons()];
                     if let Some(s) = src {
@@ -118,7 +162,11 @@ pub fn export(dir: &Path, g: &SynapticGraph, dep: &Deployment, run: &FrameRun) -
                         (unity - (q.lif.du as f64 + 1.0)).max(0.0) / unity
                     )?;
                     for i in 0..pop.neurons() {
-                        writeln!(out, "        - {i}: [bias: {:?}]", q.bias[i % pop.channels] as f64 * unit)?;
+                        writeln!(
+                            out,
+                            "        - {i}: [bias: {:?}]",
+                            q.bias[i % pop.channels] as f64 * unit
+                        )?;
                     }
                 }
                 _ => {}
@@ -129,7 +177,9 @@ pub fn export(dir: &Path, g: &SynapticGraph, dep: &Deployment, run: &FrameRun) -
             if dep.roles[pr.dst] != Role::Chip {
                 continue;
             }
-            let Some(qp) = dep.quant.projs[j].as_ref() else { continue };
+            let Some(qp) = dep.quant.projs[j].as_ref() else {
+                continue;
+            };
             let (sn, dn) = (&g.pops[pr.src].name, &g.pops[pr.dst].name);
             for site in 0..pr.src_grid.sites() {
                 let [z, y, x] = pr.src_grid.coords(site);
@@ -170,7 +220,11 @@ pub fn export(dir: &Path, g: &SynapticGraph, dep: &Deployment, run: &FrameRun) -
                 let (x, y) = noc::tile_xy(m, a);
                 let tile = x * h + y;
                 if *role == Role::Source {
-                    writeln!(out, "  - {}.{i}: [core: {tile}.{}, soma: \"inputs[{}]\"]", pop.name, a.core, slot[c])?;
+                    writeln!(
+                        out,
+                        "  - {}.{i}: [core: {tile}.{}, soma: \"inputs[{}]\"]",
+                        pop.name, a.core, slot[c]
+                    )?;
                     slot[c] += 1;
                 } else {
                     writeln!(out, "  - {}.{i}: [core: {tile}.{}]", pop.name, a.core)?;

@@ -184,6 +184,7 @@ struct PopState {
 }
 
 /// Runs the deployment.
+#[allow(clippy::too_many_arguments)]
 pub fn run(
     g: &SynapticGraph,
     hw: &Hardware,
@@ -196,14 +197,20 @@ pub fn run(
 ) -> Result<SimResult> {
     let np = g.pops.len();
     if roles.len() != np {
-        return Err(Error::Config(format!("{} roles for {np} populations", roles.len())));
+        return Err(Error::Config(format!(
+            "{} roles for {np} populations",
+            roles.len()
+        )));
     }
     let mut depth = vec![0usize; np];
     for p in 0..np {
         match roles[p] {
             Role::Chip => {
                 if q.pops[p].is_none() || map.pops[p].is_none() {
-                    return Err(Error::Config(format!("layer `{}` is on chip but not quantised or mapped", g.pops[p].name)));
+                    return Err(Error::Config(format!(
+                        "layer `{}` is on chip but not quantised or mapped",
+                        g.pops[p].name
+                    )));
                 }
                 let d = g.pops[p]
                     .incoming
@@ -214,17 +221,21 @@ pub fn run(
                     .max();
                 depth[p] = d.map_or(0, |d| d + 1);
             }
-            Role::Source => {
-                if map.pops[p].is_none() {
-                    return Err(Error::Config(format!("source layer `{}` is not mapped", g.pops[p].name)));
-                }
+            Role::Source if map.pops[p].is_none() => {
+                return Err(Error::Config(format!(
+                    "source layer `{}` is not mapped",
+                    g.pops[p].name
+                )));
             }
             _ => {}
         }
     }
     for s in sources {
         if roles.get(s.pop) != Some(&Role::Source) {
-            return Err(Error::Config(format!("spikes given for `{}`, which is not a source", g.pops[s.pop].name)));
+            return Err(Error::Config(format!(
+                "spikes given for `{}`, which is not a source",
+                g.pops[s.pop].name
+            )));
         }
         if s.spikes.len() < float_steps {
             return Err(Error::Config(format!(
@@ -264,11 +275,20 @@ pub fn run(
             mapped_per_core[map.block_core[m.first_block + b]] += ((s1 - s0) * (c1 - c0)) as u64;
         }
     }
-    let mut rec_spikes = opts.record_spikes.then(|| vec![vec![Vec::new(); chip_steps]; np]);
-    let mut rec_v = opts.record_potentials.then(|| vec![vec![Vec::new(); chip_steps]; np]);
+    let mut rec_spikes = opts
+        .record_spikes
+        .then(|| vec![vec![Vec::new(); chip_steps]; np]);
+    let mut rec_v = opts
+        .record_potentials
+        .then(|| vec![vec![Vec::new(); chip_steps]; np]);
     // Spikes needed by the host readouts, per population and chip step.
     let needed_by_host: Vec<bool> = (0..np)
-        .map(|p| g.pops[p].outgoing.iter().any(|&j| roles[g.projs[j].dst] == Role::HostReadout))
+        .map(|p| {
+            g.pops[p]
+                .outgoing
+                .iter()
+                .any(|&j| roles[g.projs[j].dst] == Role::HostReadout)
+        })
         .collect();
     let mut host_spikes: Vec<Vec<Vec<u64>>> = vec![vec![Vec::new(); chip_steps]; np];
     let mut steps = Vec::with_capacity(chip_steps);
@@ -344,8 +364,10 @@ pub fn run(
         }
         // 2. Delivery of this step's spikes.
         let mut messages = Vec::new();
-        for p in 0..np {
-            let Some((sp, emit)) = emitted[p].as_ref() else { continue };
+        for (p, em) in emitted.iter().enumerate() {
+            let Some((sp, emit)) = em.as_ref() else {
+                continue;
+            };
             if sp.is_empty() {
                 continue;
             }
@@ -354,7 +376,20 @@ pub fn run(
                 if roles[d] != Role::Chip {
                     continue;
                 }
-                let (cores, msgs) = deliver(g, hw, q, map, p, j, sp, emit, state[d].as_mut().expect("chip"), ncores, threads, opts.record_messages);
+                let (cores, msgs) = deliver(
+                    g,
+                    hw,
+                    q,
+                    map,
+                    p,
+                    j,
+                    sp,
+                    emit,
+                    state[d].as_mut().expect("chip"),
+                    ncores,
+                    threads,
+                    opts.record_messages,
+                );
                 for (a, b) in per_core.iter_mut().zip(&cores) {
                     a.add(b);
                 }
@@ -448,74 +483,86 @@ fn deliver(
             })
         })
         .collect();
-    let work = |(lo, hi, a, f): (usize, usize, &mut [i32], &mut [bool])| -> (Vec<Counts>, Vec<Message>) {
-        let mut cc = vec![Counts::default(); ncores];
-        let mut msgs = Vec::new();
-        let mut per_dst: Vec<(usize, u32)> = Vec::new();
-        for (n, &k) in sp.iter().enumerate() {
-            let (site, ci) = unpack(k);
-            let [z, y, x] = pr.src_grid.coords(site);
-            per_dst.clear();
-            for &(oz, kz) in pr.fwd[0].of(z) {
-                for &(oy, ky) in pr.fwd[1].of(y) {
-                    for &(ox, kx) in pr.fwd[2].of(x) {
-                        let o = pr.dst_grid.site(oz as usize, oy as usize, ox as usize);
-                        if o < lo || o >= hi {
-                            continue;
-                        }
-                        let kk = pr.k_index(kz, ky, kx);
-                        let r = kk * pr.c_in + ci;
-                        let row = &w[r * c_out..(r + 1) * c_out];
-                        let base = (o - lo) * c_out;
-                        // Adding a zero weight changes nothing; only stored (non-zero) synapses count.
-                        for ((av, fv), &wv) in a[base..base + c_out].iter_mut().zip(&mut f[base..base + c_out]).zip(row) {
-                            *av = av.wrapping_add(wv);
-                            *fv |= wv != 0;
-                        }
-                        for grp in 0..dm.channel_groups {
-                            let ops = nnz[r * dm.channel_groups + grp];
-                            let core = map.block_core[dm.first_block + (o / dm.sites_per_block) * dm.channel_groups + grp];
-                            match per_dst.iter_mut().find(|e| e.0 == core) {
-                                Some(e) => e.1 += ops,
-                                None => per_dst.push((core, ops)),
+    let work =
+        |(lo, hi, a, f): (usize, usize, &mut [i32], &mut [bool])| -> (Vec<Counts>, Vec<Message>) {
+            let mut cc = vec![Counts::default(); ncores];
+            let mut msgs = Vec::new();
+            let mut per_dst: Vec<(usize, u32)> = Vec::new();
+            for (n, &k) in sp.iter().enumerate() {
+                let (site, ci) = unpack(k);
+                let [z, y, x] = pr.src_grid.coords(site);
+                per_dst.clear();
+                for &(oz, kz) in pr.fwd[0].of(z) {
+                    for &(oy, ky) in pr.fwd[1].of(y) {
+                        for &(ox, kx) in pr.fwd[2].of(x) {
+                            let o = pr.dst_grid.site(oz as usize, oy as usize, ox as usize);
+                            if o < lo || o >= hi {
+                                continue;
+                            }
+                            let kk = pr.k_index(kz, ky, kx);
+                            let r = kk * pr.c_in + ci;
+                            let row = &w[r * c_out..(r + 1) * c_out];
+                            let base = (o - lo) * c_out;
+                            // Adding a zero weight changes nothing; only stored (non-zero) synapses count.
+                            for ((av, fv), &wv) in a[base..base + c_out]
+                                .iter_mut()
+                                .zip(&mut f[base..base + c_out])
+                                .zip(row)
+                            {
+                                *av = av.wrapping_add(wv);
+                                *fv |= wv != 0;
+                            }
+                            for grp in 0..dm.channel_groups {
+                                let ops = nnz[r * dm.channel_groups + grp];
+                                let core = map.block_core[dm.first_block
+                                    + (o / dm.sites_per_block) * dm.channel_groups
+                                    + grp];
+                                match per_dst.iter_mut().find(|e| e.0 == core) {
+                                    Some(e) => e.1 += ops,
+                                    None => per_dst.push((core, ops)),
+                                }
                             }
                         }
                     }
                 }
-            }
-            if per_dst.is_empty() {
-                continue;
-            }
-            let src_core = map.core_of(p, site, ci);
-            for &(core, ops) in &per_dst {
-                let h = noc::route(mesh, map.cores[src_core], map.cores[core]);
-                let s = &mut cc[src_core];
-                s.messages_out += 1;
-                s.hops_ew += h.ew as u64;
-                s.hops_ns += h.ns as u64;
-                s.chip_hops += h.chip as u64;
-                let t = &mut cc[core];
-                t.messages_in += 1;
-                t.synaptic_ops += ops as u64;
-                if keep_messages {
-                    msgs.push(Message {
-                        src_core: src_core as u32,
-                        dst_core: core as u32,
-                        synaptic_ops: ops,
-                        emit_ns: emit[n],
-                        order: ((n as u64) << 20) | (core as u64 & 0xf_ffff),
-                    });
+                if per_dst.is_empty() {
+                    continue;
+                }
+                let src_core = map.core_of(p, site, ci);
+                for &(core, ops) in &per_dst {
+                    let h = noc::route(mesh, map.cores[src_core], map.cores[core]);
+                    let s = &mut cc[src_core];
+                    s.messages_out += 1;
+                    s.hops_ew += h.ew as u64;
+                    s.hops_ns += h.ns as u64;
+                    s.chip_hops += h.chip as u64;
+                    let t = &mut cc[core];
+                    t.messages_in += 1;
+                    t.synaptic_ops += ops as u64;
+                    if keep_messages {
+                        msgs.push(Message {
+                            src_core: src_core as u32,
+                            dst_core: core as u32,
+                            synaptic_ops: ops,
+                            emit_ns: emit[n],
+                            order: ((n as u64) << 20) | (core as u64 & 0xf_ffff),
+                        });
+                    }
                 }
             }
-        }
-        (cc, msgs)
-    };
+            (cc, msgs)
+        };
     let results: Vec<(Vec<Counts>, Vec<Message>)> = if nchunks == 1 {
         parts.into_iter().map(work).collect()
     } else {
         crossbeam::thread::scope(|s| {
-            let hs: Vec<_> = parts.into_iter().map(|part| s.spawn(move |_| work(part))).collect();
-            hs.into_iter().map(|h| h.join().expect("delivery worker")).collect()
+            let hs: Vec<_> = parts
+                .into_iter()
+                .map(|part| s.spawn(move |_| work(part)))
+                .collect();
+            hs.into_iter()
+                .map(|h| h.join().expect("delivery worker"))
+                .collect()
         })
         .expect("delivery scope")
     };

@@ -58,7 +58,10 @@ pub fn simple(hw: &Hardware, map: &Mapping, step: &StepCounts) -> (f64, usize) {
             worst = (t, i);
         }
     }
-    ((worst.0 + hw.barrier.ns(map.tiles, map.chips)) * 1e-9, worst.1)
+    (
+        (worst.0 + hw.barrier.ns(map.tiles, map.chips)) * 1e-9,
+        worst.1,
+    )
 }
 
 fn ps(ns: f64) -> u64 {
@@ -74,7 +77,11 @@ pub fn detailed(hw: &Hardware, map: &Mapping, step: &StepCounts) -> (f64, usize)
     let mut msgs: Vec<usize> = (0..step.messages.len()).collect();
     let m = &step.messages;
     msgs.sort_by(|&a, &b| {
-        (m[a].src_core, ps(m[a].emit_ns), m[a].order).cmp(&(m[b].src_core, ps(m[b].emit_ns), m[b].order))
+        (m[a].src_core, ps(m[a].emit_ns), m[a].order).cmp(&(
+            m[b].src_core,
+            ps(m[b].emit_ns),
+            m[b].order,
+        ))
     });
     let mut port = vec![0u64; n];
     // (time, seq) -> (message, hop index)
@@ -86,7 +93,12 @@ pub fn detailed(hw: &Hardware, map: &Mapping, step: &StepCounts) -> (f64, usize)
         let t = port[s].max(ps(m[i].emit_ns)) + ps(l.message_out);
         port[s] = t;
         done[s] = done[s].max(t);
-        noc::path(&hw.mesh, map.cores[s], map.cores[m[i].dst_core as usize], &mut paths[i]);
+        noc::path(
+            &hw.mesh,
+            map.cores[s],
+            map.cores[m[i].dst_core as usize],
+            &mut paths[i],
+        );
         heap.push(Reverse((t, seq, i, 0)));
         seq += 1;
     }
@@ -95,7 +107,8 @@ pub fn detailed(hw: &Hardware, map: &Mapping, step: &StepCounts) -> (f64, usize)
     while let Some(Reverse((t, _, i, h))) = heap.pop() {
         if h < paths[i].len() {
             let (link, cross) = paths[i][h];
-            let cost = if link.2 < 2 { l.hop_ew } else { l.hop_ns } + if cross { l.chip_hop } else { 0.0 };
+            let cost =
+                if link.2 < 2 { l.hop_ew } else { l.hop_ns } + if cross { l.chip_hop } else { 0.0 };
             let free = link_free.entry(link).or_insert(0);
             let start = t.max(*free);
             let end = start + ps(cost);
@@ -115,5 +128,8 @@ pub fn detailed(hw: &Hardware, map: &Mapping, step: &StepCounts) -> (f64, usize)
         .enumerate()
         .max_by_key(|&(i, &t)| (t, Reverse(i)))
         .map_or((0, 0), |(i, &t)| (i, t));
-    ((worst as f64 * 1e-3 + hw.barrier.ns(map.tiles, map.chips)) * 1e-9, core)
+    (
+        (worst as f64 * 1e-3 + hw.barrier.ns(map.tiles, map.chips)) * 1e-9,
+        core,
+    )
 }

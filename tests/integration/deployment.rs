@@ -17,25 +17,42 @@ use spikingrtnh::neuron::{InitMode, LifParams, ResetMode};
 use spikingrtnh::ops::{Grid, Kernel};
 
 fn fixture() -> Value {
-    let text = std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/loihi/crosscheck.json"))
-        .expect("fixture");
+    let text = std::fs::read_to_string(
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/loihi/crosscheck.json"),
+    )
+    .expect("fixture");
     serde_json::from_str(&text).expect("fixture json")
 }
 
 fn hw(name: &str) -> Hardware {
-    Hardware::from_file(&Path::new(env!("CARGO_MANIFEST_DIR")).join("models/hw").join(name)).expect("hardware file")
+    Hardware::from_file(
+        &Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("models/hw")
+            .join(name),
+    )
+    .expect("hardware file")
 }
 
 fn matrix(v: &Value) -> Vec<Vec<i64>> {
     v.as_array()
         .expect("rows")
         .iter()
-        .map(|r| r.as_array().expect("row").iter().map(|x| x.as_f64().expect("number") as i64).collect())
+        .map(|r| {
+            r.as_array()
+                .expect("row")
+                .iter()
+                .map(|x| x.as_f64().expect("number") as i64)
+                .collect()
+        })
         .collect()
 }
 
 fn floats(v: &Value) -> Vec<f64> {
-    v.as_array().expect("list").iter().map(|x| x.as_f64().expect("number")).collect()
+    v.as_array()
+        .expect("list")
+        .iter()
+        .map(|x| x.as_f64().expect("number"))
+        .collect()
 }
 
 fn lif() -> LifParams {
@@ -66,8 +83,16 @@ fn dense_chain(sizes: &[usize], weights: &[Vec<Vec<f32>>], biases: &[Vec<f32>]) 
             name: format!("l{i}"),
             grid: g1,
             channels: n,
-            kind: if i == 0 { PopKind::Input } else { PopKind::Lif(lif()) },
-            bias: if i == 0 { vec![] } else { biases[i - 1].clone() },
+            kind: if i == 0 {
+                PopKind::Input
+            } else {
+                PopKind::Lif(lif())
+            },
+            bias: if i == 0 {
+                vec![]
+            } else {
+                biases[i - 1].clone()
+            },
             bn: false,
             incoming: vec![],
             outgoing: vec![],
@@ -119,7 +144,9 @@ struct Crosscheck {
 fn crosscheck_network(f: &Value) -> Crosscheck {
     let inp = &f["inputs"];
     let to_float = |m: Vec<Vec<i64>>| -> Vec<Vec<f32>> {
-        m.into_iter().map(|r| r.into_iter().map(|v| v as f32 / 256.0).collect()).collect()
+        m.into_iter()
+            .map(|r| r.into_iter().map(|v| v as f32 / 256.0).collect())
+            .collect()
     };
     let w1 = to_float(matrix(&inp["w1_raw_int8"]));
     let w2 = to_float(matrix(&inp["w2_raw_int8"]));
@@ -127,12 +154,21 @@ fn crosscheck_network(f: &Value) -> Crosscheck {
     let spikes = matrix(&inp["input_spikes[t][i]"]);
     let per_step: Vec<Vec<u64>> = spikes
         .iter()
-        .map(|r| r.iter().enumerate().filter(|(_, &s)| s == 1).map(|(i, _)| pack(0, i)).collect())
+        .map(|r| {
+            r.iter()
+                .enumerate()
+                .filter(|(_, &s)| s == 1)
+                .map(|(i, _)| pack(0, i))
+                .collect()
+        })
         .collect();
     Crosscheck {
         graph,
         steps: per_step.len(),
-        sources: vec![Source { pop: 0, spikes: per_step }],
+        sources: vec![Source {
+            pop: 0,
+            spikes: per_step,
+        }],
     }
 }
 
@@ -143,12 +179,17 @@ fn quantized(g: &SynapticGraph, hw: &Hardware) -> quant::Quantized {
     let opts = QuantOptions {
         default: Some(ScaleRule::Manual(8)),
         per_layer: vec![],
+        lava_truncation: true,
     };
     quant::quantize(g, hw, &[false, true, true], &opts).expect("quantise")
 }
 
 fn addr(tile: u32, core: u32) -> CoreAddr {
-    CoreAddr { chip: 0, tile, core }
+    CoreAddr {
+        chip: 0,
+        tile,
+        core,
+    }
 }
 
 #[test]
@@ -157,20 +198,41 @@ fn lava_spikes_and_potentials_exactly() {
     let x = crosscheck_network(&f);
     let hw = hw("loihi1.toml");
     let q = quantized(&x.graph, &hw);
-    let eff = [matrix(&f["inputs"]["w1_effective"]), matrix(&f["inputs"]["w2_effective"])];
+    let eff = [
+        matrix(&f["inputs"]["w1_effective"]),
+        matrix(&f["inputs"]["w2_effective"]),
+    ];
     for (l, e) in eff.iter().enumerate() {
         let m = &q.projs[l].as_ref().expect("quantised").mantissa;
         let c_out = e.len();
         for (co, row) in e.iter().enumerate() {
             for (ci, &v) in row.iter().enumerate() {
-                assert_eq!(m[ci * c_out + co] as i64, v, "layer {} weight [{co}][{ci}]", l + 1);
+                assert_eq!(
+                    m[ci * c_out + co] as i64,
+                    v,
+                    "layer {} weight [{co}][{ci}]",
+                    l + 1
+                );
             }
         }
     }
     let n = f["inputs"]["neuron"].clone();
     let qp = q.pops[1].as_ref().expect("layer 1");
-    assert_eq!((qp.lif.du as i64, qp.lif.dv as i64, qp.lif.vth_mant), (n["du"].as_i64().unwrap(), n["dv"].as_i64().unwrap(), n["vth_mant"].as_i64().unwrap()));
-    let map = Mapping::manual(&x.graph, &hw, &[(0, addr(0, 0)), (1, addr(0, 0)), (2, addr(0, 0))], false).expect("map");
+    assert_eq!(
+        (qp.lif.du as i64, qp.lif.dv as i64, qp.lif.vth_mant),
+        (
+            n["du"].as_i64().unwrap(),
+            n["dv"].as_i64().unwrap(),
+            n["vth_mant"].as_i64().unwrap()
+        )
+    );
+    let map = Mapping::manual(
+        &x.graph,
+        &hw,
+        &[(0, addr(0, 0)), (1, addr(0, 0)), (2, addr(0, 0))],
+        false,
+    )
+    .expect("map");
     for threads in [1, 2] {
         let opts = SimOptions {
             threads,
@@ -182,8 +244,16 @@ fn lava_spikes_and_potentials_exactly() {
         let r = sim::run(&x.graph, &hw, &q, &map, &ROLES, &x.sources, x.steps, opts).expect("run");
         let lava = &f["lava_bit_accurate"];
         for (pop, sk, vk) in [
-            (1usize, "spikes_layer1[t][n]", "v_layer1[t][n] (int, units 2^-6 weight)"),
-            (2, "spikes_layer2[t][n]", "v_layer2[t][n] (int, units 2^-6 weight)"),
+            (
+                1usize,
+                "spikes_layer1[t][n]",
+                "v_layer1[t][n] (int, units 2^-6 weight)",
+            ),
+            (
+                2,
+                "spikes_layer2[t][n]",
+                "v_layer2[t][n] (int, units 2^-6 weight)",
+            ),
         ] {
             let s = matrix(&lava[sk]);
             let v = matrix(&lava[vk]);
@@ -196,7 +266,10 @@ fn lava_spikes_and_potentials_exactly() {
                     row
                 };
                 assert_eq!(got, s[t], "layer {pop} spikes at step {}", t + 1);
-                let gv: Vec<i64> = r.potentials.as_ref().unwrap()[pop][t].iter().map(|&v| v as i64).collect();
+                let gv: Vec<i64> = r.potentials.as_ref().unwrap()[pop][t]
+                    .iter()
+                    .map(|&v| v as i64)
+                    .collect();
                 assert_eq!(gv, v[t], "layer {pop} potentials at step {}", t + 1);
             }
         }
@@ -220,13 +293,25 @@ fn sanafe_energy_latency_messages_and_hops() {
     let runs = &f["sanafe_loihi_yaml"]["runs"];
     let parse = |s: &str| -> CoreAddr {
         let (t, c) = s.split_once('.').expect("tile.core");
-        addr(t.trim_start_matches("tile").parse().unwrap(), c.trim_start_matches("core").parse().unwrap())
+        addr(
+            t.trim_start_matches("tile").parse().unwrap(),
+            c.trim_start_matches("core").parse().unwrap(),
+        )
     };
     let mut detailed_worst = 0.0f64;
-    for name in ["single_core/simple", "spread/simple", "single_core/detailed", "spread/detailed"] {
+    for name in [
+        "single_core/simple",
+        "spread/simple",
+        "single_core/detailed",
+        "spread/detailed",
+    ] {
         let run = &runs[name];
         let m = &run["mapping"];
-        let placed = [(0, parse(m["in"].as_str().unwrap())), (1, parse(m["hid"].as_str().unwrap())), (2, parse(m["out"].as_str().unwrap()))];
+        let placed = [
+            (0, parse(m["in"].as_str().unwrap())),
+            (1, parse(m["hid"].as_str().unwrap())),
+            (2, parse(m["out"].as_str().unwrap())),
+        ];
         let map = Mapping::manual(&x.graph, &hw, &placed, false).expect("map");
         let opts = SimOptions {
             threads: 2,
@@ -236,16 +321,36 @@ fn sanafe_energy_latency_messages_and_hops() {
         };
         let r = sim::run(&x.graph, &hw, &q, &map, &ROLES, &x.sources, x.steps, opts).expect("run");
         let ps = &run["per_step"];
-        let (te, se, so, ne) = (floats(&ps["total_energy_J"]), floats(&ps["synapse_energy_J"]), floats(&ps["soma_energy_J"]), floats(&ps["network_energy_J"]));
+        let (te, se, so, ne) = (
+            floats(&ps["total_energy_J"]),
+            floats(&ps["synapse_energy_J"]),
+            floats(&ps["soma_energy_J"]),
+            floats(&ps["network_energy_J"]),
+        );
         let lat = floats(&ps["latency_s"]);
-        let ints = |k: &str| floats(&ps[k]).into_iter().map(|v| v as u64).collect::<Vec<_>>();
-        let (fired, updated, lookups, hops, msgs) = (ints("neurons_fired_incl_inputs"), ints("neurons_updated_incl_inputs"), ints("synapse_lookups"), ints("hops"), ints("messages"));
+        let ints = |k: &str| {
+            floats(&ps[k])
+                .into_iter()
+                .map(|v| v as u64)
+                .collect::<Vec<_>>()
+        };
+        let (fired, updated, lookups, hops, msgs) = (
+            ints("neurons_fired_incl_inputs"),
+            ints("neurons_updated_incl_inputs"),
+            ints("synapse_lookups"),
+            ints("hops"),
+            ints("messages"),
+        );
         assert_eq!(r.steps.len(), x.steps);
         for (t, s) in r.steps.iter().enumerate() {
             let c = &s.total;
             let at = format!("{name} step {}", t + 1);
             assert_eq!(c.spikes + c.source_spikes, fired[t], "{at}: fired");
-            assert_eq!(c.neuron_updates_active + c.source_spikes, updated[t], "{at}: updated");
+            assert_eq!(
+                c.neuron_updates_active + c.source_spikes,
+                updated[t],
+                "{at}: updated"
+            );
             assert_eq!(c.synaptic_ops, lookups[t], "{at}: synapse look-ups");
             assert_eq!(c.hops_ew + c.hops_ns, hops[t], "{at}: hops");
             assert_eq!(c.messages_out, msgs[t], "{at}: messages");
@@ -259,7 +364,11 @@ fn sanafe_energy_latency_messages_and_hops() {
             assert!(rel(soma + syn + net, te[t]) < 1e-9, "{at}: total energy");
             if name.ends_with("simple") {
                 let (l, _) = timing::simple(&hw, &map, s);
-                assert!(rel(l, lat[t]) < 1e-12, "{at}: simple latency {l} vs {}", lat[t]);
+                assert!(
+                    rel(l, lat[t]) < 1e-12,
+                    "{at}: simple latency {l} vs {}",
+                    lat[t]
+                );
             } else {
                 let (l, _) = timing::detailed(&hw, &map, s);
                 detailed_worst = detailed_worst.max(rel(l, lat[t]));
@@ -268,7 +377,10 @@ fn sanafe_energy_latency_messages_and_hops() {
     }
     // The detailed model (integer picoseconds, FIFO links and synapse units) reproduces SANA-FE's.
     eprintln!("detailed latency vs SANA-FE detailed: max relative difference {detailed_worst:.3e}");
-    assert!(detailed_worst < 1e-12, "detailed latency off by {detailed_worst}");
+    assert!(
+        detailed_worst < 1e-12,
+        "detailed latency off by {detailed_worst}"
+    );
 }
 
 mod exact {
@@ -300,7 +412,9 @@ mod exact {
             p.weight.iter_mut().for_each(|w| *w = snap(*w * 4.0));
         }
         for p in &mut g.pops {
-            p.bias.iter_mut().for_each(|b| *b = ((*b * 32.0).round().clamp(-8.0, 8.0)) / 32.0);
+            p.bias
+                .iter_mut()
+                .for_each(|b| *b = ((*b * 32.0).round().clamp(-8.0, 8.0)) / 32.0);
         }
         let pts = blob_points(&topo.geometry, 400, 2, 3);
         let inputs = input::step_inputs(&topo.geometry, &pts, 3, None, "frame").expect("inputs");
@@ -324,13 +438,25 @@ mod exact {
         let (g, inputs) = exact_micro();
         let dep = Deployment::new(&g, config("loihi1.toml", 1)).expect("deploy");
         for l in &dep.quant.layers {
-            assert_eq!((l.clipped, l.became_zero, l.max_abs_error), (0, 0, 0.0), "layer {} is not exact", l.layer);
+            assert_eq!(
+                (l.clipped, l.became_zero, l.max_abs_error),
+                (0, 0, 0.0),
+                "layer {} is not exact",
+                l.layer
+            );
         }
         let run = dep.run(&g, &inputs).expect("run");
         let total_float_spikes: u64 = run.fidelity.layers.iter().map(|l| l.float_spikes).sum();
-        assert!(total_float_spikes > 100, "the frame must make the chip layers spike ({total_float_spikes})");
+        assert!(
+            total_float_spikes > 100,
+            "the frame must make the chip layers spike ({total_float_spikes})"
+        );
         for l in &run.fidelity.layers {
-            assert_eq!(l.identical_share, 1.0, "layer {}: {} float vs {} fixed spikes", l.layer, l.float_spikes, l.fixed_spikes);
+            assert_eq!(
+                l.identical_share, 1.0,
+                "layer {}: {} float vs {} fixed spikes",
+                l.layer, l.float_spikes, l.fixed_spikes
+            );
         }
         // Synaptic ops into on-chip layers: the float ledger's ACs (all weights are non-zero).
         let float_ac: u64 = dep
@@ -350,7 +476,11 @@ mod exact {
             .map(|(p, _)| run.float.ledger.layers[p].total().get(OpKind::SynapticAc))
             .sum();
         assert_eq!(run.sim.host_acs, host_ac);
-        assert!(run.fidelity.max_head_abs_diff < 1e-5, "head differs by {}", run.fidelity.max_head_abs_diff);
+        assert!(
+            run.fidelity.max_head_abs_diff < 1e-5,
+            "head differs by {}",
+            run.fidelity.max_head_abs_diff
+        );
         // The same run on another thread count is identical.
         let dep2 = Deployment::new(&g, config("loihi1.toml", 3)).expect("deploy");
         let run2 = dep2.run(&g, &inputs).expect("run");
@@ -365,14 +495,35 @@ mod exact {
 
     #[test]
     fn bad_hardware_files_name_the_file_and_key() {
-        let base = std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("models/hw/loihi1.toml")).unwrap();
+        let base = std::fs::read_to_string(
+            Path::new(env!("CARGO_MANIFEST_DIR")).join("models/hw/loihi1.toml"),
+        )
+        .unwrap();
         let at = Path::new("bad.toml");
         let cases = [
-            (base.replace("neurons = 1024", "neurons = 0"), "core.neurons"),
-            (base.replace("synaptic_op = 23.6", "synaptic_op = -1.0"), "energy.synaptic_op"),
-            (base.replace("[mesh]", "[mesh]\nwarp_drive = 1"), "warp_drive"),
-            (base.replace("table = [[1, 113.0], [32, 465.0]]", "table = [[1, 113.0], [1, 465.0]]"), "barrier.table"),
-            (base.replace("current_bits = 24", "current_bits = 64"), "format.current_bits"),
+            (
+                base.replace("neurons = 1024", "neurons = 0"),
+                "core.neurons",
+            ),
+            (
+                base.replace("synaptic_op = 23.6", "synaptic_op = -1.0"),
+                "energy.synaptic_op",
+            ),
+            (
+                base.replace("[mesh]", "[mesh]\nwarp_drive = 1"),
+                "warp_drive",
+            ),
+            (
+                base.replace(
+                    "table = [[1, 113.0], [32, 465.0]]",
+                    "table = [[1, 113.0], [1, 465.0]]",
+                ),
+                "barrier.table",
+            ),
+            (
+                base.replace("current_bits = 24", "current_bits = 64"),
+                "format.current_bits",
+            ),
         ];
         for (text, key) in cases {
             let e = Hardware::from_str_at(&text, at).expect_err(key).to_string();
@@ -385,14 +536,23 @@ mod exact {
         let (g, _) = exact_micro();
         let mut cfg = config("loihi1.toml", 1);
         cfg.hw.core.synapse_memory_bits = 64;
-        let e = Deployment::new(&g, cfg).expect_err("cannot fit").to_string();
-        assert!(e.contains("cannot be mapped") && e.contains("synapse_memory_bits") && e.contains("over by"), "{e}");
+        let e = Deployment::new(&g, cfg)
+            .expect_err("cannot fit")
+            .to_string();
+        assert!(
+            e.contains("cannot be mapped")
+                && e.contains("synapse_memory_bits")
+                && e.contains("over by"),
+            "{e}"
+        );
         let mut cfg = config("loihi1.toml", 1);
         cfg.hw.mesh.chips_x = 1;
         cfg.hw.mesh.chips_y = 1;
         cfg.hw.mesh.tiles_x = 1;
         cfg.hw.mesh.tiles_y = 1;
-        let e = Deployment::new(&g, cfg).expect_err("too few chips").to_string();
+        let e = Deployment::new(&g, cfg)
+            .expect_err("too few chips")
+            .to_string();
         assert!(e.contains("chips") && e.contains("--chips"), "{e}");
         // Weights so small that no weight exponent represents the threshold.
         let mut tiny = g.clone();
@@ -400,12 +560,16 @@ mod exact {
         for &j in &tiny.pops[p].incoming.clone() {
             tiny.projs[j].weight.iter_mut().for_each(|w| *w *= 1e-9);
         }
-        let e = Deployment::new(&tiny, config("loihi1.toml", 1)).expect_err("overflow").to_string();
+        let e = Deployment::new(&tiny, config("loihi1.toml", 1))
+            .expect_err("overflow")
+            .to_string();
         assert!(e.contains("conv1_0") && e.contains("threshold"), "{e}");
         // A bias too large for its mantissa at the largest exponent.
         let mut big = g.clone();
         big.pops[p].bias[0] = 1e6;
-        let e = Deployment::new(&big, config("loihi1.toml", 1)).expect_err("bias").to_string();
+        let e = Deployment::new(&big, config("loihi1.toml", 1))
+            .expect_err("bias")
+            .to_string();
         assert!(e.contains("conv1_0") && e.contains("bias"), "{e}");
     }
 }
