@@ -319,45 +319,23 @@ pub fn run(
                 }
                 Role::Chip => {
                     let ps = state[p].as_mut().expect("chip state");
-                    let qp = q.pops[p].as_ref().expect("checked");
-                    let pop = &g.pops[p];
-                    let c = pop.channels;
-                    let lat = &hw.latency;
-                    let mut spikes = Vec::new();
-                    let mut emit = Vec::new();
                     // The bias is on only in the layer's window of float steps.
                     let window = tau >= depth[p] && tau < depth[p] + float_steps;
-                    for (i, s) in ps.st.iter_mut().enumerate() {
-                        let (site, ch) = (i / c, i % c);
-                        let bias = if window { qp.bias[ch] } else { 0 };
-                        let a = ps.a_in[i];
-                        let inp = ps.input[i];
-                        let core = map.core_of(p, site, ch);
-                        let active = s.v != 0 || s.u != 0 || inp || bias != 0;
+                    let up = update_pop(g, hw, q, map, p, ps, window, &soma_ns, threads);
+                    for (core, cnt, ns) in up.cores {
                         let cc = &mut per_core[core];
-                        if active {
-                            cc.neuron_updates_active += 1;
-                            let o = qp.lif.step(s, a as i64, bias);
-                            wraps += o.wrapped as u64;
-                            sats += o.saturated as u64;
-                            soma_ns[core] += lat.neuron_access + lat.neuron_update_active;
-                            if o.spiked {
-                                cc.spikes += 1;
-                                soma_ns[core] += lat.spike;
-                                spikes.push(pack(site, ch));
-                                emit.push(soma_ns[core]);
-                            }
-                        } else {
-                            cc.neuron_updates_inactive += 1;
-                            soma_ns[core] += lat.neuron_access + lat.neuron_update_inactive;
-                        }
+                        cc.neuron_updates_active += cnt.neuron_updates_active;
+                        cc.neuron_updates_inactive += cnt.neuron_updates_inactive;
+                        cc.spikes += cnt.spikes;
+                        // Populations sharing a core follow each other on its soma.
+                        soma_ns[core] = ns;
                     }
-                    ps.a_in.iter_mut().for_each(|a| *a = 0);
-                    ps.input.iter_mut().for_each(|f| *f = false);
+                    wraps += up.wraps;
+                    sats += up.sats;
                     if let Some(r) = rec_v.as_mut() {
                         r[p][tau] = ps.st.iter().map(|s| s.v).collect();
                     }
-                    emitted[p] = Some((spikes, emit));
+                    emitted[p] = Some((up.spikes, up.emit));
                 }
                 _ => {}
             }
@@ -428,6 +406,133 @@ pub fn run(
         voltage_saturations: sats,
         float_steps,
     })
+}
+
+/// What the update of one population produced.
+struct Update {
+    spikes: Vec<u64>,
+    emit: Vec<f64>,
+    /// (core, counts, soma ns) per block, in block order.
+    cores: Vec<(usize, Counts, f64)>,
+    wraps: u64,
+    sats: u64,
+}
+
+/// Updates every neuron of on-chip population `p`, in parallel over
+/// core-aligned site ranges; results are merged in range order, so they do
+/// not depend on the thread count.
+#[allow(clippy::too_many_arguments)]
+fn update_pop(
+    g: &SynapticGraph,
+    hw: &Hardware,
+    q: &Quantized,
+    map: &Mapping,
+    p: usize,
+    ps: &mut PopState,
+    window: bool,
+    base_ns: &[f64],
+    threads: usize,
+) -> Update {
+    let qp = q.pops[p].as_ref().expect("checked");
+    let m = map.pops[p].as_ref().expect("checked");
+    let pop = &g.pops[p];
+    let c = pop.channels;
+    let sites = pop.grid.sites();
+    let lat = &hw.latency;
+    let nchunks = threads.min(m.site_blocks).max(1);
+    let bounds: Vec<usize> = (0..=nchunks)
+        .map(|i| ((m.site_blocks * i / nchunks) * m.sites_per_block).min(sites))
+        .collect();
+    let mut parts = Vec::with_capacity(nchunks);
+    {
+        let (mut st, mut a, mut f): (&mut [State], &mut [i32], &mut [bool]) =
+            (&mut ps.st, &mut ps.a_in, &mut ps.input);
+        for i in 0..nchunks {
+            let n = (bounds[i + 1] - bounds[i]) * c;
+            let (x, rs) = std::mem::take(&mut st).split_at_mut(n);
+            let (y, ra) = std::mem::take(&mut a).split_at_mut(n);
+            let (z, rf) = std::mem::take(&mut f).split_at_mut(n);
+            st = rs;
+            a = ra;
+            f = rf;
+            parts.push((bounds[i], x, y, z));
+        }
+    }
+    let work = |(s0, st, a, f): (usize, &mut [State], &mut [i32], &mut [bool])| -> Update {
+        let sb0 = s0 / m.sites_per_block;
+        let nsb = (st.len() / c).div_ceil(m.sites_per_block);
+        let first = m.first_block + sb0 * m.channel_groups;
+        let mut blocks: Vec<(Counts, f64)> = (0..nsb * m.channel_groups)
+            .map(|b| (Counts::default(), base_ns[map.block_core[first + b]]))
+            .collect();
+        let (mut spikes, mut emit) = (Vec::new(), Vec::new());
+        let (mut wraps, mut sats) = (0u64, 0u64);
+        for (i, s) in st.iter_mut().enumerate() {
+            let (site, ch) = (s0 + i / c, i % c);
+            let bias = if window { qp.bias[ch] } else { 0 };
+            let b = (site / m.sites_per_block - sb0) * m.channel_groups + ch / m.channels_per_block;
+            let (cc, ns) = &mut blocks[b];
+            if s.v != 0 || s.u != 0 || f[i] || bias != 0 {
+                cc.neuron_updates_active += 1;
+                let o = qp.lif.step(s, a[i] as i64, bias);
+                wraps += o.wrapped as u64;
+                sats += o.saturated as u64;
+                *ns += lat.neuron_access + lat.neuron_update_active;
+                if o.spiked {
+                    cc.spikes += 1;
+                    *ns += lat.spike;
+                    spikes.push(pack(site, ch));
+                    emit.push(*ns);
+                }
+            } else {
+                cc.neuron_updates_inactive += 1;
+                *ns += lat.neuron_access + lat.neuron_update_inactive;
+            }
+        }
+        a.iter_mut().for_each(|v| *v = 0);
+        f.iter_mut().for_each(|v| *v = false);
+        let cores = blocks
+            .into_iter()
+            .enumerate()
+            .map(|(b, (cc, ns))| (map.block_core[first + b], cc, ns))
+            .collect();
+        Update {
+            spikes,
+            emit,
+            cores,
+            wraps,
+            sats,
+        }
+    };
+    let results: Vec<Update> = if nchunks == 1 {
+        parts.into_iter().map(work).collect()
+    } else {
+        crossbeam::thread::scope(|s| {
+            let hs: Vec<_> = parts
+                .into_iter()
+                .map(|part| s.spawn(move |_| work(part)))
+                .collect();
+            hs.into_iter()
+                .map(|h| h.join().expect("update worker"))
+                .collect()
+        })
+        .expect("update scope")
+    };
+    let mut out = Update {
+        spikes: Vec::new(),
+        emit: Vec::new(),
+        cores: Vec::new(),
+        wraps: 0,
+        sats: 0,
+    };
+    for r in results {
+        out.spikes.extend(r.spikes);
+        out.emit.extend(r.emit);
+        out.cores.extend(r.cores);
+        out.wraps += r.wraps;
+        out.sats += r.sats;
+    }
+    out
 }
 
 /// Delivers the spikes `sp` of population `p` through projection `j`.
