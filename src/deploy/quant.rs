@@ -148,6 +148,22 @@ pub fn quantize(
     opts: &QuantOptions,
 ) -> Result<Quantized> {
     let f = &hw.format;
+    for (name, _) in &opts.per_layer {
+        match g.pop(name) {
+            Some(p) if on_chip[p] => {}
+            Some(_) => {
+                return Err(Error::Config(format!(
+                    "--quant-layer: layer `{name}` does not run on the chip"
+                )))
+            }
+            None => {
+                return Err(Error::Config(format!(
+                    "--quant-layer: no layer `{name}` in model `{}`",
+                    g.name
+                )))
+            }
+        }
+    }
     let mut pops = vec![None; g.pops.len()];
     let mut projs = vec![None; g.projs.len()];
     let mut layers = Vec::new();

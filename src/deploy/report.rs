@@ -6,7 +6,7 @@
 //! neuron_updates_active, neuron_updates_inactive, spikes, messages, hops,
 //! ...}`, `totals{energy_j, chip_energy_j, host_energy_j, latency_s,
 //! energy_by_kind, ...}`, `layers[]` (per-layer counts) and `fidelity{}`.
-//! The picture draws the board's tile mesh, each core a 2 x 2 pixel square
+//! The picture draws the board's tile mesh, each core a 4 x 4 pixel square
 //! coloured by its load (synaptic ops + neuron updates over the frame, log
 //! scale, dark blue to yellow), unused cores grey, chip borders dark.
 
@@ -238,7 +238,7 @@ pub fn write_placement_png(path: &Path, dep: &Deployment, run: &FrameRun) -> Res
         .last()
         .unwrap_or(1);
     let side_y = m.cores_per_tile.div_ceil(side);
-    let px = 2usize;
+    let px = 4usize;
     let (tw, th) = (side * px, side_y * px);
     let w = cols * m.tiles_x * tw + cols + 1;
     let h = rows * m.tiles_y * th + rows + 1;

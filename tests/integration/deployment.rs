@@ -564,6 +564,15 @@ mod exact {
             .expect_err("overflow")
             .to_string();
         assert!(e.contains("conv1_0") && e.contains("threshold"), "{e}");
+        // A per-layer rule for a layer that is not on the chip.
+        let mut cfg = config("loihi1.toml", 1);
+        cfg.quant
+            .per_layer
+            .push(("conv_cls".into(), ScaleRule::MinError));
+        let e = Deployment::new(&g, cfg)
+            .expect_err("host layer")
+            .to_string();
+        assert!(e.contains("--quant-layer") && e.contains("conv_cls"), "{e}");
         // A bias too large for its mantissa at the largest exponent.
         let mut big = g.clone();
         big.pops[p].bias[0] = 1e6;
