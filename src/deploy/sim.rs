@@ -593,12 +593,22 @@ fn deliver(
             let mut cc = vec![Counts::default(); ncores];
             let mut msgs = Vec::new();
             let mut per_dst: Vec<(usize, u32)> = Vec::new();
+            // Slot of a destination core in `per_dst` for the current spike (stamped).
+            let mut stamp = vec![u32::MAX; ncores];
+            let mut slot = vec![0u32; ncores];
+            let (dy, dx) = (pr.dst_grid.y, pr.dst_grid.x);
             for (n, &k) in sp.iter().enumerate() {
                 let (site, ci) = unpack(k);
                 let [z, y, x] = pr.src_grid.coords(site);
                 per_dst.clear();
+                let epoch = n as u32;
                 for &(oz, kz) in pr.fwd[0].of(z) {
                     for &(oy, ky) in pr.fwd[1].of(y) {
+                        // Skip whole rows outside this thread's site range.
+                        let row0 = (oz as usize * dy + oy as usize) * dx;
+                        if row0 + dx <= lo || row0 >= hi {
+                            continue;
+                        }
                         for &(ox, kx) in pr.fwd[2].of(x) {
                             let o = pr.dst_grid.site(oz as usize, oy as usize, ox as usize);
                             if o < lo || o >= hi {
@@ -622,9 +632,12 @@ fn deliver(
                                 let core = map.block_core[dm.first_block
                                     + (o / dm.sites_per_block) * dm.channel_groups
                                     + grp];
-                                match per_dst.iter_mut().find(|e| e.0 == core) {
-                                    Some(e) => e.1 += ops,
-                                    None => per_dst.push((core, ops)),
+                                if stamp[core] == epoch {
+                                    per_dst[slot[core] as usize].1 += ops;
+                                } else {
+                                    stamp[core] = epoch;
+                                    slot[core] = per_dst.len() as u32;
+                                    per_dst.push((core, ops));
                                 }
                             }
                         }
