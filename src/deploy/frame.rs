@@ -55,6 +55,8 @@ pub struct Deployment {
 #[derive(Debug, Clone, Serialize)]
 pub struct StepReport {
     pub energy_j: f64,
+    /// Joules of this step by event kind (`EventCosts` keys).
+    pub energy_by_kind: BTreeMap<String, f64>,
     pub latency_s: f64,
     pub latency_simple_s: f64,
     pub synaptic_ops: u64,
@@ -225,6 +227,11 @@ impl Deployment {
             let t = &s.total;
             steps.push(StepReport {
                 energy_j: e.iter().sum::<f64>() * 1e-12,
+                energy_by_kind: names
+                    .iter()
+                    .zip(e)
+                    .map(|(n, v)| (n.to_string(), v * 1e-12))
+                    .collect(),
                 latency_s: lat,
                 latency_simple_s: simple,
                 synaptic_ops: t.synaptic_ops,

@@ -2,7 +2,7 @@
 //! the placement picture.
 //!
 //! JSON keys: `hardware`, `quantization.layers[]`, `mapping{cores, chips,
-//! tiles, sharing, layers[]}`, `steps[]{energy_j, latency_s, synaptic_ops,
+//! tiles, sharing, layers[]}`, `steps[]{energy_j, energy_by_kind, latency_s, synaptic_ops,
 //! neuron_updates_active, neuron_updates_inactive, spikes, messages, hops,
 //! ...}`, `totals{energy_j, chip_energy_j, host_energy_j, latency_s,
 //! energy_by_kind, ...}`, `layers[]` (per-layer counts) and `fidelity{}`.

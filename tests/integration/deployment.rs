@@ -446,6 +446,10 @@ mod exact {
             );
         }
         let run = dep.run(&g, &inputs).expect("run");
+        for s in &run.steps {
+            let by_kind: f64 = s.energy_by_kind.values().sum();
+            assert!((by_kind - s.energy_j).abs() <= 1e-12 * s.energy_j.abs().max(1e-30));
+        }
         let total_float_spikes: u64 = run.fidelity.layers.iter().map(|l| l.float_spikes).sum();
         assert!(
             total_float_spikes > 100,
