@@ -35,6 +35,8 @@ enum Command {
     Train(cli::train::Args),
     /// Energy study: the paper's tables over a sweep of configurations, sharded and resumable.
     Study(cli::study::Args),
+    /// Deploy one frame on a Loihi-style chip: fixed point, mapping, energy, latency.
+    Deploy(cli::deploy::Args),
 }
 
 fn main() {
@@ -70,5 +72,6 @@ fn dispatch(cli: Cli) -> anyhow::Result<()> {
         Command::Eval(a) => cli::eval::run(a),
         Command::Train(a) => cli::train::run(a),
         Command::Study(a) => cli::study::run(a),
+        Command::Deploy(a) => cli::deploy::run(a),
     }
 }

@@ -129,6 +129,12 @@ pub struct Args {
     /// default: the machine's physical memory.
     #[arg(long, value_parser = super::validate::parse_bytes)]
     pub max_memory: Option<u64>,
+    /// Mode B: score the fixed-point deployment on this hardware file (e.g.
+    /// models/hw/loihi1.toml) beside the float run; no per-frame files.
+    #[arg(long, conflicts_with = "ann")]
+    pub deploy: Option<PathBuf>,
+    #[command(flatten)]
+    pub deploy_opts: super::deploy::DeployArgs,
 }
 
 fn protocol(a: &Args) -> Protocol {
@@ -197,6 +203,7 @@ fn setup(a: &Args, cfg: &EvalConfig, roi: &Roi, roi_source: &str) -> EvalSetup {
         min_score: a.min_score,
         run: None,
         model: None,
+        deploy: None,
     }
 }
 
@@ -296,6 +303,22 @@ fn run_model(
         GroundTruthRules::of(cfg.protocol),
     )
     .with_context(|| format!("reading split `{}` of {}", args.split, args.data.display()))?;
+    if let Some(hw) = &args.deploy {
+        let lock = spikingrtnh::io::OutputLock::dir(&out_dir)?;
+        let mut setup = setup(args, cfg, &roi, "model");
+        setup.deploy = Some(hw.display().to_string());
+        let report = super::deploy::eval_split(
+            &plan,
+            &frames,
+            hw,
+            &args.deploy_opts,
+            steps,
+            ratio,
+            cfg,
+            setup,
+        )?;
+        return Ok((report, lock));
+    }
     let runner = SplitRunner {
         plan: &plan,
         decoder: &decoder,

@@ -58,6 +58,10 @@ pub struct EvalSetup {
     /// Mode A with `--model`: the model file the ROI came from.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub model: Option<String>,
+    /// Mode B with `--deploy`: the hardware file; the AP is the fixed-point
+    /// deployment's.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub deploy: Option<String>,
 }
 
 /// Everything `spikingrtnh eval` reports.

@@ -1,0 +1,262 @@
+//! `spikingrtnh deploy`: one frame on a Loihi-style chip (fixed point, core
+//! mapping, network-on-chip, energy and latency), beside the float run.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{bail, Context};
+
+use spikingrtnh::data::points::read_points;
+use spikingrtnh::deploy::frame::{DeployConfig, Deployment};
+use spikingrtnh::deploy::hw::Hardware;
+use spikingrtnh::deploy::quant::{QuantOptions, ScaleRule};
+use spikingrtnh::deploy::report::{write_placement_png, DeployReport, Detections};
+use spikingrtnh::deploy::sanafe;
+use spikingrtnh::deploy::timing::TimingModel;
+use spikingrtnh::detect::above_score;
+use spikingrtnh::engine::{EngineKind, RunOptions};
+use spikingrtnh::pipeline::{FrameOptions, Plan};
+
+/// Options shared by `deploy` and `eval --deploy`.
+#[derive(clap::Args, Debug, Clone)]
+pub struct DeployArgs {
+    /// Exponent rule of every layer: netx, min-error or p=<mantissa scale log2>.
+    #[arg(long, default_value = "netx")]
+    pub quant: String,
+    /// Per-layer exponent rule, `NAME=RULE` (repeatable).
+    #[arg(long = "quant-layer")]
+    pub quant_layer: Vec<String>,
+    /// Layers run on the host, comma-separated (default: those fed by the voxel grid).
+    #[arg(long, value_delimiter = ',')]
+    pub host_layers: Vec<String>,
+    /// Store every synapse per presynaptic neuron (no population-axon weight sharing).
+    #[arg(long)]
+    pub no_sharing: bool,
+    /// Chips on the board (overrides the hardware file's mesh, arranged near-square).
+    #[arg(long)]
+    pub chips: Option<usize>,
+    /// Host cost table (TOML `[energy]`); default: the 45 nm MAC/AC model.
+    #[arg(long)]
+    pub host_costs: Option<PathBuf>,
+}
+
+impl DeployArgs {
+    /// The deployment settings for hardware file `hw`.
+    pub fn config(
+        &self,
+        hw_path: &Path,
+        timing: TimingModel,
+        threads: usize,
+    ) -> anyhow::Result<DeployConfig> {
+        let mut hw = Hardware::from_file(hw_path)?;
+        if let Some(n) = self.chips {
+            if n == 0 {
+                bail!("--chips must be at least 1");
+            }
+            let y = (n as f64).sqrt().floor().max(1.0) as usize;
+            hw.mesh.chips_y = y;
+            hw.mesh.chips_x = n.div_ceil(y);
+        }
+        let parse = |s: &str, flag: &str| -> anyhow::Result<ScaleRule> {
+            s.parse::<ScaleRule>()
+                .map_err(|e| anyhow::anyhow!("{flag}: {e}"))
+        };
+        let mut quant = QuantOptions {
+            default: Some(parse(&self.quant, "--quant")?),
+            per_layer: vec![],
+            lava_truncation: false,
+        };
+        for q in &self.quant_layer {
+            let Some((name, rule)) = q.split_once('=') else {
+                bail!("--quant-layer `{q}`: expected NAME=RULE");
+            };
+            quant
+                .per_layer
+                .push((name.to_string(), parse(rule, "--quant-layer")?));
+        }
+        Ok(DeployConfig {
+            hw,
+            host_layers: self.host_layers.clone(),
+            sharing: !self.no_sharing,
+            quant,
+            timing,
+            threads,
+            host_costs: super::run::load_costs(self.host_costs.as_deref())?,
+        })
+    }
+}
+
+/// Arguments of `spikingrtnh deploy`.
+#[derive(clap::Args, Debug)]
+pub struct Args {
+    /// Model file (TOML).
+    #[arg(long)]
+    pub model: PathBuf,
+    /// Checkpoint (safetensors).
+    #[arg(long)]
+    pub weights: PathBuf,
+    /// Radar points (.npy).
+    #[arg(long)]
+    pub points: PathBuf,
+    /// Hardware file, e.g. models/hw/loihi1.toml.
+    #[arg(long)]
+    pub hw: PathBuf,
+    /// Time steps T.
+    #[arg(long, default_value_t = 1)]
+    pub steps: usize,
+    /// BTI density ratio r.
+    #[arg(long)]
+    pub ratio: Option<f64>,
+    /// Latency model.
+    #[arg(long, value_enum, default_value = "simple")]
+    pub timing: TimingModel,
+    /// Write the JSON report here.
+    #[arg(long)]
+    pub report: Option<PathBuf>,
+    /// Draw the mesh with per-core load (PNG).
+    #[arg(long)]
+    pub placement: Option<PathBuf>,
+    /// Write SANA-FE 2.2.9 `arch.yaml` and `net.yaml` into this directory.
+    #[arg(long)]
+    pub export_sanafe: Option<PathBuf>,
+    /// Worker threads (results do not depend on it); default: all cores.
+    #[arg(long)]
+    pub threads: Option<usize>,
+    #[command(flatten)]
+    pub deploy: DeployArgs,
+}
+
+pub fn run(a: Args) -> anyhow::Result<()> {
+    let threads = a
+        .threads
+        .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
+        .max(1);
+    let plan = Plan::load(&a.model, &a.weights, false)?;
+    let cfg = a.deploy.config(&a.hw, a.timing, threads)?;
+    let t0 = Instant::now();
+    let dep = Deployment::new(&plan.graph, cfg)
+        .with_context(|| format!("deploying {} on {}", a.model.display(), a.hw.display()))?;
+    let t_map = t0.elapsed().as_secs_f64();
+    let points = read_points(&a.points)?;
+    let opts = FrameOptions {
+        steps: a.steps,
+        ratio: a.ratio,
+        engine: EngineKind::Event,
+        run: RunOptions {
+            threads,
+            record_spikes: true,
+            ..RunOptions::default()
+        },
+    };
+    let inputs = plan.inputs(&points, &opts, &a.points.display().to_string())?;
+    let t1 = Instant::now();
+    let run = dep.run(&plan.graph, &inputs)?;
+    let t_run = t1.elapsed().as_secs_f64();
+    let decoder = plan.decoder()?;
+    let thr = decoder.spec().eval_score_threshold;
+    let dets = Detections {
+        float: above_score(&decoder.decode(&run.float.head)?, thr).len(),
+        fixed: above_score(&decoder.decode(&run.sim.head)?, thr).len(),
+    };
+    let report = DeployReport::new(&dep, &run, &a.hw, Some(dets));
+    print!("{}", report.table());
+    println!(
+        "wall time: mapping {t_map:.2} s, float run + fixed-point run {t_run:.2} s ({threads} threads)"
+    );
+    if let Some(p) = &a.report {
+        report.write(p)?;
+        println!("wrote {}", p.display());
+    }
+    if let Some(p) = &a.placement {
+        write_placement_png(p, &dep, &run)?;
+        println!("wrote {}", p.display());
+    }
+    if let Some(d) = &a.export_sanafe {
+        sanafe::export(d, &plan.graph, &dep, &run)?;
+        println!(
+            "wrote {}/arch.yaml and {}/net.yaml",
+            d.display(),
+            d.display()
+        );
+    }
+    Ok(())
+}
+
+/// `eval --deploy HW`: every frame of a split through the float engine and
+/// the fixed-point deployment; prints the float AP table and the deployment
+/// totals, and returns the fixed-point AP report.
+#[allow(clippy::too_many_arguments)]
+pub fn eval_split(
+    plan: &Plan,
+    frames: &[spikingrtnh::data::layout::FrameRef],
+    hw: &Path,
+    args: &DeployArgs,
+    steps: usize,
+    ratio: Option<f64>,
+    cfg: &spikingrtnh::eval::EvalConfig,
+    setup: spikingrtnh::eval::report::EvalSetup,
+) -> anyhow::Result<spikingrtnh::eval::report::EvalReport> {
+    use spikingrtnh::eval::report::{format_table, EvalReport};
+    use spikingrtnh::eval::split::ground_truth;
+    let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let dep = Deployment::new(&plan.graph, args.config(hw, TimingModel::Simple, threads)?)
+        .with_context(|| format!("deploying on {}", hw.display()))?;
+    let decoder = plan.decoder()?;
+    let thr = decoder.spec().eval_score_threshold;
+    let opts = FrameOptions {
+        steps,
+        ratio,
+        engine: EngineKind::Event,
+        run: RunOptions {
+            threads,
+            record_spikes: true,
+            ..RunOptions::default()
+        },
+    };
+    let bar = indicatif::ProgressBar::new(frames.len() as u64);
+    let (mut dt_float, mut dt_fixed) = (Vec::new(), Vec::new());
+    let (mut chip_j, mut host_j, mut lat, mut same, mut n_same) = (0.0, 0.0, 0.0, 0.0, 0usize);
+    for f in frames {
+        let at = format!("{},{}", f.seq, f.name);
+        let points = read_points(&f.points_path)?;
+        let inputs = plan.inputs(&points, &opts, &at)?;
+        let run = dep
+            .run(&plan.graph, &inputs)
+            .with_context(|| format!("frame {at}"))?;
+        dt_float.push(above_score(&decoder.decode(&run.float.head)?, thr));
+        dt_fixed.push(above_score(&decoder.decode(&run.sim.head)?, thr));
+        chip_j += run.totals.chip_energy_j;
+        host_j += run.totals.host_energy_j;
+        lat += run.totals.latency_s;
+        for l in &run.fidelity.layers {
+            same += l.identical_share;
+            n_same += 1;
+        }
+        bar.inc(1);
+    }
+    bar.finish();
+    let gt = ground_truth(frames);
+    let n = frames.len().max(1) as f64;
+    println!("float engine (same frames):");
+    print!(
+        "{}",
+        format_table(&spikingrtnh::eval::evaluate(&gt, &dt_float, cfg)?)
+    );
+    println!(
+        "deployment on {}: {} chips, {} cores; per frame: chip {:.4e} J + host {:.4e} J, latency {:.4e} s; \
+         mean identical spikes per layer {:.2}%",
+        dep.cfg.hw.name,
+        dep.mapping.chips,
+        dep.mapping.cores.len(),
+        chip_j / n,
+        host_j / n,
+        lat / n,
+        100.0 * same / n_same.max(1) as f64
+    );
+    println!("fixed point:");
+    Ok(EvalReport {
+        setup,
+        table: spikingrtnh::eval::evaluate(&gt, &dt_fixed, cfg)?,
+        energy: None,
+    })
+}

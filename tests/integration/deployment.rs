@@ -1,0 +1,589 @@
+//! The Loihi deployment against the cross-check fixture made with Lava 0.10.0
+//! (bit-accurate CPU models) and SANA-FE 2.2.9 (Loihi preset), and against
+//! the float engine where the quantised weights are exact.
+
+use std::path::Path;
+
+use serde_json::Value;
+use spikingrtnh::deploy::hw::Hardware;
+use spikingrtnh::deploy::mapping::{CoreAddr, Mapping};
+use spikingrtnh::deploy::quant::{self, QuantOptions, ScaleRule};
+use spikingrtnh::deploy::sim::{self, Role, SimOptions, Source};
+use spikingrtnh::deploy::timing;
+use spikingrtnh::engine::pack;
+use spikingrtnh::graph::{PopKind, Population, Projection, SynapticGraph};
+use spikingrtnh::model::topology::OpName;
+use spikingrtnh::neuron::{InitMode, LifParams, ResetMode};
+use spikingrtnh::ops::{Grid, Kernel};
+
+fn fixture() -> Value {
+    let text = std::fs::read_to_string(
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/loihi/crosscheck.json"),
+    )
+    .expect("fixture");
+    serde_json::from_str(&text).expect("fixture json")
+}
+
+fn hw(name: &str) -> Hardware {
+    Hardware::from_file(
+        &Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("models/hw")
+            .join(name),
+    )
+    .expect("hardware file")
+}
+
+fn matrix(v: &Value) -> Vec<Vec<i64>> {
+    v.as_array()
+        .expect("rows")
+        .iter()
+        .map(|r| {
+            r.as_array()
+                .expect("row")
+                .iter()
+                .map(|x| x.as_f64().expect("number") as i64)
+                .collect()
+        })
+        .collect()
+}
+
+fn floats(v: &Value) -> Vec<f64> {
+    v.as_array()
+        .expect("list")
+        .iter()
+        .map(|x| x.as_f64().expect("number"))
+        .collect()
+}
+
+fn lif() -> LifParams {
+    LifParams {
+        decay: 0.25,
+        threshold: 0.5,
+        reset: ResetMode::Zero,
+        init: InitMode::Zero,
+        init_high: 0.5,
+        init_seed: 0,
+    }
+}
+
+/// A chain of dense layers as 1x1x1-kernel projections on 1x1x1 grids, with
+/// float weights `w[post][pre] * scale` (the first population is a source).
+fn dense_chain(sizes: &[usize], weights: &[Vec<Vec<f32>>], biases: &[Vec<f32>]) -> SynapticGraph {
+    let g1 = Grid::new(1, 1, 1);
+    let kernel = Kernel {
+        size: [1, 1, 1],
+        stride: [1, 1, 1],
+        pad: [0, 0, 0],
+        transposed: false,
+    };
+    let mut pops: Vec<Population> = sizes
+        .iter()
+        .enumerate()
+        .map(|(i, &n)| Population {
+            name: format!("l{i}"),
+            grid: g1,
+            channels: n,
+            kind: if i == 0 {
+                PopKind::Input
+            } else {
+                PopKind::Lif(lif())
+            },
+            bias: if i == 0 {
+                vec![]
+            } else {
+                biases[i - 1].clone()
+            },
+            bn: false,
+            incoming: vec![],
+            outgoing: vec![],
+        })
+        .collect();
+    let mut projs = Vec::new();
+    for (l, w) in weights.iter().enumerate() {
+        let (c_in, c_out) = (sizes[l], sizes[l + 1]);
+        let mut weight = vec![0.0f32; c_in * c_out];
+        for (co, row) in w.iter().enumerate() {
+            for (ci, &v) in row.iter().enumerate() {
+                weight[ci * c_out + co] = v;
+            }
+        }
+        let t: Vec<_> = (0..3).map(|a| kernel.axis_tables(a, 1, 1)).collect();
+        projs.push(Projection {
+            name: format!("l{}", l + 1),
+            op: OpName::Conv3d,
+            src: l,
+            dst: l + 1,
+            c_in,
+            c_out,
+            kernel,
+            src_grid: g1,
+            dst_grid: g1,
+            fwd: [t[0].0.clone(), t[1].0.clone(), t[2].0.clone()],
+            inv: [t[0].1.clone(), t[1].1.clone(), t[2].1.clone()],
+            direct: [vec![0], vec![0], vec![0]],
+            k_order: [vec![0], vec![0], vec![0]],
+            weight,
+            delay: 0,
+        });
+        pops[l].outgoing.push(l);
+        pops[l + 1].incoming.push(l);
+    }
+    SynapticGraph {
+        name: "dense-chain".into(),
+        id: 0,
+        pops,
+        projs,
+    }
+}
+
+struct Crosscheck {
+    graph: SynapticGraph,
+    sources: Vec<Source>,
+    steps: usize,
+}
+
+fn crosscheck_network(f: &Value) -> Crosscheck {
+    let inp = &f["inputs"];
+    let to_float = |m: Vec<Vec<i64>>| -> Vec<Vec<f32>> {
+        m.into_iter()
+            .map(|r| r.into_iter().map(|v| v as f32 / 256.0).collect())
+            .collect()
+    };
+    let w1 = to_float(matrix(&inp["w1_raw_int8"]));
+    let w2 = to_float(matrix(&inp["w2_raw_int8"]));
+    let graph = dense_chain(&[32, 16, 8], &[w1, w2], &[vec![0.0; 16], vec![0.0; 8]]);
+    let spikes = matrix(&inp["input_spikes[t][i]"]);
+    let per_step: Vec<Vec<u64>> = spikes
+        .iter()
+        .map(|r| {
+            r.iter()
+                .enumerate()
+                .filter(|(_, &s)| s == 1)
+                .map(|(i, _)| pack(0, i))
+                .collect()
+        })
+        .collect();
+    Crosscheck {
+        graph,
+        steps: per_step.len(),
+        sources: vec![Source {
+            pop: 0,
+            spikes: per_step,
+        }],
+    }
+}
+
+const ROLES: [Role; 3] = [Role::Source, Role::Chip, Role::Chip];
+
+fn quantized(g: &SynapticGraph, hw: &Hardware) -> quant::Quantized {
+    // Lava's float equivalent is sum(w) / 256: a mantissa scale of 2^8.
+    let opts = QuantOptions {
+        default: Some(ScaleRule::Manual(8)),
+        per_layer: vec![],
+        lava_truncation: true,
+    };
+    quant::quantize(g, hw, &[false, true, true], &opts).expect("quantise")
+}
+
+fn addr(tile: u32, core: u32) -> CoreAddr {
+    CoreAddr {
+        chip: 0,
+        tile,
+        core,
+    }
+}
+
+#[test]
+fn lava_spikes_and_potentials_exactly() {
+    let f = fixture();
+    let x = crosscheck_network(&f);
+    let hw = hw("loihi1.toml");
+    let q = quantized(&x.graph, &hw);
+    let eff = [
+        matrix(&f["inputs"]["w1_effective"]),
+        matrix(&f["inputs"]["w2_effective"]),
+    ];
+    for (l, e) in eff.iter().enumerate() {
+        let m = &q.projs[l].as_ref().expect("quantised").mantissa;
+        let c_out = e.len();
+        for (co, row) in e.iter().enumerate() {
+            for (ci, &v) in row.iter().enumerate() {
+                assert_eq!(
+                    m[ci * c_out + co] as i64,
+                    v,
+                    "layer {} weight [{co}][{ci}]",
+                    l + 1
+                );
+            }
+        }
+    }
+    let n = f["inputs"]["neuron"].clone();
+    let qp = q.pops[1].as_ref().expect("layer 1");
+    assert_eq!(
+        (qp.lif.du as i64, qp.lif.dv as i64, qp.lif.vth_mant),
+        (
+            n["du"].as_i64().unwrap(),
+            n["dv"].as_i64().unwrap(),
+            n["vth_mant"].as_i64().unwrap()
+        )
+    );
+    let map = Mapping::manual(
+        &x.graph,
+        &hw,
+        &[(0, addr(0, 0)), (1, addr(0, 0)), (2, addr(0, 0))],
+        false,
+    )
+    .expect("map");
+    for threads in [1, 2] {
+        let opts = SimOptions {
+            threads,
+            chip_steps: Some(x.steps),
+            record_spikes: true,
+            record_potentials: true,
+            ..SimOptions::default()
+        };
+        let r = sim::run(&x.graph, &hw, &q, &map, &ROLES, &x.sources, x.steps, opts).expect("run");
+        let lava = &f["lava_bit_accurate"];
+        for (pop, sk, vk) in [
+            (
+                1usize,
+                "spikes_layer1[t][n]",
+                "v_layer1[t][n] (int, units 2^-6 weight)",
+            ),
+            (
+                2,
+                "spikes_layer2[t][n]",
+                "v_layer2[t][n] (int, units 2^-6 weight)",
+            ),
+        ] {
+            let s = matrix(&lava[sk]);
+            let v = matrix(&lava[vk]);
+            for t in 0..x.steps {
+                let got: Vec<i64> = {
+                    let mut row = vec![0i64; s[t].len()];
+                    for &k in &r.spikes.as_ref().unwrap()[pop][t] {
+                        row[(k & 0xffff_ffff) as usize] = 1;
+                    }
+                    row
+                };
+                assert_eq!(got, s[t], "layer {pop} spikes at step {}", t + 1);
+                let gv: Vec<i64> = r.potentials.as_ref().unwrap()[pop][t]
+                    .iter()
+                    .map(|&v| v as i64)
+                    .collect();
+                assert_eq!(gv, v[t], "layer {pop} potentials at step {}", t + 1);
+            }
+        }
+    }
+}
+
+fn rel(a: f64, b: f64) -> f64 {
+    if a == b {
+        0.0
+    } else {
+        (a - b).abs() / b.abs().max(f64::MIN_POSITIVE)
+    }
+}
+
+#[test]
+fn sanafe_energy_latency_messages_and_hops() {
+    let f = fixture();
+    let x = crosscheck_network(&f);
+    let hw = hw("loihi1-sanafe.toml");
+    let q = quantized(&x.graph, &hw);
+    let runs = &f["sanafe_loihi_yaml"]["runs"];
+    let parse = |s: &str| -> CoreAddr {
+        let (t, c) = s.split_once('.').expect("tile.core");
+        addr(
+            t.trim_start_matches("tile").parse().unwrap(),
+            c.trim_start_matches("core").parse().unwrap(),
+        )
+    };
+    let mut detailed_worst = 0.0f64;
+    for name in [
+        "single_core/simple",
+        "spread/simple",
+        "single_core/detailed",
+        "spread/detailed",
+    ] {
+        let run = &runs[name];
+        let m = &run["mapping"];
+        let placed = [
+            (0, parse(m["in"].as_str().unwrap())),
+            (1, parse(m["hid"].as_str().unwrap())),
+            (2, parse(m["out"].as_str().unwrap())),
+        ];
+        let map = Mapping::manual(&x.graph, &hw, &placed, false).expect("map");
+        let opts = SimOptions {
+            threads: 2,
+            chip_steps: Some(x.steps),
+            record_messages: true,
+            ..SimOptions::default()
+        };
+        let r = sim::run(&x.graph, &hw, &q, &map, &ROLES, &x.sources, x.steps, opts).expect("run");
+        let ps = &run["per_step"];
+        let (te, se, so, ne) = (
+            floats(&ps["total_energy_J"]),
+            floats(&ps["synapse_energy_J"]),
+            floats(&ps["soma_energy_J"]),
+            floats(&ps["network_energy_J"]),
+        );
+        let lat = floats(&ps["latency_s"]);
+        let ints = |k: &str| {
+            floats(&ps[k])
+                .into_iter()
+                .map(|v| v as u64)
+                .collect::<Vec<_>>()
+        };
+        let (fired, updated, lookups, hops, msgs) = (
+            ints("neurons_fired_incl_inputs"),
+            ints("neurons_updated_incl_inputs"),
+            ints("synapse_lookups"),
+            ints("hops"),
+            ints("messages"),
+        );
+        assert_eq!(r.steps.len(), x.steps);
+        for (t, s) in r.steps.iter().enumerate() {
+            let c = &s.total;
+            let at = format!("{name} step {}", t + 1);
+            assert_eq!(c.spikes + c.source_spikes, fired[t], "{at}: fired");
+            assert_eq!(
+                c.neuron_updates_active + c.source_spikes,
+                updated[t],
+                "{at}: updated"
+            );
+            assert_eq!(c.synaptic_ops, lookups[t], "{at}: synapse look-ups");
+            assert_eq!(c.hops_ew + c.hops_ns, hops[t], "{at}: hops");
+            assert_eq!(c.messages_out, msgs[t], "{at}: messages");
+            let e = c.priced(&hw.energy).map(|v| v * 1e-12);
+            let soma = e[0] + e[1] + e[2] + e[3];
+            let syn = e[4];
+            let net = e[5] + e[6] + e[7] + e[8] + e[9];
+            assert!(rel(soma, so[t]) < 1e-9, "{at}: soma {soma} vs {}", so[t]);
+            assert!(rel(syn, se[t]) < 1e-9, "{at}: synapse {syn} vs {}", se[t]);
+            assert!(rel(net, ne[t]) < 1e-9, "{at}: network {net} vs {}", ne[t]);
+            assert!(rel(soma + syn + net, te[t]) < 1e-9, "{at}: total energy");
+            if name.ends_with("simple") {
+                let (l, _) = timing::simple(&hw, &map, s);
+                assert!(
+                    rel(l, lat[t]) < 1e-12,
+                    "{at}: simple latency {l} vs {}",
+                    lat[t]
+                );
+            } else {
+                let (l, _) = timing::detailed(&hw, &map, s);
+                detailed_worst = detailed_worst.max(rel(l, lat[t]));
+            }
+        }
+    }
+    // The detailed model (integer picoseconds, FIFO links and synapse units) reproduces SANA-FE's.
+    eprintln!("detailed latency vs SANA-FE detailed: max relative difference {detailed_worst:.3e}");
+    assert!(
+        detailed_worst < 1e-12,
+        "detailed latency off by {detailed_worst}"
+    );
+}
+
+mod exact {
+    use super::*;
+    use spikingrtnh::deploy::frame::{DeployConfig, Deployment};
+    use spikingrtnh::deploy::timing::TimingModel;
+    use spikingrtnh::input::{self, simple::blob_points};
+    use spikingrtnh::ledger::energy::CostTable;
+    use spikingrtnh::ledger::OpKind;
+    use spikingrtnh::model::init;
+    use spikingrtnh::model::network::Network;
+    use spikingrtnh::model::topology::Topology;
+
+    const MICRO: &str = include_str!("../../models/spikingrtnh-micro.toml");
+
+    /// The micro model with every weight and bias rounded to a non-zero
+    /// multiple of 2^-5 in [-1, 1]: netx's scale 2^7 then holds them exactly
+    /// (even mantissas), and v stays a multiple of 4 through three decays.
+    pub fn exact_micro() -> (SynapticGraph, Vec<spikingrtnh::input::VoxelFrame>) {
+        let topo = Topology::from_toml(MICRO, "spikingrtnh-micro.toml").expect("micro");
+        let map = init::random_tensors(&topo, 7);
+        let net = Network::new(topo.clone(), &map).expect("network");
+        let mut g = SynapticGraph::compile(&net).expect("graph");
+        let snap = |v: f32| {
+            let r = (v * 32.0).round().clamp(-32.0, 32.0);
+            (if r == 0.0 { 1.0 } else { r }) / 32.0
+        };
+        for p in &mut g.projs {
+            p.weight.iter_mut().for_each(|w| *w = snap(*w * 4.0));
+        }
+        for p in &mut g.pops {
+            p.bias
+                .iter_mut()
+                .for_each(|b| *b = ((*b * 32.0).round().clamp(-8.0, 8.0)) / 32.0);
+        }
+        let pts = blob_points(&topo.geometry, 400, 2, 3);
+        let inputs = input::step_inputs(&topo.geometry, &pts, 3, None, "frame").expect("inputs");
+        (g, inputs)
+    }
+
+    pub fn config(hw_file: &str, threads: usize) -> DeployConfig {
+        DeployConfig {
+            hw: hw(hw_file),
+            host_layers: vec![],
+            sharing: true,
+            quant: QuantOptions::default(),
+            timing: TimingModel::Detailed,
+            threads,
+            host_costs: CostTable::horowitz_45nm(),
+        }
+    }
+
+    #[test]
+    fn counts_equal_the_float_engine_where_weights_are_exact() {
+        let (g, inputs) = exact_micro();
+        let dep = Deployment::new(&g, config("loihi1.toml", 1)).expect("deploy");
+        for l in &dep.quant.layers {
+            assert_eq!(
+                (l.clipped, l.became_zero, l.max_abs_error),
+                (0, 0, 0.0),
+                "layer {} is not exact",
+                l.layer
+            );
+        }
+        let run = dep.run(&g, &inputs).expect("run");
+        for s in &run.steps {
+            let by_kind: f64 = s.energy_by_kind.values().sum();
+            assert!((by_kind - s.energy_j).abs() <= 1e-12 * s.energy_j.abs().max(1e-30));
+        }
+        let total_float_spikes: u64 = run.fidelity.layers.iter().map(|l| l.float_spikes).sum();
+        assert!(
+            total_float_spikes > 100,
+            "the frame must make the chip layers spike ({total_float_spikes})"
+        );
+        for l in &run.fidelity.layers {
+            assert_eq!(
+                l.identical_share, 1.0,
+                "layer {}: {} float vs {} fixed spikes",
+                l.layer, l.float_spikes, l.fixed_spikes
+            );
+        }
+        // Synaptic ops into on-chip layers: the float ledger's ACs (all weights are non-zero).
+        let float_ac: u64 = dep
+            .roles
+            .iter()
+            .enumerate()
+            .filter(|(_, r)| **r == Role::Chip)
+            .map(|(p, _)| run.float.ledger.layers[p].total().get(OpKind::SynapticAc))
+            .sum();
+        let fixed_ops: u64 = run.steps.iter().map(|s| s.synaptic_ops).sum();
+        assert_eq!(fixed_ops, float_ac);
+        let host_ac: u64 = dep
+            .roles
+            .iter()
+            .enumerate()
+            .filter(|(_, r)| **r == Role::HostReadout)
+            .map(|(p, _)| run.float.ledger.layers[p].total().get(OpKind::SynapticAc))
+            .sum();
+        assert_eq!(run.sim.host_acs, host_ac);
+        assert!(
+            run.fidelity.max_head_abs_diff < 1e-5,
+            "head differs by {}",
+            run.fidelity.max_head_abs_diff
+        );
+        // The same run on another thread count is identical.
+        let dep2 = Deployment::new(&g, config("loihi1.toml", 3)).expect("deploy");
+        let run2 = dep2.run(&g, &inputs).expect("run");
+        assert_eq!(run.sim.spikes, run2.sim.spikes);
+        for (a, b) in run.sim.steps.iter().zip(&run2.sim.steps) {
+            assert_eq!(a.per_core, b.per_core);
+        }
+        for (a, b) in run.steps.iter().zip(&run2.steps) {
+            assert_eq!(a.latency_s.to_bits(), b.latency_s.to_bits());
+        }
+    }
+
+    #[test]
+    fn bad_hardware_files_name_the_file_and_key() {
+        let base = std::fs::read_to_string(
+            Path::new(env!("CARGO_MANIFEST_DIR")).join("models/hw/loihi1.toml"),
+        )
+        .unwrap();
+        let at = Path::new("bad.toml");
+        let cases = [
+            (
+                base.replace("neurons = 1024", "neurons = 0"),
+                "core.neurons",
+            ),
+            (
+                base.replace("synaptic_op = 23.6", "synaptic_op = -1.0"),
+                "energy.synaptic_op",
+            ),
+            (
+                base.replace("[mesh]", "[mesh]\nwarp_drive = 1"),
+                "warp_drive",
+            ),
+            (
+                base.replace(
+                    "table = [[1, 113.0], [32, 465.0]]",
+                    "table = [[1, 113.0], [1, 465.0]]",
+                ),
+                "barrier.table",
+            ),
+            (
+                base.replace("current_bits = 24", "current_bits = 64"),
+                "format.current_bits",
+            ),
+        ];
+        for (text, key) in cases {
+            let e = Hardware::from_str_at(&text, at).expect_err(key).to_string();
+            assert!(e.contains("bad.toml") && e.contains(key), "{key}: {e}");
+        }
+    }
+
+    #[test]
+    fn networks_that_cannot_fit_and_weights_that_overflow_are_errors() {
+        let (g, _) = exact_micro();
+        let mut cfg = config("loihi1.toml", 1);
+        cfg.hw.core.synapse_memory_bits = 64;
+        let e = Deployment::new(&g, cfg)
+            .expect_err("cannot fit")
+            .to_string();
+        assert!(
+            e.contains("cannot be mapped")
+                && e.contains("synapse_memory_bits")
+                && e.contains("over by"),
+            "{e}"
+        );
+        let mut cfg = config("loihi1.toml", 1);
+        cfg.hw.mesh.chips_x = 1;
+        cfg.hw.mesh.chips_y = 1;
+        cfg.hw.mesh.tiles_x = 1;
+        cfg.hw.mesh.tiles_y = 1;
+        let e = Deployment::new(&g, cfg)
+            .expect_err("too few chips")
+            .to_string();
+        assert!(e.contains("chips") && e.contains("--chips"), "{e}");
+        // Weights so small that no weight exponent represents the threshold.
+        let mut tiny = g.clone();
+        let p = tiny.pop("conv1_0").unwrap();
+        for &j in &tiny.pops[p].incoming.clone() {
+            tiny.projs[j].weight.iter_mut().for_each(|w| *w *= 1e-9);
+        }
+        let e = Deployment::new(&tiny, config("loihi1.toml", 1))
+            .expect_err("overflow")
+            .to_string();
+        assert!(e.contains("conv1_0") && e.contains("threshold"), "{e}");
+        // A per-layer rule for a layer that is not on the chip.
+        let mut cfg = config("loihi1.toml", 1);
+        cfg.quant
+            .per_layer
+            .push(("conv_cls".into(), ScaleRule::MinError));
+        let e = Deployment::new(&g, cfg)
+            .expect_err("host layer")
+            .to_string();
+        assert!(e.contains("--quant-layer") && e.contains("conv_cls"), "{e}");
+        // A bias too large for its mantissa at the largest exponent.
+        let mut big = g.clone();
+        big.pops[p].bias[0] = 1e6;
+        let e = Deployment::new(&big, config("loihi1.toml", 1))
+            .expect_err("bias")
+            .to_string();
+        assert!(e.contains("conv1_0") && e.contains("bias"), "{e}");
+    }
+}
