@@ -346,7 +346,7 @@ impl Mapping {
                             match fits(spb, false) {
                                 Ok(_) => {
                                     let cand = shape(spb);
-                                    if best.as_ref().map_or(true, |b| cand.blocks() < b.blocks()) {
+                                    if best.as_ref().is_none_or(|b| cand.blocks() < b.blocks()) {
                                         best = Some(cand);
                                     }
                                 }
