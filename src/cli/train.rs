@@ -142,7 +142,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             let map = weights::load(p, &topo)
                 .with_context(|| format!("loading --resume {}", p.display()))?;
             let sc = state::sidecar_path(p);
-            (map, 0, sc.exists().then_some(sc))
+            let any = sc.exists() || state::previous_sidecar_path(p).exists();
+            (map, 0, any.then_some(sc))
         }
         None => (initial_tensors(&topo, args.seed), 0, None),
     };

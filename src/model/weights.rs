@@ -260,6 +260,11 @@ fn to_f32(dtype: Dtype, raw: &[u8]) -> Option<Vec<f32>> {
 /// Writes tensors as an f32 safetensors file, atomically (temp file, then
 /// rename), with a `num_batches_tracked` (i64, value 0) beside each BatchNorm.
 pub fn save(path: &Path, t: &Topology, map: &TensorMap) -> Result<()> {
+    crate::io::write_atomic(path, &to_bytes(path, t, map)?)
+}
+
+/// The safetensors bytes `save` writes (`path` only names errors).
+pub fn to_bytes(path: &Path, t: &Topology, map: &TensorMap) -> Result<Vec<u8>> {
     let mut owned: Vec<(String, Vec<usize>, Dtype, Vec<u8>)> = Vec::new();
     for (name, ten) in map {
         let bytes: Vec<u8> = ten.data.iter().flat_map(|v| v.to_le_bytes()).collect();
@@ -280,7 +285,6 @@ pub fn save(path: &Path, t: &Topology, map: &TensorMap) -> Result<()> {
             Ok((n.clone(), v))
         })
         .collect::<Result<_>>()?;
-    let bytes = safetensors::serialize(views, None)
-        .map_err(|e| Error::format(path, format!("cannot serialise: {e}")))?;
-    crate::io::write_atomic(path, &bytes)
+    safetensors::serialize(views, None)
+        .map_err(|e| Error::format(path, format!("cannot serialise: {e}")))
 }

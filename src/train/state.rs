@@ -3,12 +3,17 @@
 //! the delivery layout of `TrainNet::params`) and metadata `t` (optimiser
 //! steps), `epoch` (epochs finished), `seed` and `checkpoint_sha256`.
 //!
-//! The pair is committed as one unit: the trainer writes the checkpoint
-//! first and the sidecar last, and the sidecar records the SHA-256 of the
-//! checkpoint beside it (or `none` when there is none). [`load`] refuses a
-//! sidecar whose record does not match the checkpoint on disk, so a kill
-//! between the two renames, or a checkpoint replaced by hand, cannot resume
-//! from mismatched state.
+//! The pair is committed as one unit by [`commit`]: the sidecar records the
+//! SHA-256 of the checkpoint it belongs to, and the writes are ordered so
+//! that some consistent pair is on disk at every instant. The previous
+//! sidecar is kept as `{checkpoint}.adam.prev.safetensors`; the new sidecar
+//! (recording the new checkpoint's hash) is written next; the checkpoint
+//! itself is renamed into place last. A kill before that last rename leaves
+//! the old checkpoint beside the previous sidecar, which [`load`] then
+//! uses; a kill after it leaves the new pair. [`load`] refuses a checkpoint
+//! that matches neither sidecar (replaced by hand, or another run's), so a
+//! resume never continues from mismatched state and never loses a finished
+//! epoch.
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -25,10 +30,38 @@ pub fn sidecar_path(checkpoint: &Path) -> PathBuf {
     PathBuf::from(s)
 }
 
+/// Where the previous generation's sidecar of `checkpoint` is kept.
+pub fn previous_sidecar_path(checkpoint: &Path) -> PathBuf {
+    let mut s = checkpoint.as_os_str().to_owned();
+    s.push(".adam.prev.safetensors");
+    PathBuf::from(s)
+}
+
 /// The checkpoint a sidecar belongs to (the inverse of [`sidecar_path`]).
 pub fn checkpoint_of(sidecar: &Path) -> Option<PathBuf> {
     let s = sidecar.to_str()?;
-    s.strip_suffix(".adam.safetensors").map(PathBuf::from)
+    s.strip_suffix(".adam.safetensors")
+        .or_else(|| s.strip_suffix(".adam.prev.safetensors"))
+        .map(PathBuf::from)
+}
+
+/// Writes a checkpoint (its safetensors bytes) and its optimiser state as
+/// one unit, in the order the module docs give.
+pub fn commit(
+    checkpoint: &Path,
+    checkpoint_bytes: &[u8],
+    names: &[String],
+    opt: &AdamW,
+    progress: Progress,
+) -> Result<()> {
+    let side = sidecar_path(checkpoint);
+    let prev = previous_sidecar_path(checkpoint);
+    if side.exists() {
+        std::fs::rename(&side, &prev).map_err(|e| Error::io(&side, e))?;
+    }
+    let record = crate::io::sha256_hex(checkpoint_bytes);
+    save_recording(&side, names, opt, progress, record)?;
+    crate::io::write_atomic(checkpoint, checkpoint_bytes)
 }
 
 /// The record of the checkpoint beside `sidecar`: its SHA-256, or `none`.
@@ -50,8 +83,19 @@ pub struct Progress {
     pub seed: u64,
 }
 
-/// Writes the sidecar atomically.
+/// Writes the sidecar atomically, recording the checkpoint now beside it.
 pub fn save(path: &Path, names: &[String], opt: &AdamW, progress: Progress) -> Result<()> {
+    let record = checkpoint_record(path)?;
+    save_recording(path, names, opt, progress, record)
+}
+
+fn save_recording(
+    path: &Path,
+    names: &[String],
+    opt: &AdamW,
+    progress: Progress,
+    record: String,
+) -> Result<()> {
     let mut owned: Vec<(String, Vec<usize>, Vec<u8>)> = Vec::new();
     for (i, n) in names.iter().enumerate() {
         for (tag, t) in [("m", &opt.m[i]), ("v", &opt.v[i])] {
@@ -71,7 +115,7 @@ pub fn save(path: &Path, names: &[String], opt: &AdamW, progress: Progress) -> R
         ("t".to_string(), opt.t.to_string()),
         ("epoch".to_string(), progress.epoch.to_string()),
         ("seed".to_string(), progress.seed.to_string()),
-        ("checkpoint_sha256".to_string(), checkpoint_record(path)?),
+        ("checkpoint_sha256".to_string(), record),
     ]
     .into_iter()
     .collect();
@@ -80,9 +124,28 @@ pub fn save(path: &Path, names: &[String], opt: &AdamW, progress: Progress) -> R
     crate::io::write_atomic(path, &bytes)
 }
 
-/// Reads a sidecar into `opt` (shapes must match the parameters), after
-/// checking that it was written together with the checkpoint beside it.
+/// Reads the optimiser state of the checkpoint whose sidecar is `path` into
+/// `opt` (shapes must match the parameters): the sidecar if it was written
+/// with the checkpoint on disk, else the previous generation's if that one
+/// was (a run stopped inside [`commit`]); any other pair is refused.
 pub fn load(path: &Path, names: &[String], opt: &mut AdamW) -> Result<Progress> {
+    let first = match load_one(path, names, opt) {
+        Err(Error::Mismatch { .. }) | Err(Error::Io { .. }) => None,
+        other => Some(other),
+    };
+    if let Some(r) = first {
+        return r;
+    }
+    let prev = checkpoint_of(path).map(|c| previous_sidecar_path(&c));
+    if let Some(prev) = prev.filter(|p| p.exists()) {
+        if let Ok(progress) = load_one(&prev, names, opt) {
+            return Ok(progress);
+        }
+    }
+    load_one(path, names, opt)
+}
+
+fn load_one(path: &Path, names: &[String], opt: &mut AdamW) -> Result<Progress> {
     let max: u64 = opt.m.iter().map(|m| m.len() as u64 * 8).sum();
     let bytes = crate::model::weights::read_bounded(path, max)?;
     let (_, header) = SafeTensors::read_metadata(&bytes)

@@ -305,9 +305,10 @@ pub fn run(
             ));
             on_step(&rep, fps);
         }
-        weights::save(out, &trainer.net.topology, &trainer.net.to_tensors())?;
-        state::save(
-            &state::sidecar_path(out),
+        let bytes = weights::to_bytes(out, &trainer.net.topology, &trainer.net.to_tensors())?;
+        state::commit(
+            out,
+            &bytes,
             &trainer.net.param_names,
             &trainer.opt,
             state::Progress {

@@ -887,7 +887,8 @@ mod issue13 {
         state::save(&side, &names, &opt, prog).unwrap();
         let mut back = AdamW::new(&params, 0.01);
         assert_eq!(state::load(&side, &names, &mut back).unwrap(), prog);
-        // A kill after the checkpoint's rename and before the sidecar's.
+        // A checkpoint replaced by hand (no sidecar of either generation
+        // records it).
         std::fs::write(&ck, b"epoch 2 weights").unwrap();
         let err = state::load(&side, &names, &mut back).unwrap_err();
         assert!(matches!(err, Error::Mismatch { .. }), "{err}");
@@ -895,6 +896,53 @@ mod issue13 {
             &err.to_string(),
             &["w.safetensors", "checkpoint_sha256", "not written together"],
         );
+    }
+
+    /// A kill at any point of `state::commit` leaves a pair that resumes:
+    /// the new one once the checkpoint is renamed, the previous one before.
+    #[test]
+    fn checkpoint_commit_killed_midway_resumes_from_the_last_whole_epoch() {
+        let dir = tempfile::tempdir().unwrap();
+        let ck = dir.path().join("w.safetensors");
+        let params = vec![vec![1.0f32, 2.0], vec![3.0]];
+        let names = vec!["a".to_string(), "b".to_string()];
+        let mut opt = AdamW::new(&params, 0.01);
+        let e1 = state::Progress { epoch: 1, seed: 3 };
+        opt.t = 10;
+        state::commit(&ck, b"epoch 1 weights", &names, &opt, e1).unwrap();
+        let mut back = AdamW::new(&params, 0.01);
+        assert_eq!(
+            state::load(&state::sidecar_path(&ck), &names, &mut back).unwrap(),
+            e1
+        );
+        assert_eq!(back.t, 10);
+        // Epoch 2 committed, then the kill "undone" at the last step: the
+        // old checkpoint is still in place beside the new sidecar.
+        opt.t = 20;
+        let e2 = state::Progress { epoch: 2, seed: 3 };
+        state::commit(&ck, b"epoch 2 weights", &names, &opt, e2).unwrap();
+        std::fs::write(&ck, b"epoch 1 weights").unwrap();
+        let mut back = AdamW::new(&params, 0.01);
+        assert_eq!(
+            state::load(&state::sidecar_path(&ck), &names, &mut back).unwrap(),
+            e1
+        );
+        assert_eq!(back.t, 10, "the previous generation's moments");
+        // A kill between keeping the previous sidecar and writing the new one.
+        std::fs::remove_file(state::sidecar_path(&ck)).unwrap();
+        let mut back = AdamW::new(&params, 0.01);
+        assert_eq!(
+            state::load(&state::sidecar_path(&ck), &names, &mut back).unwrap(),
+            e1
+        );
+        // The whole commit: the new pair.
+        state::commit(&ck, b"epoch 2 weights", &names, &opt, e2).unwrap();
+        let mut back = AdamW::new(&params, 0.01);
+        assert_eq!(
+            state::load(&state::sidecar_path(&ck), &names, &mut back).unwrap(),
+            e2
+        );
+        assert_eq!(back.t, 20);
     }
 
     fn runner<'a>(
