@@ -31,6 +31,11 @@ pub struct Args {
     /// K-Radar-layout data set root.
     #[arg(long, required_unless_present = "merge")]
     pub data: Option<PathBuf>,
+    /// Hardware file (e.g. models/hw/loihi2.toml): every SNN configuration
+    /// with the mean readout also runs as a fixed-point deployment on it, and
+    /// Table II gains its chip and host energy and latency per frame.
+    #[arg(long)]
+    pub deploy: Option<PathBuf>,
     /// Evaluation protocol of every AP: K-Radar's revised one (the paper's
     /// tables), its legacy one, or the true geometry (see docs/evaluation.md).
     #[arg(long, value_enum, default_value = "kradar-revised")]
@@ -182,6 +187,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         heatmap_layer: args.heatmap_layer.clone(),
         heatmap_frame: args.heatmap_frame.clone(),
         protocol: args.protocol.into(),
+        deploy: args.deploy.clone(),
     };
     let shard = match &args.shard {
         Some(s) => Shard::parse(s)?,

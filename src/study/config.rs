@@ -96,6 +96,10 @@ pub struct StudySpec {
     /// averaging); K-Radar's revised protocol by default, as the paper uses.
     #[serde(default)]
     pub protocol: Protocol,
+    /// A hardware file (`models/hw/*.toml`): every SNN configuration with the
+    /// mean readout is also run as a fixed-point deployment on it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub deploy: Option<PathBuf>,
 }
 
 /// One configuration of the sweep.

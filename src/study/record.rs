@@ -30,6 +30,21 @@ pub struct FrameRecord {
     pub layers: Vec<String>,
     /// `counts[layer][step][kind]`, kinds in `OpKind::ALL` order.
     pub counts: Vec<Vec<[u64; 8]>>,
+    /// The frame as a fixed-point deployment (`study --deploy`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub deploy: Option<DeployFigures>,
+}
+
+/// What one frame costs deployed on the study's hardware file.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct DeployFigures {
+    /// Joules on the cores (what SANA-FE models).
+    pub chip_energy_j: f64,
+    /// Joules of the host's work (conv0_0 and the heads, by its cost table).
+    pub host_energy_j: f64,
+    pub latency_s: f64,
+    /// Mean over on-chip layers of the share of spikes identical to float.
+    pub identical_share: f64,
 }
 
 impl FrameRecord {

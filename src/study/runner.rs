@@ -26,6 +26,7 @@ use serde::{Deserialize, Serialize};
 use crate::data::layout::{FrameRef, Layout};
 use crate::data::points::read_points;
 use crate::data::roi::Roi;
+use crate::deploy::frame::{DeployConfig, Deployment};
 use crate::detect::HeadDecoder;
 use crate::engine::{EngineKind, RunOptions};
 use crate::error::{Error, Result};
@@ -34,7 +35,7 @@ use crate::ledger::energy::CostTable;
 use crate::pipeline::{FrameOptions, Plan};
 use crate::study::conditions::frame_conditions;
 use crate::study::config::{file_sha256, key_of, Configuration, Shard, StudySpec};
-use crate::study::record::{record_path, FrameRecord};
+use crate::study::record::{record_path, DeployFigures, FrameRecord};
 
 /// What identifies a study's output directory.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -181,6 +182,37 @@ pub struct StudyInputs {
     pub study_key: String,
     /// Per configuration: the key its records must carry.
     pub record_keys: Vec<String>,
+    /// The SNN prepared for `spec.deploy`'s hardware.
+    pub deployment: Option<Deployment>,
+}
+
+/// The deployment settings of a study: the hardware file with the `deploy`
+/// command's defaults (netx exponents, weight sharing, conv0_0 and the heads
+/// on the host priced at 45 nm, simple timing). One thread: the study runs
+/// frames in parallel.
+fn deploy_config(hw: &Path) -> Result<DeployConfig> {
+    Ok(DeployConfig {
+        hw: crate::deploy::hw::Hardware::from_file(hw)?,
+        host_layers: Vec::new(),
+        sharing: true,
+        quant: crate::deploy::quant::QuantOptions {
+            default: Some(
+                "netx"
+                    .parse::<crate::deploy::quant::ScaleRule>()
+                    .map_err(Error::Config)?,
+            ),
+            per_layer: Vec::new(),
+            lava_truncation: false,
+        },
+        timing: crate::deploy::timing::TimingModel::Simple,
+        threads: 1,
+        host_costs: CostTable::horowitz_45nm(),
+    })
+}
+
+/// Whether configuration `c` is also run as a deployment.
+pub fn deploys(c: &Configuration) -> bool {
+    !c.ann && c.readout == crate::engine::Readout::Mean
 }
 
 impl StudyInputs {
@@ -212,6 +244,9 @@ impl StudyInputs {
             "split".to_string(),
             file_sha256(&layout.split_path(&spec.split))?,
         );
+        if let Some(hw) = &spec.deploy {
+            inputs.insert("deploy".to_string(), file_sha256(hw)?);
+        }
         let snn = Plan::load(&spec.model, &spec.weights, false)?;
         let ann = match &spec.ann_weights {
             Some(a) => Some(Plan::load(&spec.model, a, true)?),
@@ -272,15 +307,25 @@ impl StudyInputs {
                 } else {
                     &inputs["weights"]
                 };
+                let hw = match inputs.get("deploy") {
+                    Some(h) if deploys(c) => h.as_str(),
+                    _ => "none",
+                };
                 key_of(&[
                     ("configuration", &cj),
                     ("model", inputs["model"].as_bytes()),
                     ("weights", w.as_bytes()),
                     ("engine", engine_of(c).as_bytes()),
+                    ("deploy", hw.as_bytes()),
                 ])
             })
             .collect();
+        let deployment = match &spec.deploy {
+            Some(hw) => Some(Deployment::new(&snn.graph, deploy_config(hw)?)?),
+            None => None,
+        };
         Ok(StudyInputs {
+            deployment,
             spec: spec.clone(),
             layout,
             frames,
@@ -483,7 +528,28 @@ fn run_frame(
         }
         let pts = points.as_ref().expect("points were just read");
         let plan = inputs.plan(c);
-        let run = plan.run_points(pts, &inputs.frame_options(c, threads), &at)?;
+        let opts = inputs.frame_options(c, threads);
+        // A deployment's run includes the float run the record needs.
+        let (run, deploy) = match &inputs.deployment {
+            Some(dep) if deploys(c) => {
+                let vin = plan.inputs(pts, &opts, &at)?;
+                let fr = dep.run(&plan.graph, &vin)?;
+                let shares: Vec<f64> = fr
+                    .fidelity
+                    .layers
+                    .iter()
+                    .map(|l| l.identical_share)
+                    .collect();
+                let figures = DeployFigures {
+                    chip_energy_j: fr.totals.chip_energy_j,
+                    host_energy_j: fr.totals.host_energy_j,
+                    latency_s: fr.totals.latency_s,
+                    identical_share: shares.iter().sum::<f64>() / shares.len().max(1) as f64,
+                };
+                (fr.float, Some(figures))
+            }
+            _ => (plan.run_points(pts, &opts, &at)?, None),
+        };
         let detections = inputs.decoder.decode(&run.head)?;
         let (layers, counts) = FrameRecord::counts_of(&run.ledger);
         let rec = FrameRecord {
@@ -495,6 +561,7 @@ fn run_frame(
             detections,
             layers,
             counts,
+            deploy,
         };
         let text = serde_json::to_string(&rec).map_err(|e| Error::format(&path, e.to_string()))?;
         crate::io::write_atomic(&path, text.as_bytes())?;

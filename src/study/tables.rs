@@ -103,6 +103,9 @@ pub struct ConfigSummary {
     pub conventions: Vec<ConventionSummary>,
     pub paper: Option<PaperRow>,
     pub layers: Vec<LayerSummary>,
+    /// Means per frame of the fixed-point deployment (`--deploy`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub deployment: Option<crate::study::record::DeployFigures>,
 }
 
 /// The whole study (`study.json`).
@@ -142,6 +145,20 @@ fn mac_ac(mac: f64, ac: f64) -> [f64; 8] {
 
 fn eval_dets(r: &FrameRecord, threshold: f64) -> Vec<Detection> {
     above_score(&r.detections, threshold)
+}
+
+/// Means per frame of the deployment figures, when every record has them.
+fn deployment_means(recs: &[FrameRecord]) -> Option<crate::study::record::DeployFigures> {
+    let figs: Vec<_> = recs.iter().map(|r| r.deploy).collect::<Option<Vec<_>>>()?;
+    let n = figs.len().max(1) as f64;
+    let mean =
+        |f: fn(&crate::study::record::DeployFigures) -> f64| figs.iter().map(f).sum::<f64>() / n;
+    Some(crate::study::record::DeployFigures {
+        chip_energy_j: mean(|d| d.chip_energy_j),
+        host_energy_j: mean(|d| d.host_energy_j),
+        latency_s: mean(|d| d.latency_s),
+        identical_share: mean(|d| d.identical_share),
+    })
 }
 
 /// Computes every table from the records, `[configuration][frame]`.
@@ -369,6 +386,7 @@ pub fn summarise(inputs: &StudyInputs, records: &[Vec<FrameRecord>]) -> Result<S
             conventions,
             paper: paper::row_for(c.ann, c.steps, c.ratio).copied(),
             layers,
+            deployment: deployment_means(recs),
         });
     }
     Ok(StudySummary {
@@ -576,6 +594,33 @@ pub fn markdown(s: &StudySummary) -> String {
             }
         }
     }
+    if let Some(hw) = &s.spec.deploy {
+        let _ = writeln!(
+            m,
+            "\n### Deployed in fixed point on `{}` (means per frame)\n",
+            hw.display()
+        );
+        let _ = writeln!(
+            m,
+            "| configuration | chip energy | host energy | chip + host | latency | identical spikes (mean over layers) | exact count, first table |"
+        );
+        let _ = writeln!(m, "|---|---|---|---|---|---|---|");
+        for c in &s.configurations {
+            if let Some(d) = &c.deployment {
+                let _ = writeln!(
+                    m,
+                    "| {} | {} | {} | {} | {:.3e} s | {:.1}% | {} |",
+                    c.configuration.label,
+                    joules(d.chip_energy_j),
+                    joules(d.host_energy_j),
+                    joules(d.chip_energy_j + d.host_energy_j),
+                    d.latency_s,
+                    100.0 * d.identical_share,
+                    c.energy.first().map_or("-".into(), |e| joules(e.exact_j))
+                );
+            }
+        }
+    }
     // The tools.
     let _ = writeln!(m, "\n### What the tools would report for the same frames\n");
     let first = s
@@ -686,6 +731,12 @@ pub fn study_csv(s: &StudySummary) -> String {
         head.push(format!("{n}_ann_dense_j"));
         head.push(format!("{n}_thop_j"));
     }
+    let deployed = s.spec.deploy.is_some();
+    if deployed {
+        for k in ["chip_j", "host_j", "latency_s", "identical_share"] {
+            head.push(format!("deploy_{k}"));
+        }
+    }
     let _ = writeln!(out, "{}", head.join(","));
     for c in &s.configurations {
         let cf = &c.configuration;
@@ -749,6 +800,21 @@ pub fn study_csv(s: &StudySummary) -> String {
             }
             row.push(e.ann_dense_j.map_or(String::new(), |v| v.to_string()));
             row.push(e.thop_j.map_or(String::new(), |v| v.to_string()));
+        }
+        if deployed {
+            match &c.deployment {
+                Some(d) => {
+                    for v in [
+                        d.chip_energy_j,
+                        d.host_energy_j,
+                        d.latency_s,
+                        d.identical_share,
+                    ] {
+                        row.push(v.to_string());
+                    }
+                }
+                None => row.extend(std::iter::repeat_n(String::new(), 4)),
+            }
         }
         let _ = writeln!(out, "{}", row.join(","));
     }

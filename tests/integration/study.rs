@@ -363,6 +363,7 @@ fn spec(data: &Path) -> StudySpec {
         heatmap_layer: None,
         heatmap_frame: None,
         protocol: Protocol::KRadarRevised,
+        deploy: None,
     }
 }
 
@@ -649,4 +650,65 @@ fn conditions_come_from_kradar_descriptions_or_a_file() {
         e.contains("cond.txt:1") && e.contains("seq,name,condition"),
         "{e}"
     );
+}
+
+/// `--deploy`: each SNN configuration with the mean readout also runs as a
+/// fixed-point deployment; its record holds exactly what a direct
+/// `Deployment::run` of the frame gives, the tables show it, and a study
+/// without deployment cannot be reused for one.
+#[test]
+fn study_deploy_records_the_fixed_point_run_of_every_frame() {
+    use spikingrtnh::study::record::{record_path, FrameRecord};
+    let root = tempfile::tempdir().unwrap();
+    let data = root.path().join("data");
+    dataset(&data);
+    let mut plain = spec(&data);
+    plain.ann_weights = None;
+    plain.steps = vec![1];
+    plain.readouts = vec![Readout::Mean];
+    plain.costs = vec![];
+    let plain_out = root.path().join("plain");
+    let inputs = StudyInputs::load(&plain).unwrap();
+    run_study(&inputs, Shard::ALL, &plain_out, 1, &Count::default()).unwrap();
+
+    let mut dep = plain.clone();
+    dep.deploy = Some(repo("models/hw/loihi2.toml"));
+    let inputs = StudyInputs::load(&dep).unwrap();
+    assert_eq!(inputs.configurations.len(), 1);
+    // Into the directory of the study without deployment: refused.
+    let err = run_study(&inputs, Shard::ALL, &plain_out, 1, &Count::default()).unwrap_err();
+    assert!(err.to_string().contains("deploy"), "{err}");
+    let out = root.path().join("dep");
+    run_study(&inputs, Shard::ALL, &out, 1, &Count::default()).unwrap();
+    let c = &inputs.configurations[0];
+    let d = inputs.deployment.as_ref().unwrap();
+    let plan = inputs.plan(c);
+    for f in &inputs.frames {
+        let rec = FrameRecord::read(&record_path(&out, &c.key, &f.seq, &f.name)).unwrap();
+        let got = rec.deploy.expect("a deployed record");
+        let pts = spikingrtnh::data::points::read_points(&f.points_path).unwrap();
+        let vin = plan
+            .inputs(&pts, &inputs.frame_options(c, 1), "frame")
+            .unwrap();
+        let want = d.run(&plan.graph, &vin).unwrap();
+        assert_eq!(got.chip_energy_j, want.totals.chip_energy_j);
+        assert_eq!(got.host_energy_j, want.totals.host_energy_j);
+        assert_eq!(got.latency_s, want.totals.latency_s);
+        assert!(got.chip_energy_j > 0.0 && got.latency_s > 0.0);
+        // The float counts of the record are the plain study's.
+        let plain_rec =
+            FrameRecord::read(&record_path(&plain_out, &c.key, &f.seq, &f.name)).unwrap();
+        assert_eq!(rec.counts, plain_rec.counts);
+        assert_eq!(rec.detections, plain_rec.detections);
+    }
+    let md = std::fs::read_to_string(out.join("study.md")).unwrap();
+    assert!(md.contains("Deployed in fixed point on"), "{md}");
+    let csv = std::fs::read_to_string(out.join("study.csv")).unwrap();
+    assert!(csv
+        .lines()
+        .next()
+        .unwrap()
+        .ends_with("deploy_identical_share"));
+    let plain_csv = std::fs::read_to_string(plain_out.join("study.csv")).unwrap();
+    assert!(!plain_csv.contains("deploy_"));
 }
