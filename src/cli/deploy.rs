@@ -17,6 +17,24 @@ use spikingrtnh::detect::above_score;
 use spikingrtnh::engine::{EngineKind, RunOptions};
 use spikingrtnh::pipeline::{FrameOptions, Plan};
 
+/// The `--timing` choices (the library's `TimingModel` stays free of CLI words).
+#[derive(clap::ValueEnum, Debug, Clone, Copy, PartialEq, Eq)]
+pub enum TimingArg {
+    /// SANA-FE's rule: the slowest core's time plus the barrier.
+    Simple,
+    /// Messages as timed events with link contention.
+    Detailed,
+}
+
+impl From<TimingArg> for TimingModel {
+    fn from(a: TimingArg) -> TimingModel {
+        match a {
+            TimingArg::Simple => TimingModel::Simple,
+            TimingArg::Detailed => TimingModel::Detailed,
+        }
+    }
+}
+
 /// Options shared by `deploy` and `eval --deploy`.
 #[derive(clap::Args, Debug, Clone)]
 pub struct DeployArgs {
@@ -109,7 +127,7 @@ pub struct Args {
     pub ratio: Option<f64>,
     /// Latency model.
     #[arg(long, value_enum, default_value = "simple")]
-    pub timing: TimingModel,
+    pub timing: TimingArg,
     /// Write the JSON report here.
     #[arg(long)]
     pub report: Option<PathBuf>,
@@ -132,7 +150,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
         .max(1);
     let plan = Plan::load(&a.model, &a.weights, false)?;
-    let cfg = a.deploy.config(&a.hw, a.timing, threads)?;
+    let cfg = a.deploy.config(&a.hw, a.timing.into(), threads)?;
     let t0 = Instant::now();
     let dep = Deployment::new(&plan.graph, cfg)
         .with_context(|| format!("deploying {} on {}", a.model.display(), a.hw.display()))?;

@@ -16,7 +16,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 
 use spikingrtnh::data::layout::Layout;
 use spikingrtnh::data::roi::Roi;
-use spikingrtnh::engine::{EngineKind, RunOptions};
+use spikingrtnh::engine::RunOptions;
 use spikingrtnh::eval::report::{format_energy, format_table, write_json, EvalReport, EvalSetup};
 use spikingrtnh::eval::runner::{
     energy_summary, engine_name, FrameSource, RunSettings, SplitRunner,
@@ -115,7 +115,7 @@ pub struct Args {
     /// Mode B: engine (default: event; dense for the ANN, which only the
     /// dense engine runs).
     #[arg(long, value_enum)]
-    pub engine: Option<EngineKind>,
+    pub engine: Option<super::run::EngineArg>,
     /// Mode B: replace every LIF neuron by a ReLU (the ANN).
     #[arg(long)]
     pub ann: bool,

@@ -11,10 +11,26 @@ use spikingrtnh::ledger::energy::CostTable;
 use spikingrtnh::pipeline::{FrameOptions, MemoryUse, Plan};
 use spikingrtnh::report::Report;
 
+/// The `--engine` choices (the library's `EngineKind` stays free of CLI words).
+#[derive(clap::ValueEnum, Debug, Clone, Copy, PartialEq, Eq)]
+pub enum EngineArg {
+    Event,
+    Dense,
+}
+
+impl From<EngineArg> for EngineKind {
+    fn from(a: EngineArg) -> EngineKind {
+        match a {
+            EngineArg::Event => EngineKind::Event,
+            EngineArg::Dense => EngineKind::Dense,
+        }
+    }
+}
+
 /// The engine to use: the one asked for, else the event engine for a
 /// spiking network and the dense one for the ANN (which only it runs).
-pub fn pick_engine(asked: Option<EngineKind>, ann: bool) -> EngineKind {
-    asked.unwrap_or(if ann {
+pub fn pick_engine(asked: Option<EngineArg>, ann: bool) -> EngineKind {
+    asked.map(EngineKind::from).unwrap_or(if ann {
         EngineKind::Dense
     } else {
         EngineKind::Event
@@ -41,7 +57,7 @@ pub struct FrameArgs {
     /// Engine: the event-driven simulator or the dense reference (default:
     /// event; dense for the ANN, which only the dense engine runs).
     #[arg(long, value_enum)]
-    pub engine: Option<EngineKind>,
+    pub engine: Option<EngineArg>,
     /// Worker threads (results do not depend on it); default: all cores.
     #[arg(long)]
     pub threads: Option<usize>,

@@ -31,7 +31,7 @@ use super::noc;
 use super::sim::{Counts, StepCounts};
 
 /// Which latency model.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
 #[serde(rename_all = "snake_case")]
 pub enum TimingModel {
     Simple,

@@ -37,7 +37,7 @@ use crate::ledger::Ledger;
 use crate::output::{HeadOutput, ReadoutMap};
 
 /// Which engine runs a frame.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
 #[serde(rename_all = "snake_case")]
 pub enum EngineKind {
     Event,

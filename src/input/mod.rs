@@ -27,11 +27,15 @@ pub fn step_inputs(
     at: &str,
 ) -> Result<Vec<VoxelFrame>> {
     if steps == 0 {
-        return Err(Error::Config("--steps must be at least 1".into()));
+        return Err(Error::Config(
+            "the number of time steps T must be at least 1".into(),
+        ));
     }
     if let Some(r) = ratio {
         if !(r > 0.0 && r <= 1.0) {
-            return Err(Error::Config(format!("--ratio must be in (0, 1], got {r}")));
+            return Err(Error::Config(format!(
+                "the BTI ratio r must be in (0, 1], got {r}"
+            )));
         }
     }
     if points.cols < geom.input_dim {

@@ -140,11 +140,11 @@ impl Trainer {
             }
         }
         if cfg.batch == 0 {
-            return Err(Error::Config("--batch must be at least 1".into()));
+            return Err(Error::Config("the batch size must be at least 1".into()));
         }
         if !(cfg.lr.is_finite() && cfg.lr > 0.0) {
             return Err(Error::Config(format!(
-                "--lr must be positive, got {}",
+                "the learning rate must be positive, got {}",
                 cfg.lr
             )));
         }
@@ -207,7 +207,7 @@ impl Trainer {
         let [c, bx, d] = self.readouts;
         if !parts.total().is_finite() {
             return Err(Error::Config(format!(
-                "the loss became non-finite (cls {}, box {}, dir {}); lower --lr",
+                "the loss became non-finite (cls {}, box {}, dir {}); lower the learning rate",
                 parts.cls, parts.loc, parts.dir
             )));
         }

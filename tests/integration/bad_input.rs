@@ -450,10 +450,10 @@ fn steps_zero_and_ratio_out_of_range_are_errors() {
     let t = tiny();
     let pts = input::simple::blob_points(&t.geometry, 50, 1, 1);
     let e = input::step_inputs(&t.geometry, &pts, 0, None, "f").unwrap_err();
-    assert_mentions(&e.to_string(), &["--steps"]);
+    assert_mentions(&e.to_string(), &["time steps"]);
     for r in [1.5, 0.0, -0.2, f64::NAN] {
         let e = input::step_inputs(&t.geometry, &pts, 3, Some(r), "f").unwrap_err();
-        assert_mentions(&e.to_string(), &["--ratio"]);
+        assert_mentions(&e.to_string(), &["BTI ratio"]);
     }
     assert!(input::step_inputs(&t.geometry, &pts, 3, Some(1.0), "f").is_ok());
     // The engine refuses zero steps and a voxel grid of the wrong shape.
