@@ -21,8 +21,8 @@ use crate::io::write_atomic;
 pub struct EnergySummary {
     /// Frames the totals cover.
     pub frames: usize,
-    /// Op counts summed over frames, by op key.
-    pub ops_total: std::collections::BTreeMap<String, u64>,
+    /// Op counts summed over frames (a map by op key in JSON).
+    pub ops_total: crate::ledger::OpCounts,
     /// Joules summed over frames.
     pub joules_total: f64,
     /// `joules_total / frames`.
@@ -136,9 +136,10 @@ pub fn format_energy(e: &EnergySummary) -> String {
         "estimate (first layer dense MAC, rate x dense AC), mean per frame: {:.4e} MAC + {:.4e} AC = {:.6e} J ({:.4e} J as the paper's tables print, x10)",
         est.mac, est.ac, est.joules, est.paper_table_joules
     );
-    for (k, v) in &e.ops_total {
+    for kind in crate::ledger::OpKind::ALL {
+        let (k, v) = (kind.key(), e.ops_total.get(kind));
         let per = if e.frames > 0 {
-            *v as f64 / e.frames as f64
+            v as f64 / e.frames as f64
         } else {
             0.0
         };

@@ -21,7 +21,6 @@
 //! rows and JSON always agree. Energy is not part of the key: joules are
 //! priced from the stored op counts under the current cost table.
 
-use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::Mutex;
@@ -36,7 +35,7 @@ use crate::eval::kitti_rows::write_predictions;
 use crate::eval::report::{write_json, EnergySummary};
 use crate::io::OutputLock;
 use crate::ledger::energy::CostTable;
-use crate::ledger::{OpCounts, OpKind};
+use crate::ledger::OpCounts;
 use crate::pipeline::{FrameOptions, Plan};
 
 /// The settings a stored frame result was made with; a resumed run reuses a
@@ -106,8 +105,9 @@ pub struct FrameResult {
     pub detections: Vec<Detection>,
     /// The threshold the evaluation applies (`score > threshold`).
     pub eval_score_threshold: f64,
-    /// Op counts of the run, summed over layers and steps, by op key.
-    pub ops: BTreeMap<String, u64>,
+    /// Op counts of the run, summed over layers and steps (a map by op key
+    /// in JSON).
+    pub ops: OpCounts,
     /// Joules of those ops under the cost table of the run that reported
     /// it (a reused frame is priced again from `ops`).
     pub joules: f64,
@@ -133,13 +133,7 @@ impl FrameResult {
 
     /// The stored op counts as `OpCounts` (unknown keys are ignored).
     pub fn counts(&self) -> OpCounts {
-        let mut c = OpCounts::default();
-        for k in OpKind::ALL {
-            if let Some(&v) = self.ops.get(k.key()) {
-                c.add(k, v);
-            }
-        }
-        c
+        self.ops
     }
 
     /// Prices the stored counts under `costs` (joules and the estimate's).
@@ -266,13 +260,7 @@ impl SplitRunner<'_> {
         let run = self.plan.run_points(&points, &self.opts, &at)?;
         let detections = self.decoder.decode(&run.head)?;
         let total = run.ledger.total();
-        let ops = match serde_json::to_value(total) {
-            Ok(serde_json::Value::Object(m)) => m
-                .into_iter()
-                .filter_map(|(k, v)| v.as_u64().map(|n| (k, n)))
-                .collect(),
-            _ => BTreeMap::new(),
-        };
+        let ops = total;
         let r = FrameResult {
             seq: f.seq.clone(),
             name: f.name.clone(),
@@ -359,7 +347,7 @@ impl SplitRunner<'_> {
 
 /// Sums the op counts and joules of frame results.
 pub fn energy_summary(results: &[FrameResult]) -> EnergySummary {
-    let mut ops_total: BTreeMap<String, u64> = BTreeMap::new();
+    let mut ops_total = OpCounts::default();
     let mut joules_total = 0.0;
     let mut est = FrameEstimate::default();
     for r in results {
@@ -367,9 +355,7 @@ pub fn energy_summary(results: &[FrameResult]) -> EnergySummary {
         est.ac += r.estimate.ac;
         est.joules += r.estimate.joules;
         est.paper_table_joules += r.estimate.paper_table_joules;
-        for (k, v) in &r.ops {
-            *ops_total.entry(k.clone()).or_default() += v;
-        }
+        ops_total += r.ops;
         joules_total += r.joules;
     }
     let frames = results.len();

@@ -8,7 +8,7 @@
 pub mod energy;
 pub mod estimate;
 
-use serde::{Serialize, Serializer};
+use serde::{Deserialize, Deserializer, Serialize, Serializer};
 
 /// One kind of counted work.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize)]
@@ -108,6 +108,27 @@ impl Serialize for OpCounts {
     }
 }
 
+impl<'de> Deserialize<'de> for OpCounts {
+    /// The map `Serialize` writes; an unknown key or a missing one is an
+    /// error, so stored counts are never silently misread.
+    fn deserialize<D: Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        use serde::de::Error as _;
+        let m = std::collections::BTreeMap::<String, u64>::deserialize(d)?;
+        let mut c = OpCounts::default();
+        for (k, v) in &m {
+            let kind = OpKind::ALL
+                .into_iter()
+                .find(|o| o.key() == k)
+                .ok_or_else(|| D::Error::custom(format!("unknown op kind `{k}`")))?;
+            c.add(kind, *v);
+        }
+        if let Some(k) = OpKind::ALL.into_iter().find(|o| !m.contains_key(o.key())) {
+            return Err(D::Error::custom(format!("missing op kind `{}`", k.key())));
+        }
+        Ok(c)
+    }
+}
+
 /// Counts of one layer (population), per time step.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct LayerLedger {
@@ -153,5 +174,28 @@ impl Ledger {
     /// Sum over layers of one step.
     pub fn step_total(&self, t: usize) -> OpCounts {
         self.layers.iter().map(|l| l.per_step[t]).sum()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn op_counts_round_trip_through_json_and_refuse_unknown_or_missing_kinds() {
+        let mut c = OpCounts::default();
+        for (i, k) in OpKind::ALL.into_iter().enumerate() {
+            c.add(k, 10 * i as u64 + 1);
+        }
+        let text = serde_json::to_string(&c).unwrap();
+        let back: OpCounts = serde_json::from_str(&text).unwrap();
+        assert_eq!(back, c);
+        let unknown = text.replace("\"mac\"", "\"macs\"");
+        let e = serde_json::from_str::<OpCounts>(&unknown).unwrap_err();
+        assert!(e.to_string().contains("unknown op kind `macs`"), "{e}");
+        let missing = text.replace(",\"mac\":31", "");
+        assert_ne!(missing, text);
+        let e = serde_json::from_str::<OpCounts>(&missing).unwrap_err();
+        assert!(e.to_string().contains("missing op kind `mac`"), "{e}");
     }
 }
