@@ -50,6 +50,7 @@ pub fn run(graph: &SynapticGraph, inputs: &[VoxelFrame], opts: RunOptions) -> Re
             }
         })
         .collect();
+    let mut lasts = sums.clone();
     // Sites that ever received input (the ledger rule's tracked sites).
     let mut ever: Vec<Vec<bool>> = graph
         .pops
@@ -160,8 +161,11 @@ pub fn run(graph: &SynapticGraph, inputs: &[VoxelFrame], opts: RunOptions) -> Re
                 }
                 PopKind::Readout => {
                     counts += update::dense_counts(c, sites, with_input);
+                    let last = &mut lasts[p];
                     for (i, (a, s)) in acc.iter().zip(sums[p].iter_mut()).enumerate() {
-                        *s += a + pop.bias[i % c];
+                        let v = a + pop.bias[i % c];
+                        *s += v;
+                        last[i] = v;
                     }
                 }
                 PopKind::Input => unreachable!("population 0 is the only input"),
@@ -175,7 +179,13 @@ pub fn run(graph: &SynapticGraph, inputs: &[VoxelFrame], opts: RunOptions) -> Re
         .into_iter()
         .map(|p| (p, std::mem::take(&mut sums[p])))
         .collect();
+    let lasts: Vec<(usize, Vec<f32>)> = graph
+        .readouts()
+        .into_iter()
+        .map(|p| (p, std::mem::take(&mut lasts[p])))
+        .collect();
     Ok(RunResult {
+        head_last_step: head_output(graph, &lasts, 1),
         head: head_output(graph, &sums, opts.readout.steps_read(steps)),
         ledger,
         spikes: record,

@@ -321,20 +321,25 @@ impl<'a, 's> Stepper<'a, 's> {
         if self.pending.is_some() {
             self.fire(None);
         }
-        let sums: Vec<(usize, Vec<f32>)> = self
-            .graph
-            .readouts()
-            .into_iter()
-            .map(|p| {
-                let mut sum = Vec::with_capacity(self.graph.pops[p].neurons());
-                for m in &self.states[p].chunks {
-                    sum.extend_from_slice(&lock(m).sum);
-                }
-                (p, sum)
-            })
-            .collect();
+        let gather = |last: bool| -> Vec<(usize, Vec<f32>)> {
+            self.graph
+                .readouts()
+                .into_iter()
+                .map(|p| {
+                    let mut v = Vec::with_capacity(self.graph.pops[p].neurons());
+                    for m in &self.states[p].chunks {
+                        let ch = lock(m);
+                        v.extend_from_slice(if last { &ch.last } else { &ch.sum });
+                    }
+                    (p, v)
+                })
+                .collect()
+        };
+        let sums = gather(false);
+        let lasts = gather(true);
         let steps = self.inputs.len();
         RunResult {
+            head_last_step: head_output(self.graph, &lasts, 1),
             head: head_output(self.graph, &sums, self.opts.readout.steps_read(steps)),
             ledger: self.ledger,
             spikes: self.record,

@@ -122,10 +122,36 @@ pub struct SpikeRecord {
 #[derive(Debug, Clone)]
 pub struct RunResult {
     pub head: HeadOutput,
+    /// The head of the last step alone (what `Readout::Last` reads out).
+    pub head_last_step: HeadOutput,
     pub ledger: Ledger,
     pub spikes: Option<SpikeRecord>,
     /// Occupied voxels per step.
     pub voxels_per_step: Vec<usize>,
+}
+
+impl RunResult {
+    /// What a `Readout::Last` run of the same graph and inputs gives, derived
+    /// from this (mean-readout) run: the same spikes, the last step's head,
+    /// and the ledger without the readout layers' work before the last step
+    /// (`Last` does not deliver to them then). Exact: a test compares it
+    /// with a `Last` run bit for bit and count for count.
+    pub fn last_step_readout(&self, graph: &SynapticGraph) -> RunResult {
+        let mut ledger = self.ledger.clone();
+        let steps = ledger.steps;
+        for p in graph.readouts() {
+            for t in 0..steps.saturating_sub(1) {
+                ledger.layers[p].per_step[t] = crate::ledger::OpCounts::default();
+            }
+        }
+        RunResult {
+            head: self.head_last_step.clone(),
+            head_last_step: self.head_last_step.clone(),
+            ledger,
+            spikes: self.spikes.clone(),
+            voxels_per_step: self.voxels_per_step.clone(),
+        }
+    }
 }
 
 /// Mean and second moment of one channel's input current.

@@ -70,6 +70,9 @@ pub struct Chunk {
     pub u: Vec<f32>,
     /// Readout: per site x channel, the head's running sum.
     pub sum: Vec<f32>,
+    /// Readout: the last step's values alone (a mean-readout run also gives
+    /// the last-step head; `RunResult::last_step_readout`).
+    pub last: Vec<f32>,
     /// LIF: tracked local sites, ascending.
     pub tracked: Vec<u32>,
     /// Local sites with input in the current step, in accumulator-row order.
@@ -99,6 +102,7 @@ impl Chunk {
             in_slot: vec![NO_SLOT; sites],
             u: Vec::new(),
             sum: Vec::new(),
+            last: Vec::new(),
             tracked: Vec::new(),
             dirty: Vec::new(),
         };
@@ -120,8 +124,12 @@ impl Chunk {
         self.dirty.clear();
         self.u.clear();
         self.sum.clear();
+        self.last.clear();
         match self.kind {
-            ChunkKind::Readout => self.sum.resize(self.sites * c, 0.0),
+            ChunkKind::Readout => {
+                self.sum.resize(self.sites * c, 0.0);
+                self.last.resize(self.sites * c, 0.0);
+            }
             ChunkKind::Lif(p) if p.init == InitMode::Uniform => {
                 for (l, s) in self.slot_of.iter_mut().enumerate() {
                     *s = l as u32;

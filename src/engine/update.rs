@@ -183,8 +183,11 @@ pub fn integrate_readout(ch: &mut Chunk, scratch: &mut Scratch, bias: &[f32]) ->
             &scratch.acc[r as usize * c..(r as usize + 1) * c]
         };
         let out = &mut ch.sum[l * c..(l + 1) * c];
+        let last = &mut ch.last[l * c..(l + 1) * c];
         for k in 0..c {
-            out[k] += a[k] + bias[k];
+            let v = a[k] + bias[k];
+            out[k] += v;
+            last[k] = v;
         }
     }
     let report = ChunkReport {

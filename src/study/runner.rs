@@ -511,6 +511,11 @@ fn run_frame(
     let sha = frame_input_sha(f)?;
     let mut points = None;
     let at = format!("{},{}", f.seq, f.name);
+    // Mean-readout SNN runs of this frame by (T, r): a last-readout
+    // configuration is derived from its twin instead of run again
+    // (`RunResult::last_step_readout`, exact).
+    let mut mean_runs: Vec<((usize, Option<u64>), crate::engine::RunResult)> = Vec::new();
+    let twin = |c: &Configuration| (c.steps, c.ratio.map(f64::to_bits));
     for (ci, c) in inputs.configurations.iter().enumerate() {
         let path = record_path(out, &c.key, &f.seq, &f.name);
         if let Some(r) = FrameRecord::read(&path) {
@@ -548,8 +553,20 @@ fn run_frame(
                 };
                 (fr.float, Some(figures))
             }
-            _ => (plan.run_points(pts, &opts, &at)?, None),
+            _ => {
+                let derived = (!c.ann && c.readout == crate::engine::Readout::Last)
+                    .then(|| mean_runs.iter().find(|(k, _)| *k == twin(c)))
+                    .flatten()
+                    .map(|(_, r)| r.last_step_readout(&plan.graph));
+                match derived {
+                    Some(r) => (r, None),
+                    None => (plan.run_points(pts, &opts, &at)?, None),
+                }
+            }
         };
+        if !c.ann && c.readout == crate::engine::Readout::Mean {
+            mean_runs.push((twin(c), run.clone()));
+        }
         let detections = inputs.decoder.decode(&run.head)?;
         let (layers, counts) = FrameRecord::counts_of(&run.ledger);
         let rec = FrameRecord {

@@ -740,6 +740,18 @@ fn last_step_readout_skips_earlier_head_work_and_matches_dense() {
         assert_eq!(ev.spikes, de.spikes);
         assert_eq!(ev.spikes, mean.spikes, "the readout must not change spikes");
         assert_eq!(head_bits(&ev), head_bits(&de), "event vs dense head bits");
+        // The last-step readout derived from a mean-readout run is the Last
+        // run, bit for bit and count for count, on both engines.
+        for (kind, last) in [(EngineKind::Event, &ev), (EngineKind::Dense, &de)] {
+            let derived = run_readout(&b, kind, Readout::Mean).last_step_readout(&b.graph);
+            assert_eq!(
+                head_bits(&derived),
+                head_bits(last),
+                "{kind:?} derived head"
+            );
+            assert_eq!(&derived.ledger, &last.ledger, "{kind:?} derived ledger");
+            assert_eq!(derived.spikes, last.spikes);
+        }
         let readouts = b.graph.readouts();
         for (p, (l_last, l_mean)) in ev.ledger.layers.iter().zip(&mean.ledger.layers).enumerate() {
             if !readouts.contains(&p) {
