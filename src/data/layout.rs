@@ -16,8 +16,8 @@ use std::path::{Path, PathBuf};
 
 use crate::boxes::Box3d;
 use crate::data::calib::{read_calib, Calib};
-use crate::data::labels::{read_labels, LabelHeader};
-use crate::data::roi::Roi;
+use crate::data::labels::{read_labels, LabelHeader, Visibility};
+use crate::data::roi::{ObjectFilter, Roi};
 use crate::error::{Error, Result};
 
 /// Where a data set's files live.
@@ -151,27 +151,27 @@ pub fn write_split(path: &Path, entries: &[SplitEntry]) -> Result<()> {
     crate::io::write_atomic(path, s.as_bytes())
 }
 
-/// Reads one frame's label and calibration and applies the evaluation filter.
-/// `calib` overrides the sequence's calibration file when given.
-pub fn load_frame(
+/// One frame of a split with the objects that pass `visibility` and whose
+/// centres pass `filter` (radar frame). The one frame-selection rule: the
+/// project's older rule (radar-visible, strictly inside; [`load_frame`]) and
+/// every evaluation protocol's (`eval::split`) are parameters of it.
+pub fn load_frame_with(
     layout: &Layout,
     entry: &SplitEntry,
     roi: &Roi,
-    calib: Option<&Calib>,
+    visibility: Visibility,
+    filter: ObjectFilter,
+    calib: &Calib,
 ) -> Result<FrameRef> {
     let label_path = layout.label_path(&entry.seq, &entry.name);
     let labels = read_labels(&label_path, None)?;
-    let calib = match calib {
-        Some(c) => *c,
-        None => read_calib(&layout.calib_path(&entry.seq))?,
-    };
     let boxes = labels
         .objects
         .iter()
-        .filter(|o| o.radar_visible())
+        .filter(|o| o.passes(visibility))
         .filter_map(|o| o.bbox_lidar())
         .map(|b| calib.lidar_to_radar(&b))
-        .filter(|b| roi.keep_for_eval(b))
+        .filter(|b| roi.keep_object(b, filter))
         .collect();
     Ok(FrameRef {
         seq: entry.seq.clone(),
@@ -183,12 +183,17 @@ pub fn load_frame(
     })
 }
 
-/// Reads a split (`{root}/{split}.txt`) and returns its frames that keep at
-/// least one object after the evaluation filter, in split order.
-pub fn load_split(layout: &Layout, split: &str, roi: &Roi) -> Result<Vec<FrameRef>> {
+/// The frames of a split that keep at least one object under `visibility`
+/// and `filter`, in split order; each sequence's calibration is read once.
+pub fn load_split_with(
+    layout: &Layout,
+    split: &str,
+    roi: &Roi,
+    visibility: Visibility,
+    filter: ObjectFilter,
+) -> Result<Vec<FrameRef>> {
     let entries = read_split(&layout.split_path(split))?;
     let mut out = Vec::with_capacity(entries.len());
-    // Calibration is per sequence; read each file once.
     let mut calibs: std::collections::HashMap<String, Calib> = Default::default();
     for e in &entries {
         let calib = match calibs.get(&e.seq) {
@@ -199,12 +204,47 @@ pub fn load_split(layout: &Layout, split: &str, roi: &Roi) -> Result<Vec<FrameRe
                 c
             }
         };
-        let f = load_frame(layout, e, roi, Some(&calib))?;
+        let f = load_frame_with(layout, e, roi, visibility, filter, &calib)?;
         if !f.boxes.is_empty() {
             out.push(f);
         }
     }
     Ok(out)
+}
+
+/// One frame under the project's older rule (radar-visible objects strictly
+/// inside the ROI and the +-53 degree field of view), which training uses;
+/// `calib` is read from the layout when not given.
+pub fn load_frame(
+    layout: &Layout,
+    entry: &SplitEntry,
+    roi: &Roi,
+    calib: Option<&Calib>,
+) -> Result<FrameRef> {
+    let calib = match calib {
+        Some(c) => *c,
+        None => read_calib(&layout.calib_path(&entry.seq))?,
+    };
+    load_frame_with(
+        layout,
+        entry,
+        roi,
+        Visibility::RadarOnly,
+        ObjectFilter::Strict,
+        &calib,
+    )
+}
+
+/// Reads a split (`{root}/{split}.txt`) and returns its frames that keep at
+/// least one object under the rule of [`load_frame`], in split order.
+pub fn load_split(layout: &Layout, split: &str, roi: &Roi) -> Result<Vec<FrameRef>> {
+    load_split_with(
+        layout,
+        split,
+        roi,
+        Visibility::RadarOnly,
+        ObjectFilter::Strict,
+    )
 }
 
 /// The calibration file of the sequence a label file belongs to, if the label

@@ -13,15 +13,14 @@
 //! K-Radar tools, and mode B, write a dummy row for a frame without
 //! detections.
 
-use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
 use crate::boxes::Box3d;
-use crate::data::calib::{read_calib, Calib};
-use crate::data::labels::{read_labels, Visibility};
-use crate::data::layout::{read_split, FrameRef, Layout, SplitEntry};
+use crate::data::calib::Calib;
+use crate::data::labels::Visibility;
+use crate::data::layout::{load_frame_with, load_split_with, FrameRef, Layout, SplitEntry};
 use crate::data::roi::{ObjectFilter, Roi};
 use crate::detect::Detection;
 use crate::error::Result;
@@ -67,7 +66,8 @@ pub fn round_box(b: &Box3d) -> Box3d {
     }
 }
 
-/// One frame's evaluated ground truth.
+/// One frame's ground truth under `rules`: the data layer's selection,
+/// then K-Radar's rounding when the rules ask for it.
 pub fn load_eval_frame(
     layout: &Layout,
     entry: &SplitEntry,
@@ -75,25 +75,9 @@ pub fn load_eval_frame(
     rules: GroundTruthRules,
     calib: &Calib,
 ) -> Result<FrameRef> {
-    let label_path = layout.label_path(&entry.seq, &entry.name);
-    let labels = read_labels(&label_path, None)?;
-    let boxes = labels
-        .objects
-        .iter()
-        .filter(|o| o.passes(rules.visibility))
-        .filter_map(|o| o.bbox_lidar())
-        .map(|b| calib.lidar_to_radar(&b))
-        .filter(|b| roi.keep_object(b, rules.filter))
-        .map(|b| if rules.round_2dp { round_box(&b) } else { b })
-        .collect();
-    Ok(FrameRef {
-        seq: entry.seq.clone(),
-        name: entry.name.clone(),
-        points_path: layout.points_path(&entry.seq, &labels.header.rdr_idx),
-        header: labels.header,
-        label_path,
-        boxes,
-    })
+    let mut f = load_frame_with(layout, entry, roi, rules.visibility, rules.filter, calib)?;
+    apply_rounding(&mut f, rules);
+    Ok(f)
 }
 
 /// The frames of a split with at least one evaluated object, in split order.
@@ -103,24 +87,20 @@ pub fn load_eval_split(
     roi: &Roi,
     rules: GroundTruthRules,
 ) -> Result<Vec<FrameRef>> {
-    let entries = read_split(&layout.split_path(split))?;
-    let mut calibs: HashMap<String, Calib> = HashMap::new();
-    let mut out = Vec::with_capacity(entries.len());
-    for e in &entries {
-        let calib = match calibs.get(&e.seq) {
-            Some(c) => *c,
-            None => {
-                let c = read_calib(&layout.calib_path(&e.seq))?;
-                calibs.insert(e.seq.clone(), c);
-                c
-            }
-        };
-        let f = load_eval_frame(layout, e, roi, rules, &calib)?;
-        if !f.boxes.is_empty() {
-            out.push(f);
+    let mut frames = load_split_with(layout, split, roi, rules.visibility, rules.filter)?;
+    for f in &mut frames {
+        apply_rounding(f, rules);
+    }
+    Ok(frames)
+}
+
+/// Rounding comes after the selection: K-Radar filters the unrounded boxes.
+fn apply_rounding(f: &mut FrameRef, rules: GroundTruthRules) {
+    if rules.round_2dp {
+        for b in &mut f.boxes {
+            *b = round_box(b);
         }
     }
-    Ok(out)
 }
 
 /// The prediction file of a frame under `pdir`.
