@@ -9,7 +9,7 @@ use anyhow::{bail, Context};
 use spikingrtnh::data::points::read_points;
 use spikingrtnh::deploy::frame::{DeployConfig, Deployment};
 use spikingrtnh::deploy::hw::Hardware;
-use spikingrtnh::deploy::quant::{QuantOptions, ScaleRule};
+use spikingrtnh::deploy::quant::ScaleRule;
 use spikingrtnh::deploy::report::{write_placement_png, DeployReport, Detections};
 use spikingrtnh::deploy::sanafe;
 use spikingrtnh::deploy::timing::TimingModel;
@@ -79,28 +79,20 @@ impl DeployArgs {
             s.parse::<ScaleRule>()
                 .map_err(|e| anyhow::anyhow!("{flag}: {e}"))
         };
-        let mut quant = QuantOptions {
-            default: Some(parse(&self.quant, "--quant")?),
-            per_layer: vec![],
-            lava_truncation: false,
-        };
+        let mut cfg = DeployConfig::new(hw, timing, threads);
+        cfg.quant.default = Some(parse(&self.quant, "--quant")?);
         for q in &self.quant_layer {
             let Some((name, rule)) = q.split_once('=') else {
                 bail!("--quant-layer `{q}`: expected NAME=RULE");
             };
-            quant
+            cfg.quant
                 .per_layer
                 .push((name.to_string(), parse(rule, "--quant-layer")?));
         }
-        Ok(DeployConfig {
-            hw,
-            host_layers: self.host_layers.clone(),
-            sharing: !self.no_sharing,
-            quant,
-            timing,
-            threads,
-            host_costs: super::run::load_costs(self.host_costs.as_deref())?,
-        })
+        cfg.host_layers = self.host_layers.clone();
+        cfg.sharing = !self.no_sharing;
+        cfg.host_costs = super::run::load_costs(self.host_costs.as_deref())?;
+        Ok(cfg)
     }
 }
 

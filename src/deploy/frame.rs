@@ -42,6 +42,27 @@ pub struct DeployConfig {
     pub host_costs: CostTable,
 }
 
+impl DeployConfig {
+    /// The defaults of a deployment on `hw`: conv0_0 and the heads on the
+    /// host priced at 45 nm, convolutional weight sharing, netx weight
+    /// exponents for every layer, the chip's own weight rounding.
+    pub fn new(hw: Hardware, timing: TimingModel, threads: usize) -> Self {
+        DeployConfig {
+            hw,
+            host_layers: Vec::new(),
+            sharing: true,
+            quant: QuantOptions {
+                default: Some(quant::ScaleRule::Netx),
+                per_layer: Vec::new(),
+                lava_truncation: false,
+            },
+            timing,
+            threads,
+            host_costs: CostTable::horowitz_45nm(),
+        }
+    }
+}
+
 /// A network prepared for one hardware.
 #[derive(Debug, Clone)]
 pub struct Deployment {

@@ -187,27 +187,14 @@ pub struct StudyInputs {
 }
 
 /// The deployment settings of a study: the hardware file with the `deploy`
-/// command's defaults (netx exponents, weight sharing, conv0_0 and the heads
-/// on the host priced at 45 nm, simple timing). One thread: the study runs
-/// frames in parallel.
+/// command's defaults (`DeployConfig::new`, simple timing). One thread: the
+/// study runs frames in parallel.
 fn deploy_config(hw: &Path) -> Result<DeployConfig> {
-    Ok(DeployConfig {
-        hw: crate::deploy::hw::Hardware::from_file(hw)?,
-        host_layers: Vec::new(),
-        sharing: true,
-        quant: crate::deploy::quant::QuantOptions {
-            default: Some(
-                "netx"
-                    .parse::<crate::deploy::quant::ScaleRule>()
-                    .map_err(Error::Config)?,
-            ),
-            per_layer: Vec::new(),
-            lava_truncation: false,
-        },
-        timing: crate::deploy::timing::TimingModel::Simple,
-        threads: 1,
-        host_costs: CostTable::horowitz_45nm(),
-    })
+    Ok(DeployConfig::new(
+        crate::deploy::hw::Hardware::from_file(hw)?,
+        crate::deploy::timing::TimingModel::Simple,
+        1,
+    ))
 }
 
 /// Whether configuration `c` is also run as a deployment.
