@@ -335,6 +335,20 @@ impl OutputLock {
     }
 }
 
+/// The keys whose values differ between a stored manifest's `(key, value)`
+/// table and the current one's, as `key: stored -> now`, in table order.
+pub fn differing<const N: usize>(
+    stored: [(&str, String); N],
+    now: [(&str, String); N],
+) -> Vec<String> {
+    stored
+        .into_iter()
+        .zip(now)
+        .filter(|((_, a), (_, b))| a != b)
+        .map(|((k, a), (_, b))| format!("{k}: {a} -> {b}"))
+        .collect()
+}
+
 /// The manifest stored at `path` (JSON), or `None` when there is none yet;
 /// `what` names its kind in the error for a file that does not parse. Every
 /// resumable output checks its manifest through this before reusing work.
@@ -348,5 +362,26 @@ pub fn read_manifest<T: serde::de::DeserializeOwned>(path: &Path, what: &str) ->
         }),
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
         Err(e) => Err(Error::io(path, e)),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::differing;
+
+    #[test]
+    fn differing_lists_the_changed_keys_in_table_order() {
+        let table = |seed: u64, weather: &str, steps: u64| {
+            [
+                ("seed", seed.to_string()),
+                ("weather", weather.to_string()),
+                ("steps", steps.to_string()),
+            ]
+        };
+        assert!(differing(table(1, "fog", 3), table(1, "fog", 3)).is_empty());
+        assert_eq!(
+            differing(table(1, "fog", 3), table(2, "fog", 1)),
+            ["seed: 1 -> 2", "steps: 3 -> 1"]
+        );
     }
 }

@@ -180,15 +180,6 @@ fn parse_roi(text: &str) -> anyhow::Result<Roi> {
     })
 }
 
-fn model_roi(g: &spikingrtnh::model::topology::Geometry) -> Roi {
-    Roi {
-        x: g.roi[0],
-        y: g.roi[1],
-        z: g.roi[2],
-        voxel: g.voxel_size,
-    }
-}
-
 fn setup(a: &Args, cfg: &EvalConfig, roi: &Roi, roi_source: &str) -> EvalSetup {
     EvalSetup {
         protocol: cfg.protocol.name().to_string(),
@@ -228,7 +219,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             (Some(r), _) => (parse_roi(r)?, "--roi"),
             (None, Some(m)) => {
                 let t = spikingrtnh::model::topology::Topology::from_file(m)?;
-                (model_roi(&t.geometry), "model")
+                (Roi::of(&t.geometry), "model")
             }
             (None, None) => (Roi::WIDE, "wide"),
         };
@@ -294,7 +285,7 @@ fn run_model(
         },
         super::run::memory_limit(args.max_memory),
     )?;
-    let roi = model_roi(&plan.topology.geometry);
+    let roi = Roi::of(&plan.topology.geometry);
     let decoder = plan.decoder()?;
     let frames = load_eval_split(
         layout,

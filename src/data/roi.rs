@@ -14,6 +14,7 @@
 //! synthetic labeller and training still use it.
 
 use crate::boxes::Box3d;
+use crate::model::topology::Geometry;
 
 /// An axis-aligned region and its voxel size.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -35,6 +36,16 @@ impl Roi {
         z: [-2.0, 7.6],
         voxel: 0.4,
     };
+
+    /// A model's region and voxel size (its `[geometry]` table).
+    pub fn of(g: &Geometry) -> Roi {
+        Roi {
+            x: g.roi[0],
+            y: g.roi[1],
+            z: g.roi[2],
+            voxel: g.voxel_size,
+        }
+    }
 
     /// Grid size (X, Y, Z) = round(range / voxel).
     pub fn grid(&self) -> [usize; 3] {

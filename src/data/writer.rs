@@ -67,42 +67,22 @@ impl SynthManifest {
         }
     }
 
+    /// Every key with its value as the differences print it.
+    fn keys(&self) -> [(&'static str, String); 7] {
+        [
+            ("seed", self.seed.to_string()),
+            ("density", self.density.to_string()),
+            ("weather", self.weather.clone()),
+            ("doppler", self.doppler.to_string()),
+            ("test_fraction", self.test_fraction.to_string()),
+            ("frames_per_seq", self.frames_per_seq.to_string()),
+            ("generator_sha256", self.generator_sha256.clone()),
+        ]
+    }
+
     /// Keys that differ from `stored`, as `key: stored -> now`.
     pub fn differences(&self, stored: &SynthManifest) -> Vec<String> {
-        let mut d = Vec::new();
-        let mut cmp = |k: &str, a: String, b: String| {
-            if a != b {
-                d.push(format!("{k}: {a} -> {b}"));
-            }
-        };
-        cmp("seed", stored.seed.to_string(), self.seed.to_string());
-        cmp(
-            "density",
-            stored.density.to_string(),
-            self.density.to_string(),
-        );
-        cmp("weather", stored.weather.clone(), self.weather.clone());
-        cmp(
-            "doppler",
-            stored.doppler.to_string(),
-            self.doppler.to_string(),
-        );
-        cmp(
-            "test_fraction",
-            stored.test_fraction.to_string(),
-            self.test_fraction.to_string(),
-        );
-        cmp(
-            "frames_per_seq",
-            stored.frames_per_seq.to_string(),
-            self.frames_per_seq.to_string(),
-        );
-        cmp(
-            "generator_sha256",
-            stored.generator_sha256.clone(),
-            self.generator_sha256.clone(),
-        );
-        d
+        crate::io::differing(stored.keys(), self.keys())
     }
 }
 

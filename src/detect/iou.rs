@@ -145,7 +145,12 @@ pub fn aligned_bev_box(b: &Box3d) -> [f64; 4] {
 /// OpenPCDet's `boxes3d_nearest_bev_iou`: IoU of the aligned BEV boxes, the
 /// union clamped below at 1e-6 as `boxes_iou_normal` does.
 pub fn nearest_bev_iou(a: &Box3d, b: &Box3d) -> f64 {
-    let (p, q) = (aligned_bev_box(a), aligned_bev_box(b));
+    aligned_iou(&aligned_bev_box(a), &aligned_bev_box(b))
+}
+
+/// IoU of two axis-aligned BEV boxes `[x_min, y_min, x_max, y_max]`, the
+/// union clamped below at 1e-6 (`boxes_iou_normal`).
+pub fn aligned_iou(p: &[f64; 4], q: &[f64; 4]) -> f64 {
     let ix = (p[2].min(q[2]) - p[0].max(q[0])).max(0.0);
     let iy = (p[3].min(q[3]) - p[1].max(q[1])).max(0.0);
     let inter = ix * iy;

@@ -52,35 +52,24 @@ pub struct RunSettings {
 }
 
 impl RunSettings {
+    /// Every result-changing key with its value as the differences print
+    /// it (a digest shortened, with its file).
+    fn keys(&self) -> [(&'static str, String); 6] {
+        let short = |h: &str, p: &str| format!("{} ({p})", &h[..h.len().min(12)]);
+        [
+            ("model_sha256", short(&self.model_sha256, &self.model)),
+            ("weights_sha256", short(&self.weights_sha256, &self.weights)),
+            ("steps", self.steps.to_string()),
+            ("ratio", format!("{:?}", self.ratio)),
+            ("engine", self.engine.clone()),
+            ("ann", self.ann.to_string()),
+        ]
+    }
+
     /// Every result-changing key whose value differs from `stored`, as
     /// `key: stored -> now`.
     pub fn differences(&self, stored: &RunSettings) -> Vec<String> {
-        let mut d = Vec::new();
-        let mut cmp = |key: &str, a: String, b: String| {
-            if a != b {
-                d.push(format!("{key}: {a} -> {b}"));
-            }
-        };
-        let short = |h: &str, p: &str| format!("{} ({p})", &h[..h.len().min(12)]);
-        cmp(
-            "model_sha256",
-            short(&stored.model_sha256, &stored.model),
-            short(&self.model_sha256, &self.model),
-        );
-        cmp(
-            "weights_sha256",
-            short(&stored.weights_sha256, &stored.weights),
-            short(&self.weights_sha256, &self.weights),
-        );
-        cmp("steps", stored.steps.to_string(), self.steps.to_string());
-        cmp(
-            "ratio",
-            format!("{:?}", stored.ratio),
-            format!("{:?}", self.ratio),
-        );
-        cmp("engine", stored.engine.clone(), self.engine.clone());
-        cmp("ann", stored.ann.to_string(), self.ann.to_string());
-        d
+        crate::io::differing(stored.keys(), self.keys())
     }
 }
 

@@ -13,7 +13,6 @@
 use super::topology::{OpName, Topology};
 use super::weights::TensorMap;
 use crate::error::{Error, Result, TensorProblem};
-use crate::ops;
 
 /// Folded parameters of one weighted layer (indexed like `Topology::nodes`).
 #[derive(Debug, Clone, PartialEq)]
@@ -47,7 +46,7 @@ pub fn to_delivery(
     c_out: usize,
     k: [usize; 3],
 ) -> Vec<f32> {
-    ops::to_delivery_layout(torch, c_in, c_out, k, op.torch_index(c_in, c_out, k))
+    op.weight_layout(c_in, c_out, k).to_delivery(torch)
 }
 
 /// The inverse of `to_delivery`: delivery layout back to PyTorch's.
@@ -58,7 +57,7 @@ pub fn to_torch(
     c_out: usize,
     k: [usize; 3],
 ) -> Vec<f32> {
-    ops::to_torch_layout(delivery, c_in, c_out, k, op.torch_index(c_in, c_out, k))
+    op.weight_layout(c_in, c_out, k).to_torch(delivery)
 }
 
 /// Per channel, `gamma / sqrt(var + eps)` in f64: the factor BatchNorm

@@ -8,12 +8,7 @@ use super::Kernel;
 
 /// The kernel of a square 2D convolution.
 pub fn kernel(k: usize, stride: usize, pad: usize) -> Kernel {
-    Kernel {
-        size: [1, k, k],
-        stride: [1, stride, stride],
-        pad: [0, pad, pad],
-        transposed: false,
-    }
+    Kernel::planar(k, stride, pad, false)
 }
 
 /// PyTorch weight shape.

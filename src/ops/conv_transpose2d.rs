@@ -9,12 +9,7 @@ use super::Kernel;
 
 /// The kernel of a square transposed 2D convolution.
 pub fn kernel(k: usize, stride: usize, pad: usize) -> Kernel {
-    Kernel {
-        size: [1, k, k],
-        stride: [1, stride, stride],
-        pad: [0, pad, pad],
-        transposed: true,
-    }
+    Kernel::planar(k, stride, pad, true)
 }
 
 /// PyTorch weight shape (note: in x out).

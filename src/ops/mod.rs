@@ -83,6 +83,16 @@ impl OpName {
         }
     }
 
+    /// The PyTorch and delivery layouts of a weighted op's weight tensor.
+    pub fn weight_layout(self, c_in: usize, c_out: usize, size: [usize; 3]) -> WeightLayout {
+        WeightLayout {
+            c_in,
+            c_out,
+            kernel: size,
+            index: self.torch_index(c_in, c_out, size),
+        }
+    }
+
     /// The flat PyTorch offset function of a weighted op's weight tensor.
     pub fn torch_index(self, c_in: usize, c_out: usize, size: [usize; 3]) -> TorchIndex {
         match self {
@@ -152,6 +162,17 @@ pub struct Kernel {
 }
 
 impl Kernel {
+    /// A square `k x k` kernel on a 2D map (Z = 1): no extent, stride or
+    /// padding along z.
+    pub fn planar(k: usize, stride: usize, pad: usize, transposed: bool) -> Kernel {
+        Kernel {
+            size: [1, k, k],
+            stride: [1, stride, stride],
+            pad: [0, pad, pad],
+            transposed,
+        }
+    }
+
     /// Kernel offsets in one position: `kz * ky * kx`.
     pub fn volume(&self) -> usize {
         self.size.iter().product()
@@ -274,57 +295,48 @@ impl AxisTable {
     }
 }
 
-/// Calls `f(delivery, torch)` for every weight: its flat offset in the
-/// delivery layout `[kz][ky][kx][c_in][c_out]` and, through
-/// `index(co, ci, kz, ky, kx)`, in PyTorch's.
-fn for_each_weight(
-    c_in: usize,
-    c_out: usize,
-    kernel: [usize; 3],
-    index: impl Fn(usize, usize, usize, usize, usize) -> usize,
-    mut f: impl FnMut(usize, usize),
-) {
-    let [kz, ky, kx] = kernel;
-    for z in 0..kz {
-        for y in 0..ky {
-            for x in 0..kx {
-                let k = (z * ky + y) * kx + x;
-                for ci in 0..c_in {
-                    for co in 0..c_out {
-                        f((k * c_in + ci) * c_out + co, index(co, ci, z, y, x));
+/// How a weighted op's tensor is laid out in PyTorch and in delivery order
+/// `[kz][ky][kx][c_in][c_out]`: the two are permutations of each other.
+pub struct WeightLayout {
+    pub c_in: usize,
+    pub c_out: usize,
+    pub kernel: [usize; 3],
+    /// `index(co, ci, kz, ky, kx)`: the flat PyTorch offset of one weight.
+    pub index: TorchIndex,
+}
+
+impl WeightLayout {
+    /// Calls `f(delivery, torch)` with every weight's two flat offsets.
+    fn for_each_weight(&self, mut f: impl FnMut(usize, usize)) {
+        let [kz, ky, kx] = self.kernel;
+        let (c_in, c_out) = (self.c_in, self.c_out);
+        for z in 0..kz {
+            for y in 0..ky {
+                for x in 0..kx {
+                    let k = (z * ky + y) * kx + x;
+                    for ci in 0..c_in {
+                        for co in 0..c_out {
+                            f((k * c_in + ci) * c_out + co, (self.index)(co, ci, z, y, x));
+                        }
                     }
                 }
             }
         }
     }
-}
 
-/// Reorders a PyTorch weight tensor into the delivery layout
-/// `[kz][ky][kx][c_in][c_out]`. `index(co, ci, kz, ky, kx)` gives the flat
-/// PyTorch offset of one weight.
-pub fn to_delivery_layout(
-    torch: &[f32],
-    c_in: usize,
-    c_out: usize,
-    kernel: [usize; 3],
-    index: impl Fn(usize, usize, usize, usize, usize) -> usize,
-) -> Vec<f32> {
-    let mut out = vec![0.0f32; kernel.iter().product::<usize>() * c_in * c_out];
-    for_each_weight(c_in, c_out, kernel, index, |d, t| out[d] = torch[t]);
-    out
-}
+    /// A PyTorch weight tensor reordered into the delivery layout.
+    pub fn to_delivery(&self, torch: &[f32]) -> Vec<f32> {
+        let mut out = vec![0.0f32; self.kernel.iter().product::<usize>() * self.c_in * self.c_out];
+        self.for_each_weight(|d, t| out[d] = torch[t]);
+        out
+    }
 
-/// The inverse of `to_delivery_layout`: delivery layout back to PyTorch's.
-pub fn to_torch_layout(
-    delivery: &[f32],
-    c_in: usize,
-    c_out: usize,
-    kernel: [usize; 3],
-    index: impl Fn(usize, usize, usize, usize, usize) -> usize,
-) -> Vec<f32> {
-    let mut out = vec![0.0f32; delivery.len()];
-    for_each_weight(c_in, c_out, kernel, index, |d, t| out[t] = delivery[d]);
-    out
+    /// The inverse of [`WeightLayout::to_delivery`].
+    pub fn to_torch(&self, delivery: &[f32]) -> Vec<f32> {
+        let mut out = vec![0.0f32; delivery.len()];
+        self.for_each_weight(|d, t| out[t] = delivery[d]);
+        out
+    }
 }
 
 #[cfg(test)]
@@ -336,16 +348,22 @@ mod tests {
     #[test]
     fn layouts_round_trip_and_match_a_hand_index() {
         let (c_in, c_out, k) = (2, 3, [1, 2, 2]);
-        let torch_index = |co: usize, ci: usize, z: usize, y: usize, x: usize| {
+        let torch_index = move |co: usize, ci: usize, z: usize, y: usize, x: usize| {
             (((co * c_in + ci) * k[0] + z) * k[1] + y) * k[2] + x
         };
+        let layout = WeightLayout {
+            c_in,
+            c_out,
+            kernel: k,
+            index: Box::new(torch_index),
+        };
         let torch: Vec<f32> = (0..24).map(|v| v as f32).collect();
-        let d = to_delivery_layout(&torch, c_in, c_out, k, torch_index);
+        let d = layout.to_delivery(&torch);
         // Delivery offset of (y 1, x 0, ci 1, co 2): ((1 * 2 + 0) * 2 + 1) * 3 + 2.
         assert_eq!(
             d[((2 * c_in) + 1) * c_out + 2],
             torch[torch_index(2, 1, 0, 1, 0)]
         );
-        assert_eq!(to_torch_layout(&d, c_in, c_out, k, torch_index), torch);
+        assert_eq!(layout.to_torch(&d), torch);
     }
 }

@@ -268,7 +268,6 @@ fn ap_energy(s: &StudySummary, path: &Path) -> Result<()> {
 }
 
 fn layers_energy(c: &ConfigSummary, path: &Path) -> Result<()> {
-    let n = c.layers.len();
     let table = c
         .energy
         .first()
@@ -298,30 +297,47 @@ fn layers_energy(c: &ConfigSummary, path: &Path) -> Result<()> {
         est.push((p as f64, q.log10()));
     }
     let (y0, y1) = range(exact.iter().chain(&est).map(|p| p.1));
-    let fr = Frame::new((1.0, (n.max(2) - 1) as f64), (y0 - 0.2, y1 + 0.2));
+    let y_label = "LOG10 J/FRAME  EXACT GREEN  PAPER RED";
+    layer_plot(
+        c,
+        path,
+        "ENERGY PER LAYER",
+        y_label,
+        (y0 - 0.2, y1 + 0.2),
+        |a, fr| {
+            for (series, col) in [(&exact, SERIES[2]), (&est, SERIES[3])] {
+                let pts: Vec<(i32, i32)> = series
+                    .iter()
+                    .filter(|p| p.1.is_finite())
+                    .map(|p| fr.px(p.0, p.1))
+                    .collect();
+                polyline(a, pts, 4, &col, path)?;
+            }
+            Ok(())
+        },
+    )
+}
+
+/// A plot over the spiking layers in graph order (x from 1 to n - 1, the
+/// input left out), titled `{what} {configuration key}`; `draw` adds the
+/// series inside its frame.
+fn layer_plot(
+    c: &ConfigSummary,
+    path: &Path,
+    what: &str,
+    y_label: &str,
+    y_range: (f64, f64),
+    draw: impl FnOnce(&Area, &Frame) -> Result<()>,
+) -> Result<()> {
+    let fr = Frame::new((1.0, (c.layers.len().max(2) - 1) as f64), y_range);
     render(path, |a| {
-        let title = format!("ENERGY PER LAYER {}", c.configuration.key);
-        fr.axes(
-            a,
-            &title,
-            "LAYER (GRAPH ORDER)",
-            "LOG10 J/FRAME  EXACT GREEN  PAPER RED",
-            path,
-        )?;
-        for (series, col) in [(&exact, SERIES[2]), (&est, SERIES[3])] {
-            let pts: Vec<(i32, i32)> = series
-                .iter()
-                .filter(|p| p.1.is_finite())
-                .map(|p| fr.px(p.0, p.1))
-                .collect();
-            polyline(a, pts, 4, &col, path)?;
-        }
-        Ok(())
+        let title = format!("{what} {}", c.configuration.key);
+        fr.axes(a, &title, "LAYER (GRAPH ORDER)", y_label, path)?;
+        draw(a, &fr)
     })
 }
 
 fn firing_rate(c: &ConfigSummary, path: &Path) -> Result<()> {
-    let n = c.layers.len();
     let steps = c.configuration.steps;
     let series: Vec<Vec<(f64, f64)>> = (0..steps)
         .map(|t| {
@@ -334,32 +350,31 @@ fn firing_rate(c: &ConfigSummary, path: &Path) -> Result<()> {
         })
         .collect();
     let (_, y1) = range(series.iter().flatten().map(|p| p.1));
-    let fr = Frame::new((1.0, (n.max(2) - 1) as f64), (0.0, y1.max(1e-6) * 1.1));
-    render(path, |a| {
-        let title = format!("FIRING RATE {}", c.configuration.key);
-        fr.axes(
-            a,
-            &title,
-            "LAYER (GRAPH ORDER)",
-            "SPIKES / NEURON / STEP",
-            path,
-        )?;
-        for (t, s) in series.iter().enumerate() {
-            let col = SERIES[t % SERIES.len()];
-            let pts: Vec<(i32, i32)> = s.iter().map(|p| fr.px(p.0, p.1)).collect();
-            polyline(a, pts, 3, &col, path)?;
-            text(
-                a,
-                &format!("STEP {}", t + 1),
-                fr.r - 70,
-                fr.t + 10 + 14 * t as i32,
-                2,
-                &col,
-                path,
-            )?;
-        }
-        Ok(())
-    })
+    let y_range = (0.0, y1.max(1e-6) * 1.1);
+    layer_plot(
+        c,
+        path,
+        "FIRING RATE",
+        "SPIKES / NEURON / STEP",
+        y_range,
+        |a, fr| {
+            for (t, s) in series.iter().enumerate() {
+                let col = SERIES[t % SERIES.len()];
+                let pts: Vec<(i32, i32)> = s.iter().map(|p| fr.px(p.0, p.1)).collect();
+                polyline(a, pts, 3, &col, path)?;
+                text(
+                    a,
+                    &format!("STEP {}", t + 1),
+                    fr.r - 70,
+                    fr.t + 10 + 14 * t as i32,
+                    2,
+                    &col,
+                    path,
+                )?;
+            }
+            Ok(())
+        },
+    )
 }
 
 /// Spike counts per BEV cell `[y][x]` of layer `pop` summed over z,

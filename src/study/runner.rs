@@ -249,12 +249,7 @@ impl StudyInputs {
             None => None,
         };
         let g = &snn.topology.geometry;
-        let roi = Roi {
-            x: g.roi[0],
-            y: g.roi[1],
-            z: g.roi[2],
-            voxel: g.voxel_size,
-        };
+        let roi = Roi::of(g);
         let frames = load_eval_split(
             &layout,
             &spec.split,

@@ -125,6 +125,16 @@ fn kinds_map(c: &OpCounts) -> BTreeMap<&'static str, u64> {
     OpKind::ALL.iter().map(|k| (k.key(), c.get(*k))).collect()
 }
 
+/// One value per paper counting convention, `f(index, convention)`; none
+/// for the ANN, whose dense counts no convention describes.
+fn per_convention<T, C: FromIterator<T>>(
+    ann: bool,
+    mut f: impl FnMut(usize, Convention) -> T,
+) -> C {
+    let all: &[Convention] = if ann { &[] } else { &Convention::ALL };
+    all.iter().enumerate().map(|(i, &k)| f(i, k)).collect()
+}
+
 fn scale_items(items: Vec<EnergyItem>, f: f64) -> Vec<EnergyItem> {
     items
         .into_iter()
@@ -253,34 +263,26 @@ pub fn summarise(inputs: &StudyInputs, records: &[Vec<FrameRecord>]) -> Result<S
             .sum();
         let exact_mac = total.get(OpKind::Mac) as f64;
         let exact_ac = total.get(OpKind::SynapticAc) as f64;
-        let conventions = if c.ann {
-            Vec::new()
-        } else {
-            Convention::ALL
-                .iter()
-                .enumerate()
-                .map(|(ki, &k)| {
-                    let first: f64 = (1..n_layers)
-                        .filter(|&p| {
-                            graph.pops[p]
-                                .incoming
-                                .iter()
-                                .any(|&j| graph.projs[j].src.is_input())
-                        })
-                        .map(|p| layer_conv[p].iter().map(|s| s[ki].mac).sum::<f64>())
-                        .sum();
-                    ConventionSummary {
-                        convention: k,
-                        label: k.label(),
-                        mac_per_frame: conv_total[ki].mac / nf,
-                        ac_per_frame: conv_total[ki].ac / nf,
-                        ac_ratio: conv_total[ki].ac / exact_ac,
-                        mac_ratio: conv_total[ki].mac / exact_mac,
-                        first_layer_mac_ratio: first / exact_mac,
-                    }
+        let conventions = per_convention(c.ann, |ki, k| {
+            let first: f64 = (1..n_layers)
+                .filter(|&p| {
+                    graph.pops[p]
+                        .incoming
+                        .iter()
+                        .any(|&j| graph.projs[j].src.is_input())
                 })
-                .collect()
-        };
+                .map(|p| layer_conv[p].iter().map(|s| s[ki].mac).sum::<f64>())
+                .sum();
+            ConventionSummary {
+                convention: k,
+                label: k.label(),
+                mac_per_frame: conv_total[ki].mac / nf,
+                ac_per_frame: conv_total[ki].ac / nf,
+                ac_ratio: conv_total[ki].ac / exact_ac,
+                mac_ratio: conv_total[ki].mac / exact_mac,
+                first_layer_mac_ratio: first / exact_mac,
+            }
+        });
         // The ANN's graph-only figures (same for every frame).
         let ann_fig = c.ann.then(|| {
             let e = estimate(
@@ -302,18 +304,10 @@ pub fn summarise(inputs: &StudyInputs, records: &[Vec<FrameRecord>]) -> Result<S
                 } else {
                     table.joules_f64(&paper_total) / nf
                 };
-                let conventions = if c.ann {
-                    BTreeMap::new()
-                } else {
-                    Convention::ALL
-                        .iter()
-                        .enumerate()
-                        .map(|(ki, k)| {
-                            let v = mac_ac(conv_total[ki].mac, conv_total[ki].ac);
-                            (k.key().to_string(), table.joules_f64(&v) / nf)
-                        })
-                        .collect()
-                };
+                let conventions = per_convention(c.ann, |ki, k| {
+                    let v = mac_ac(conv_total[ki].mac, conv_total[ki].ac);
+                    (k.key().to_string(), table.joules_f64(&v) / nf)
+                });
                 let (ann_dense_j, thop_j) = match ann_fig {
                     Some((dense, thop)) => (
                         Some(table.joules_f64(&mac_ac(dense as f64, 0.0))),

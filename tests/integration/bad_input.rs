@@ -19,7 +19,7 @@ use spikingrtnh::model::topology::Topology;
 use spikingrtnh::model::weights::{self, expected_tensors, Tensor, TensorMap};
 use spikingrtnh::ops::Grid;
 
-use crate::common::{f32_bytes, npy_bytes, temp_file};
+use crate::common::{assert_mentions, f32_bytes, npy_bytes, temp_file};
 
 const TINY: &str = include_str!("../../models/spikingrtnh-tiny.toml");
 
@@ -51,15 +51,6 @@ fn model_fault(text: &str, source: &str) -> (String, Place, String) {
 
 fn layer(name: &str) -> Place {
     Place::Layer(name.to_string())
-}
-
-fn assert_mentions(msg: &str, parts: &[&str]) {
-    for p in parts {
-        assert!(
-            msg.contains(p),
-            "error message {msg:?} should mention {p:?}"
-        );
-    }
 }
 
 // ---- model files ----
@@ -1059,12 +1050,7 @@ mod issue13 {
         let plan = Plan::from_tensors(t.clone(), &init::random_tensors(&t, 5)).unwrap();
         let decoder = plan.decoder().unwrap();
         let g = &plan.topology.geometry;
-        let roi = Roi {
-            x: g.roi[0],
-            y: g.roi[1],
-            z: g.roi[2],
-            voxel: g.voxel_size,
-        };
+        let roi = Roi::of(g);
         let frames = load_split(&Layout::synth(&data), "test", &roi).unwrap();
         assert!(!frames.is_empty());
         let out = dir.path().join("out");

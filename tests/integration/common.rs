@@ -110,3 +110,13 @@ unmatched_threshold = 0.2
 "#
     )
 }
+
+/// Asserts that an error message mentions every one of `parts`.
+pub fn assert_mentions(msg: &str, parts: &[&str]) {
+    for p in parts {
+        assert!(
+            msg.contains(p),
+            "error message {msg:?} should mention {p:?}"
+        );
+    }
+}

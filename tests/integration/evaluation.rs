@@ -428,12 +428,7 @@ mod split_runs {
         spec.nms_post = 20;
         let decoder = HeadDecoder::new(&spec, ny, nx, roi6).unwrap();
         assert_eq!(decoder.anchors().anchors.len(), ny * nx * 4);
-        let roi = Roi {
-            x: g.roi[0],
-            y: g.roi[1],
-            z: g.roi[2],
-            voxel: g.voxel_size,
-        };
+        let roi = Roi::of(&g);
         let frames = load_split(&Layout::synth(dir.path()), "test", &roi).unwrap();
         assert_eq!(frames.len(), 3);
         let runner = |out: &Path, jobs: usize| SplitRunner {

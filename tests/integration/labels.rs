@@ -162,44 +162,39 @@ fn malformed_line_names_file_and_line() {
     let err = read_labels(&path, None).unwrap_err().to_string();
     assert!(err.contains("00001_00001.txt:4:"), "{err}");
 
-    // Wrong field count, inconsistent with the first line's version.
-    std::fs::write(
-        &path,
-        format!("{HDR}\n*, 0, Sedan, 1, 2, 0, 0, 2, 1, 1\n*, 0, 0, Sedan, 1, 2, 0, 0, 2, 1, 1\n"),
-    )
-    .unwrap();
-    assert!(matches!(
-        read_labels(&path, None),
-        Err(Error::Line { line: 3, .. })
-    ));
-
-    // Bad header.
-    std::fs::write(&path, "idx=3\n*, 0, Sedan, 1, 2, 0, 0, 2, 1, 1\n").unwrap();
-    assert!(matches!(
-        read_labels(&path, None),
-        Err(Error::Line { line: 1, .. })
-    ));
-
-    // Empty file, negative size, non-finite value.
-    std::fs::write(&path, "").unwrap();
-    assert!(matches!(
-        read_labels(&path, None),
-        Err(Error::Format { .. })
-    ));
-    std::fs::write(&path, format!("{HDR}\n*, 0, Sedan, 1, 2, 0, 0, -2, 1, 1\n")).unwrap();
-    assert!(matches!(
-        read_labels(&path, None),
-        Err(Error::Line { line: 2, .. })
-    ));
-    std::fs::write(
-        &path,
-        format!("{HDR}\n*, 0, Sedan, 1, inf, 0, 0, 2, 1, 1\n"),
-    )
-    .unwrap();
-    assert!(matches!(
-        read_labels(&path, None),
-        Err(Error::Line { line: 2, .. })
-    ));
+    // Each file and the line its error names (`None`: a whole-file error).
+    let cases = [
+        // Wrong field count, inconsistent with the first line's version.
+        (
+            format!(
+                "{HDR}\n*, 0, Sedan, 1, 2, 0, 0, 2, 1, 1\n*, 0, 0, Sedan, 1, 2, 0, 0, 2, 1, 1\n"
+            ),
+            Some(3),
+        ),
+        // Bad header.
+        (
+            "idx=3\n*, 0, Sedan, 1, 2, 0, 0, 2, 1, 1\n".to_string(),
+            Some(1),
+        ),
+        // Empty file, negative size, non-finite value.
+        (String::new(), None),
+        (
+            format!("{HDR}\n*, 0, Sedan, 1, 2, 0, 0, -2, 1, 1\n"),
+            Some(2),
+        ),
+        (
+            format!("{HDR}\n*, 0, Sedan, 1, inf, 0, 0, 2, 1, 1\n"),
+            Some(2),
+        ),
+    ];
+    for (text, want) in cases {
+        std::fs::write(&path, &text).unwrap();
+        match (read_labels(&path, None), want) {
+            (Err(Error::Line { line, .. }), Some(n)) => assert_eq!(line, n, "{text}"),
+            (Err(Error::Format { .. }), None) => {}
+            (other, _) => panic!("{text:?}: expected {want:?}, got {other:?}"),
+        }
+    }
     // Missing file.
     assert!(matches!(
         read_labels(&dir.path().join("nope.txt"), None),

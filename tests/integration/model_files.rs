@@ -114,18 +114,17 @@ fn wide_model_layer_grids_match_the_reference() {
     let t = wide();
     assert_eq!(t.geometry.grid.dims(), [24, 80, 180]);
     let g = |n: &str| t.nodes[t.node(n).unwrap()].out_grid.dims();
-    for n in ["conv0_0", "conv1_0", "conv2_0"] {
-        assert_eq!(g(n), [24, 80, 180], "{n}");
+    // Stage s of every branch b (`conv{b}_{s}`) and its BEV map `toBEV_{s}`.
+    for (s, [z, y, x]) in [[24, 80, 180], [12, 40, 90], [6, 20, 45]]
+        .into_iter()
+        .enumerate()
+    {
+        for b in 0..3 {
+            let n = format!("conv{b}_{s}");
+            assert_eq!(g(&n), [z, y, x], "{n}");
+        }
+        assert_eq!(g(&format!("toBEV_{s}")), [1, y, x], "toBEV_{s}");
     }
-    for n in ["conv0_1", "conv1_1", "conv2_1"] {
-        assert_eq!(g(n), [12, 40, 90], "{n}");
-    }
-    for n in ["conv0_2", "conv1_2", "conv2_2"] {
-        assert_eq!(g(n), [6, 20, 45], "{n}");
-    }
-    assert_eq!(g("toBEV_0"), [1, 80, 180]);
-    assert_eq!(g("toBEV_1"), [1, 40, 90]);
-    assert_eq!(g("toBEV_2"), [1, 20, 45]);
     for n in ["convtrans2d_0", "convtrans2d_1", "convtrans2d_2", "concat"] {
         assert_eq!(g(n), [1, 80, 180], "{n}");
     }

@@ -75,46 +75,40 @@ fn expect_format(path: &Path, needle: &str) {
 fn bad_points_files_are_errors() {
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("bad.npy");
-    std::fs::write(&path, b"this is not numpy").unwrap();
-    expect_format(&path, "not a readable .npy");
-    std::fs::write(
-        &path,
-        npy_bytes("<f4", false, "(2, 3)", &f32_bytes(&[0.0; 6])),
-    )
-    .unwrap();
-    expect_format(&path, "columns");
-    std::fs::write(
-        &path,
-        npy_bytes("<f4", false, "(8,)", &f32_bytes(&[0.0; 8])),
-    )
-    .unwrap();
-    expect_format(&path, "2-D");
-    std::fs::write(&path, npy_bytes("<i4", false, "(1, 4)", &[0u8; 16])).unwrap();
-    expect_format(&path, "dtype");
-    // Three rows promised, one and a half given.
-    std::fs::write(
-        &path,
-        npy_bytes("<f4", false, "(3, 4)", &f32_bytes(&[1.0; 6])),
-    )
-    .unwrap();
-    expect_format(&path, "truncated");
-    // A header promising far more rows than any memory holds.
-    std::fs::write(
-        &path,
-        npy_bytes("<f4", false, "(1000000000000, 4)", &f32_bytes(&[1.0; 8])),
-    )
-    .unwrap();
-    expect_format(&path, "truncated");
-    // NaN in row 1.
-    let mut v = vec![1.0f32; 8];
-    v[6] = f32::NAN;
-    std::fs::write(&path, npy_bytes("<f4", false, "(2, 4)", &f32_bytes(&v))).unwrap();
-    expect_format(&path, "row 1");
-    // Infinity in an f8 file.
-    let mut v = vec![1.0f64; 8];
-    v[1] = f64::INFINITY;
-    std::fs::write(&path, npy_bytes("<f8", false, "(2, 4)", &f64_bytes(&v))).unwrap();
-    expect_format(&path, "row 0");
+    // NaN in row 1 of an f4 file; infinity in row 0 of an f8 file.
+    let mut nan = vec![1.0f32; 8];
+    nan[6] = f32::NAN;
+    let mut inf = vec![1.0f64; 8];
+    inf[1] = f64::INFINITY;
+    // Each file's bytes and a word its error must name.
+    let cases: [(Vec<u8>, &str); 8] = [
+        (b"this is not numpy".to_vec(), "not a readable .npy"),
+        (
+            npy_bytes("<f4", false, "(2, 3)", &f32_bytes(&[0.0; 6])),
+            "columns",
+        ),
+        (
+            npy_bytes("<f4", false, "(8,)", &f32_bytes(&[0.0; 8])),
+            "2-D",
+        ),
+        (npy_bytes("<i4", false, "(1, 4)", &[0u8; 16]), "dtype"),
+        // Three rows promised, one and a half given.
+        (
+            npy_bytes("<f4", false, "(3, 4)", &f32_bytes(&[1.0; 6])),
+            "truncated",
+        ),
+        // A header promising far more rows than any memory holds.
+        (
+            npy_bytes("<f4", false, "(1000000000000, 4)", &f32_bytes(&[1.0; 8])),
+            "truncated",
+        ),
+        (npy_bytes("<f4", false, "(2, 4)", &f32_bytes(&nan)), "row 1"),
+        (npy_bytes("<f8", false, "(2, 4)", &f64_bytes(&inf)), "row 0"),
+    ];
+    for (bytes, needle) in cases {
+        std::fs::write(&path, bytes).unwrap();
+        expect_format(&path, needle);
+    }
     assert!(matches!(
         read_points(&dir.path().join("missing.npy")),
         Err(Error::Io { .. })

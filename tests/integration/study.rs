@@ -26,7 +26,7 @@ use spikingrtnh::study::conditions::frame_conditions;
 use spikingrtnh::study::config::{ConditionSource, Configuration, Shard, StudySpec};
 use spikingrtnh::study::runner::{run_study, StudyInputs, StudyProgress};
 
-use crate::common::{one_class_head, small_model};
+use crate::common::{assert_mentions, one_class_head, small_model};
 
 // ---- The tools' rules on a hand-sized network ----
 
@@ -298,6 +298,18 @@ fn dataset(dir: &Path) -> spikingrtnh::data::writer::DatasetSummary {
     write_dataset(&cfg, &opts, &|| {}).unwrap()
 }
 
+/// A fresh temporary directory with the data set written into `data/`.
+fn temp_dataset() -> (
+    tempfile::TempDir,
+    std::path::PathBuf,
+    spikingrtnh::data::writer::DatasetSummary,
+) {
+    let root = tempfile::tempdir().unwrap();
+    let data = root.path().join("data");
+    let summary = dataset(&data);
+    (root, data, summary)
+}
+
 fn spec(data: &Path) -> StudySpec {
     StudySpec {
         model: repo("models/spikingrtnh-tiny.toml"),
@@ -344,9 +356,7 @@ impl StudyProgress for Count {
 
 #[test]
 fn study_shards_merge_resume_and_refusal() {
-    let root = tempfile::tempdir().unwrap();
-    let data = root.path().join("data");
-    let summary = dataset(&data);
+    let (root, data, summary) = temp_dataset();
     let spec = spec(&data);
     let inputs = StudyInputs::load(&spec).unwrap();
     let nf = inputs.frames.len();
@@ -581,17 +591,12 @@ fn bad_study_inputs_name_the_flag_or_file() {
     let e = run_study(&inputs, Shard::ALL, &out, 1, &Count::default())
         .unwrap_err()
         .to_string();
-    assert!(
-        e.contains("study-manifest.json") && e.contains("not a study manifest"),
-        "{e}"
-    );
+    assert_mentions(&e, &["study-manifest.json", "not a study manifest"]);
 }
 
 #[test]
 fn conditions_come_from_kradar_descriptions_or_a_file() {
-    let root = tempfile::tempdir().unwrap();
-    let data = root.path().join("data");
-    dataset(&data);
+    let (root, data, _) = temp_dataset();
     let layout = Layout::synth(&data);
     let roi = Roi {
         x: [0.0, 64.0],
@@ -635,10 +640,7 @@ fn conditions_come_from_kradar_descriptions_or_a_file() {
     let e = frame_conditions(&layout, &frames, &ConditionSource::File(path))
         .unwrap_err()
         .to_string();
-    assert!(
-        e.contains("cond.txt:1") && e.contains("seq,name,condition"),
-        "{e}"
-    );
+    assert_mentions(&e, &["cond.txt:1", "seq,name,condition"]);
 }
 
 /// `--deploy`: each SNN configuration with the mean readout also runs as a
@@ -648,9 +650,7 @@ fn conditions_come_from_kradar_descriptions_or_a_file() {
 #[test]
 fn study_deploy_records_the_fixed_point_run_of_every_frame() {
     use spikingrtnh::study::record::{record_path, FrameRecord};
-    let root = tempfile::tempdir().unwrap();
-    let data = root.path().join("data");
-    dataset(&data);
+    let (root, data, _) = temp_dataset();
     let mut plain = spec(&data);
     plain.ann_weights = None;
     plain.steps = vec![1];
