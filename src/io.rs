@@ -16,6 +16,9 @@
 //!   by `kill -9`.
 //! - Under that lock, [`remove_stale_temps`] and [`remove_stale_temps_of`]
 //!   delete temp files an earlier, killed process left behind.
+//! - A resumable output reuses work only under a manifest equal to the
+//!   current one ([`read_manifest`]); [`differing`] names the keys that
+//!   changed, as `key: stored -> now`.
 
 use std::fs::File;
 use std::io::Write;

@@ -565,23 +565,24 @@ fn bad_study_inputs_name_the_flag_or_file() {
     };
     assert!(e.contains("test.txt"), "{e}");
     dataset(&data);
-    let mut s = spec(&data);
-    s.heatmap_layer = Some("no_such_layer".into());
-    let e = StudyInputs::load(&s).err().unwrap();
+    // The error of loading the spec with one edit.
+    let load_err = |edit: &dyn Fn(&mut StudySpec)| {
+        let mut s = spec(&data);
+        edit(&mut s);
+        StudyInputs::load(&s).err().unwrap()
+    };
+    let e = load_err(&|s| s.heatmap_layer = Some("no_such_layer".into()));
     assert!(
         matches!(&e, Error::Setting { setting: Setting::HeatmapLayer, value, .. } if value == "no_such_layer"),
         "{e}"
     );
-    let mut s = spec(&data);
-    s.heatmap_frame = Some("9,99999_99999".into());
-    let e = StudyInputs::load(&s).err().unwrap();
+    let e = load_err(&|s| s.heatmap_frame = Some("9,99999_99999".into()));
     assert!(
         matches!(&e, Error::Setting { setting: Setting::HeatmapFrame, value, .. } if value == "9,99999_99999"),
         "{e}"
     );
-    let mut s = spec(&data);
-    s.costs = vec![root.path().join("missing.toml")];
-    let e = StudyInputs::load(&s).err().unwrap().to_string();
+    let missing = root.path().join("missing.toml");
+    let e = load_err(&|s| s.costs = vec![missing.clone()]).to_string();
     assert!(e.contains("missing.toml"), "{e}");
     // A directory that is not a study's is refused, not overwritten.
     let out = root.path().join("out");
