@@ -14,7 +14,7 @@ use std::path::PathBuf;
 use anyhow::{bail, Context};
 use indicatif::{ProgressBar, ProgressStyle};
 
-use spikingrtnh::data::layout::Layout;
+use spikingrtnh::data::layout::{FrameRef, Layout};
 use spikingrtnh::data::roi::Roi;
 use spikingrtnh::engine::RunOptions;
 use spikingrtnh::eval::report::{format_energy, format_table, write_json, EvalReport, EvalSetup};
@@ -205,6 +205,17 @@ fn layout(a: &Args) -> Layout {
     }
 }
 
+/// The frames of `--split` with their ground truth under the protocol's rules.
+fn split_frames(
+    a: &Args,
+    cfg: &EvalConfig,
+    layout: &Layout,
+    roi: &Roi,
+) -> anyhow::Result<Vec<FrameRef>> {
+    load_eval_split(layout, &a.split, roi, GroundTruthRules::of(cfg.protocol))
+        .with_context(|| format!("reading split `{}` of {}", a.split, a.data.display()))
+}
+
 pub fn run(args: Args) -> anyhow::Result<()> {
     if let Some(m) = args.min_score {
         super::validate::in_range("--min-score", m, f64::MIN, f64::MAX)?;
@@ -223,13 +234,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             }
             (None, None) => (Roi::WIDE, "wide"),
         };
-        let frames = load_eval_split(
-            &layout,
-            &args.split,
-            &roi,
-            GroundTruthRules::of(cfg.protocol),
-        )
-        .with_context(|| format!("reading split `{}` of {}", args.split, args.data.display()))?;
+        let frames = split_frames(&args, &cfg, &layout, &roi)?;
         let gt = ground_truth(&frames);
         let dt = read_split_predictions(&resolve_prediction_dir(pdir), &frames, args.min_score)?;
         let mut setup = setup(&args, &cfg, &roi, source);
@@ -287,13 +292,7 @@ fn run_model(
     )?;
     let roi = Roi::of(&plan.topology.geometry);
     let decoder = plan.decoder()?;
-    let frames = load_eval_split(
-        layout,
-        &args.split,
-        &roi,
-        GroundTruthRules::of(cfg.protocol),
-    )
-    .with_context(|| format!("reading split `{}` of {}", args.split, args.data.display()))?;
+    let frames = split_frames(args, cfg, layout, &roi)?;
     if let Some(hw) = &args.deploy {
         let lock = spikingrtnh::io::OutputLock::dir(&out_dir)?;
         let mut setup = setup(args, cfg, &roi, "model");
