@@ -318,9 +318,9 @@ fn layers_energy(c: &ConfigSummary, path: &Path) -> Result<()> {
     )
 }
 
-/// A plot over the spiking layers in graph order (x from 1 to n - 1, the
-/// input left out), titled `{what} {configuration key}`; `draw` adds the
-/// series inside its frame.
+/// A plot over the layers in graph order (x from 1 to n - 1: population 0,
+/// the voxel input, is left out), titled `{what} {configuration key}`;
+/// `draw` adds the series inside its frame.
 fn layer_plot(
     c: &ConfigSummary,
     path: &Path,
