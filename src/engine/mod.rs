@@ -22,6 +22,7 @@
 pub mod delivery;
 pub mod dense;
 pub mod event;
+pub mod fire;
 pub mod kernel;
 pub mod pool;
 pub mod scheduler;

@@ -131,6 +131,7 @@ pub fn fire_lif(
         }
     };
     let zeros = vec![0.0f32; c];
+    let fire = super::fire::select();
     for &l in &ch.tracked {
         let l = l as usize;
         emit_idle(&mut part, next, l);
@@ -143,10 +144,12 @@ pub fn fire_lif(
         } else {
             &scratch.acc[r as usize * c..(r as usize + 1) * c]
         };
-        match x.scale {
-            None => fire_row(&params, u, |k| a[k] + x.bias[k], &mut part.chans),
-            Some(sc) => fire_row(&params, u, |k| a[k] * sc[k] + x.bias[k], &mut part.chans),
-        }
+        let input = super::fire::Input {
+            acc: a,
+            bias: x.bias,
+            scale: x.scale,
+        };
+        fire(&params, u, input, &mut part.chans);
         part.ptr.push(part.chans.len() as u32);
         next = l + 1;
     }
@@ -157,27 +160,6 @@ pub fn fire_lif(
     };
     ch.clear_input(scratch);
     (part, report)
-}
-
-/// One site's step: every neuron `k` of `u` takes current `x(k)` through
-/// `LifParams::step`, and the channels that fire are appended to `out` in
-/// ascending order. Why blocks of 64: the steps of a block are computed
-/// into a bit mask first, a loop without a data-dependent branch the
-/// compiler vectorises, and only the spikes are then walked; at firing
-/// rates of 10-30% a branch per neuron mispredicts often.
-#[inline(always)]
-fn fire_row(params: &LifParams, u: &mut [f32], x: impl Fn(usize) -> f32, out: &mut Vec<u32>) {
-    for (b, block) in u.chunks_mut(64).enumerate() {
-        let base = b * 64;
-        let mut mask = 0u64;
-        for (j, v) in block.iter_mut().enumerate() {
-            mask |= (params.step(v, x(base + j)) as u64) << j;
-        }
-        while mask != 0 {
-            out.push(base as u32 + mask.trailing_zeros());
-            mask &= mask - 1;
-        }
-    }
 }
 
 /// Adds one step's output of a readout chunk to its running sum.
