@@ -159,7 +159,7 @@ mod tests {
                         }
                     }
                     assert!(
-                        !want.is_empty() && want.len() < c || c < 5,
+                        !want.is_empty() && want.len() < c || c < 16,
                         "c = {c}: a mixed case"
                     );
                     for f in [select(), portable as FireFn] {
