@@ -1,11 +1,16 @@
 //! Delivery phase: one batch through one projection into one chunk of the
-//! destination, as a push.
+//! destination, as a push per presynaptic row, postsynaptic row by
+//! postsynaptic row.
 //!
-//! Push, one presynaptic row at a time: the row's spiking sites are
-//! listed once, then for every kernel offset (outer loop, so one offset's
-//! weight block stays in cache) each site adds its spiking channels' weight
-//! rows to the postsynaptic site it reaches, through `kernel`. A
-//! postsynaptic site gets its accumulator row at its first input of the step.
+//! The spiking sites of every presynaptic row that can reach the chunk are
+//! listed once (`Tiles`). Then, for each postsynaptic row of the chunk, for
+//! each presynaptic row reaching it (ascending), for every kernel x offset
+//! (so one offset's weight block serves the whole presynaptic row) each
+//! spiking site adds its channels' weight rows to the one postsynaptic site
+//! it reaches, through `kernel`. A postsynaptic site gets its accumulator
+//! row at its first input of the step. Why postsynaptic rows outermost: the
+//! accumulators being summed at any time are one row's (`x * c` floats),
+//! not the whole chunk's (up to 1.4 MB at 64 channels on the wide model).
 //!
 //! A pull version (gather per postsynaptic site over its neighbourhood, one
 //! register-resident pass per site, then tiled by kernel offset) was built
@@ -60,15 +65,67 @@ pub fn src_site_ranges(p: &Projection, r0: usize, r1: usize) -> Vec<(usize, usiz
 /// One spiking site of a presynaptic row: (x, channels, values).
 type RowSite<'a> = (usize, &'a [u32], Option<&'a [f32]>);
 
+/// The spiking sites of the presynaptic rows able to reach one chunk,
+/// listed once per delivery: every postsynaptic row of the chunk reads up
+/// to `kz x ky` of them.
+struct Tiles<'a> {
+    /// First presynaptic row covered.
+    row0: usize,
+    /// Per covered row, its range in `sites`.
+    span: Vec<(u32, u32)>,
+    sites: Vec<RowSite<'a>>,
+}
+
+impl<'a> Tiles<'a> {
+    fn new(p: &Projection, batch: &'a Batch, r0: usize, r1: usize) -> Self {
+        let gx = p.src_grid.x;
+        let ranges = src_site_ranges(p, r0, r1);
+        let row0 = ranges.first().map_or(0, |&(lo, _)| lo / gx);
+        let row1 = ranges.last().map_or(0, |&(_, hi)| hi.div_ceil(gx));
+        let mut t = Tiles {
+            row0,
+            span: vec![(0, 0); row1 - row0],
+            sites: Vec::new(),
+        };
+        for (lo, hi) in ranges {
+            let mut row_start = lo - lo % gx;
+            while row_start < hi {
+                let first = t.sites.len() as u32;
+                for s in row_start.max(lo)..(row_start + gx).min(hi) {
+                    let (chans, vals) = batch.site(s);
+                    if !chans.is_empty() {
+                        t.sites.push((s - row_start, chans, vals));
+                    }
+                }
+                t.span[row_start / gx - row0] = (first, t.sites.len() as u32);
+                row_start += gx;
+            }
+        }
+        t
+    }
+
+    /// The spiking sites of presynaptic row `row` (none if not covered).
+    fn row(&self, row: usize) -> &[RowSite<'a>] {
+        match row.checked_sub(self.row0).and_then(|i| self.span.get(i)) {
+            Some(&(a, b)) => &self.sites[a as usize..b as usize],
+            None => &[],
+        }
+    }
+}
+
 /// Delivers `batch` through `p` into chunk `ch` (its accumulators in
 /// `scratch`); returns the synaptic ops done.
 ///
-/// Presynaptic rows (z, y) are taken in ascending order; for each row with
-/// events, the kernel offset is the outer loop (so one offset's weight block
-/// stays in cache) and the row's spiking sites the inner one. For one
-/// postsynaptic site the row reaches it once per x offset, and `k_order`
-/// visits those offsets in ascending presynaptic x: every accumulator sums
-/// its inputs in raster order of the presynaptic sites.
+/// Postsynaptic rows are the outer loop, so the accumulators being summed
+/// are those of one row (`x * c` floats, in L1 or close to it) rather than
+/// of the whole chunk. For each postsynaptic row, its presynaptic rows
+/// (z, y) come in ascending order through the inverse tables; for each, the
+/// kernel x offset is the next loop (so one offset's weight block serves
+/// the whole presynaptic row) and the row's spiking sites the inner one.
+/// For one postsynaptic site a presynaptic row reaches it once per x
+/// offset, and `k_order` visits those offsets in ascending presynaptic x:
+/// every accumulator sums its inputs in raster order of the presynaptic
+/// sites.
 pub fn deliver(
     p: &Projection,
     batch: &Batch,
@@ -82,59 +139,35 @@ pub fn deliver(
     let c = p.c_out;
     let block = p.c_in * c;
     let (ny, nx) = (p.dst_grid.y, p.dst_grid.x);
-    let [sz, sy, sx] = p.kernel.size;
-    let (gy, gx) = (p.src_grid.y, p.src_grid.x);
+    let sx = p.kernel.size[2];
+    let gy = p.src_grid.y;
+    let tiles = Tiles::new(p, batch, ch.r0, ch.r1);
     let mut ops = 0u64;
-    // The spiking sites of one presynaptic row.
-    let mut tile: Vec<RowSite<'_>> = Vec::new();
-    for (lo, hi) in src_site_ranges(p, ch.r0, ch.r1) {
-        let mut row_start = lo - lo % gx;
-        while row_start < hi {
-            let src_row = row_start / gx;
-            tile.clear();
-            for s in row_start.max(lo)..(row_start + gx).min(hi) {
-                let (chans, vals) = batch.site(s);
-                if !chans.is_empty() {
-                    tile.push((s - row_start, chans, vals));
-                }
-            }
-            row_start += gx;
-            if tile.is_empty() {
-                continue;
-            }
-            let (iz, iy) = (src_row / gy, src_row % gy);
-            for &kz in &p.k_order[0] {
-                let oz = p.direct[0][iz * sz + kz as usize];
-                if oz == u32::MAX {
+    for row in ch.r0..ch.r1 {
+        let (oz, oy) = (row / ny, row % ny);
+        let row_local = row * nx - ch.site0;
+        for &(iz, kz) in p.inv[0].of(oz) {
+            for &(iy, ky) in p.inv[1].of(oy) {
+                let tile = tiles.row(iz as usize * gy + iy as usize);
+                if tile.is_empty() {
                     continue;
                 }
-                for &ky in &p.k_order[1] {
-                    let oy = p.direct[1][iy * sy + ky as usize];
-                    if oy == u32::MAX {
-                        continue;
-                    }
-                    let row = oz as usize * ny + oy as usize;
-                    if row < ch.r0 || row >= ch.r1 {
-                        continue;
-                    }
-                    let row_local = row * nx - ch.site0;
-                    for &kx in &p.k_order[2] {
-                        let k = p.k_index(kz, ky, kx);
-                        let w = &p.weight[k * block..(k + 1) * block];
-                        for &(ix, chans, vals) in &tile {
-                            let ox = p.direct[2][ix * sx + kx as usize];
-                            if ox == u32::MAX {
-                                continue;
-                            }
-                            let l = row_local + ox as usize;
-                            let r = ch.input_row(l, scratch);
-                            kern(
-                                &mut scratch.acc[r * c..(r + 1) * c],
-                                c,
-                                &[Source { w, chans, vals }],
-                            );
-                            ops += (chans.len() * c) as u64;
+                for &kx in &p.k_order[2] {
+                    let k = p.k_index(kz, ky, kx);
+                    let w = &p.weight[k * block..(k + 1) * block];
+                    for &(ix, chans, vals) in tile {
+                        let ox = p.direct[2][ix * sx + kx as usize];
+                        if ox == u32::MAX {
+                            continue;
                         }
+                        let l = row_local + ox as usize;
+                        let r = ch.input_row(l, scratch);
+                        kern(
+                            &mut scratch.acc[r * c..(r + 1) * c],
+                            c,
+                            &[Source { w, chans, vals }],
+                        );
+                        ops += (chans.len() * c) as u64;
                     }
                 }
             }
