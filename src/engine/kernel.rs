@@ -34,12 +34,18 @@ const PREFETCH_AHEAD: usize = 2;
 /// The narrowest lane block that prefetches its weight rows.
 const PREFETCH_LANES: usize = 128;
 
+/// The smallest weight block (floats) whose rows are prefetched: above
+/// 32 KiB a block no longer stays in L1 beside the accumulators.
+const PREFETCH_BLOCK: usize = 8 * 1024;
+
 /// Asks the cache for lanes `[at, at + B)` of `w`, one request per 64-byte
 /// line. Why: a 128- or 256-lane block reads `B / 16` lines per channel from
 /// rows scattered over a weight block of 64-256 KiB, beyond L1, so the adds
 /// wait on L2; asking two channels ahead hides most of that wait (on the
 /// kernel alone 15-25% more adds per second at 256 lanes, 5-15% at 128,
-/// nothing at 64, where the block stays in L1). A prefetch changes no value.
+/// nothing at 64). Blocks that stay in L1 (at most 32 KiB: 64 x 128, or a
+/// few input channels) lost 8-12% to the extra requests, so they are not
+/// prefetched. A prefetch changes no value.
 #[inline(always)]
 fn prefetch<const B: usize>(w: &[f32], at: usize) {
     #[cfg(target_arch = "x86_64")]
@@ -63,7 +69,7 @@ fn prefetch<const B: usize>(w: &[f32], at: usize) {
 /// channels after channel `i` of `s`.
 #[inline(always)]
 fn ahead<const B: usize>(s: &Source<'_>, i: usize, c: usize, lo: usize) {
-    if B >= PREFETCH_LANES {
+    if B >= PREFETCH_LANES && s.w.len() > PREFETCH_BLOCK {
         if let Some(&ch) = s.chans.get(i + PREFETCH_AHEAD) {
             prefetch::<B>(s.w, ch as usize * c + lo);
         }
@@ -199,19 +205,21 @@ mod tests {
             (seed >> 40) as f32 / (1u64 << 24) as f32 - 0.5
         };
         for c in [1usize, 3, 4, 15, 16, 17, 64, 70, 131, 256] {
-            let c_in = 5;
+            // Wide blocks large enough to take the prefetching path too.
+            let c_in = if c >= 128 { 70 } else { 5 };
+            let last = c_in as u32 - 1;
             let w1: Vec<f32> = (0..c_in * c).map(|_| rnd()).collect();
             let w2: Vec<f32> = (0..c_in * c).map(|_| rnd()).collect();
             let vals: Vec<f32> = (0..3).map(|_| rnd() * 4.0).collect();
             let srcs = [
                 Source {
                     w: &w1,
-                    chans: &[0, 2, 4],
+                    chans: &[0, 2, last],
                     vals: None,
                 },
                 Source {
                     w: &w2,
-                    chans: &[1, 3, 4],
+                    chans: &[1, 3, last],
                     vals: Some(&vals),
                 },
                 Source {
