@@ -91,17 +91,7 @@ fn portable(p: &LifParams, u: &mut [f32], x: Input<'_>, out: &mut Vec<u32>) {
     body(p, u, x, out)
 }
 
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-unsafe fn avx512_inner(p: &LifParams, u: &mut [f32], x: Input<'_>, out: &mut Vec<u32>) {
-    body(p, u, x, out)
-}
-
-#[cfg(target_arch = "x86_64")]
-fn avx512(p: &LifParams, u: &mut [f32], x: Input<'_>, out: &mut Vec<u32>) {
-    // SAFETY: selected only after `is_x86_feature_detected!("avx512f")`.
-    unsafe { avx512_inner(p, u, x, out) }
-}
+isa_variant!(avx512, "avx512f", body, (p: &LifParams, u: &mut [f32], x: Input<'_>, out: &mut Vec<u32>));
 
 /// The widest variant this CPU runs.
 pub fn select() -> FireFn {

@@ -135,29 +135,8 @@ fn portable(acc: &mut [f32], c: usize, srcs: &[Source<'_>]) {
     body(acc, c, srcs)
 }
 
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-unsafe fn avx2_inner(acc: &mut [f32], c: usize, srcs: &[Source<'_>]) {
-    body(acc, c, srcs)
-}
-
-#[cfg(target_arch = "x86_64")]
-fn avx2(acc: &mut [f32], c: usize, srcs: &[Source<'_>]) {
-    // SAFETY: selected only after `is_x86_feature_detected!("avx2")`.
-    unsafe { avx2_inner(acc, c, srcs) }
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-unsafe fn avx512_inner(acc: &mut [f32], c: usize, srcs: &[Source<'_>]) {
-    body(acc, c, srcs)
-}
-
-#[cfg(target_arch = "x86_64")]
-fn avx512(acc: &mut [f32], c: usize, srcs: &[Source<'_>]) {
-    // SAFETY: selected only after `is_x86_feature_detected!("avx512f")`.
-    unsafe { avx512_inner(acc, c, srcs) }
-}
+isa_variant!(avx2, "avx2", body, (acc: &mut [f32], c: usize, srcs: &[Source<'_>]));
+isa_variant!(avx512, "avx512f", body, (acc: &mut [f32], c: usize, srcs: &[Source<'_>]));
 
 /// The widest variant this CPU runs.
 pub fn select() -> GatherFn {

@@ -8,16 +8,35 @@
 //!   arrive; neurons never stimulated follow their channel's shared
 //!   bias-only trajectory. Its parts, one file per phase: `scheduler` (the
 //!   per-destination event queues and their ordering contract), `delivery`
-//!   (the pull of a batch into a chunk), `update` (integrate and fire, and
-//!   the ledger rule for neuron updates), `state` (sparse per-chunk state
-//!   and spike batches), `pool` (the persistent workers), `kernel` (the
-//!   accumulation both engines call).
+//!   (the push of a batch into a chunk), `update` (integrate and fire, and
+//!   the ledger rule for neuron updates), `fire` (the LIF step of one
+//!   site's neurons), `state` (sparse per-chunk state and spike batches),
+//!   `pool` (the persistent workers), `kernel` (the accumulation both
+//!   engines call).
 //! * `dense`: the clock-driven reference. Every neuron, every synapse, every
 //!   step; the test oracle and the engine that runs the ANN.
 //!
 //! Synaptic delays: a projection with `delay = d` delivers a batch emitted
 //! at step t at step t + d (batches arriving after the last step are
 //! dropped, uncounted). Both engines honour them; all are 0 by default.
+
+/// Defines `$name`, a safe function that runs `$body` compiled with the
+/// target feature `$feat` (so `$body`, inlined, is vectorised for it). The
+/// caller selects it only after `is_x86_feature_detected!($feat)`.
+macro_rules! isa_variant {
+    ($name:ident, $feat:literal, $body:path, ($($a:ident: $t:ty),*)) => {
+        #[cfg(target_arch = "x86_64")]
+        fn $name($($a: $t),*) {
+            #[target_feature(enable = $feat)]
+            unsafe fn inner($($a: $t),*) {
+                $body($($a),*)
+            }
+            // SAFETY: selected only after `is_x86_feature_detected!` for
+            // the same feature.
+            unsafe { inner($($a),*) }
+        }
+    };
+}
 
 pub mod delivery;
 pub mod dense;

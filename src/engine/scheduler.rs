@@ -112,15 +112,25 @@ impl<T> Scheduler<T> {
 mod tests {
     use super::*;
 
+    /// A queue with `(step, layer, projection, item)` pushed in table order.
+    fn queue<T: Copy>(pushes: &[(usize, usize, usize, T)]) -> Scheduler<T> {
+        let mut s = Scheduler::default();
+        for &(step, layer, proj, item) in pushes {
+            s.push(step, layer, proj, item);
+        }
+        s
+    }
+
     #[test]
     fn pops_by_step_then_layer_then_projection() {
-        let mut s = Scheduler::default();
         // Pushed out of order, as delays produce them.
-        s.push(2, 1, 0, "t2 l1");
-        s.push(1, 3, 5, "t1 l3 p5");
-        s.push(1, 3, 4, "t1 l3 p4");
-        s.push(1, 0, 9, "t1 l0");
-        s.push(0, 2, 1, "t0 l2");
+        let mut s = queue(&[
+            (2, 1, 0, "t2 l1"),
+            (1, 3, 5, "t1 l3 p5"),
+            (1, 3, 4, "t1 l3 p4"),
+            (1, 0, 9, "t1 l0"),
+            (0, 2, 1, "t0 l2"),
+        ]);
         let order: Vec<_> = s.drain_before((9, 0)).into_iter().map(|e| e.1).collect();
         assert_eq!(order, ["t0 l2", "t1 l0", "t1 l3 p4", "t1 l3 p5", "t2 l1"]);
         assert!(s.is_empty());
@@ -128,10 +138,7 @@ mod tests {
 
     #[test]
     fn bound_is_exclusive_on_step_and_layer() {
-        let mut s = Scheduler::default();
-        s.push(1, 2, 0, 'a');
-        s.push(1, 3, 0, 'b');
-        s.push(2, 0, 0, 'c');
+        let mut s = queue(&[(1, 2, 0, 'a'), (1, 3, 0, 'b'), (2, 0, 0, 'c')]);
         assert_eq!(s.pop_before((1, 2)), None);
         assert_eq!(s.pop_before((1, 3)).map(|e| e.1), Some('a'));
         assert_eq!(s.pop_before((1, 3)), None);

@@ -253,6 +253,16 @@ struct Built {
     inputs: Vec<VoxelFrame>,
 }
 
+impl Built {
+    /// The same inputs through another graph.
+    fn with_graph(&self, graph: SynapticGraph) -> Built {
+        Built {
+            graph,
+            inputs: self.inputs.clone(),
+        }
+    }
+}
+
 fn build(c: &Case) -> Built {
     let plan = build_toml(c);
     let topo = Topology::from_toml(&plan.toml, "random-case.toml")
@@ -579,17 +589,23 @@ fn many_rows_thread_split_is_exact() {
 
 const TINY: &str = include_str!("../../models/spikingrtnh-tiny.toml");
 
+/// Seeded weights for `topo`, calibrated on a fixed frame of blobs.
+fn calibrated(topo: &Topology, seed: u64, threads: usize) -> TensorMap {
+    let calib = input::simple::blob_points(&topo.geometry, 3000, 3, 1);
+    let cal = input::step_inputs(&topo.geometry, &calib, 1, None, "calib")
+        .unwrap()
+        .remove(0);
+    let mut map = init::random_tensors(topo, seed);
+    init::calibrate(topo, &mut map, &cal, threads).unwrap();
+    map
+}
+
 /// The real (tiny) model with calibrated weights: large enough (38,400 sites)
 /// for the event engine's parallel LIF update and many delivery chunks.
 #[test]
 fn tiny_model_event_equals_dense_on_any_thread_count() {
     let base = Topology::from_toml(TINY, "spikingrtnh-tiny.toml").unwrap();
-    let calib = input::simple::blob_points(&base.geometry, 3000, 3, 1);
-    let cal = input::step_inputs(&base.geometry, &calib, 1, None, "calib")
-        .unwrap()
-        .remove(0);
-    let mut map = init::random_tensors(&base, 8);
-    init::calibrate(&base, &mut map, &cal, 2).unwrap();
+    let mut map = calibrated(&base, 8, 2);
     // Some bias-driven channels (folded bias = beta when mean = conv bias).
     for (n, t) in map.iter_mut() {
         if n.ends_with(".bn1.bias") {
@@ -633,12 +649,7 @@ fn state_reused_after_other_frames_gives_fresh_results() {
     for init in ["zero", "uniform"] {
         let text = TINY.replace("init = \"zero\"", &format!("init = \"{init}\""));
         let topo = Topology::from_toml(&text, "tiny-variant.toml").unwrap();
-        let cal_pts = input::simple::blob_points(&topo.geometry, 3000, 3, 1);
-        let cal = input::step_inputs(&topo.geometry, &cal_pts, 1, None, "calib")
-            .unwrap()
-            .remove(0);
-        let mut map = init::random_tensors(&topo, 5);
-        init::calibrate(&topo, &mut map, &cal, 1).unwrap();
+        let map = calibrated(&topo, 5, 1);
         let graph = SynapticGraph::compile(&Network::new(topo.clone(), &map).unwrap()).unwrap();
         let frame = |seed: u64, n: usize, steps: usize| {
             let pts = input::simple::blob_points(&topo.geometry, n, 4, seed);
@@ -783,10 +794,7 @@ fn synaptic_delays_shift_arrivals_and_event_equals_dense() {
         let mut graph = b0.graph.clone();
         graph.set_delays(Delays::PerLayer);
         assert_eq!(graph.max_delay(), 1);
-        let b = Built {
-            graph,
-            inputs: b0.inputs.clone(),
-        };
+        let b = b0.with_graph(graph);
         let ev = run(&b, EngineKind::Event, 1);
         let de = run(&b, EngineKind::Dense, 2);
         check_event_vs_dense(&ev, &de).unwrap();
@@ -813,10 +821,7 @@ fn synaptic_delays_shift_arrivals_and_event_equals_dense() {
         for (j, p) in graph.projs.iter_mut().enumerate() {
             p.delay = (j * 7 + 3) % 3;
         }
-        let b = Built {
-            graph,
-            inputs: b0.inputs.clone(),
-        };
+        let b = b0.with_graph(graph);
         let ev = run(&b, EngineKind::Event, 2);
         let de = run(&b, EngineKind::Dense, 1);
         check_event_vs_dense(&ev, &de).unwrap();
