@@ -19,7 +19,7 @@
 //!   message's synaptic ops are counted target by target.
 //!
 //! The additions are plain integer loops compiled for the widest SIMD the
-//! CPU has (`pulp` dispatch); the results do not depend on it.
+//! CPU has (`simd::dispatch`); the results do not depend on it.
 
 use super::fixed_pop::{Part, PopState};
 use super::lif_fixed::State;
@@ -44,27 +44,28 @@ pub(super) fn stored_per_group(w: &[i32], rows: usize, c_out: usize, dm: &PopMap
         .collect()
 }
 
-/// Delivers `sp` (of `j`'s source) through projection `j` into `dst`.
+/// Delivers `sp` (of `j`'s source) through projection `j` into `dst`;
+/// `nnz` is `stored_per_group` of `j`'s weights.
 pub(super) fn deliver(
     ctx: &Ctx<'_>,
     j: usize,
     sp: &SpikeList,
     emit: &[u64],
+    nnz: &[u32],
     dst: &mut PopState,
 ) -> (Vec<Counts>, Vec<Message>) {
     let pr = &ctx.g.projs[j];
     let dm = ctx.map.pops[pr.dst.index()].as_ref().expect("mapped");
     let w = &ctx.q.projs[j].as_ref().expect("quantised").weight;
-    let nnz = stored_per_group(w, pr.kernel.volume() * pr.c_in, pr.c_out, dm);
-    let ops = accumulate(ctx, pr, sp, w, &nnz, dm, dst);
-    let (mut cores, msgs) = messages(ctx, pr, sp, emit, &nnz, dm);
+    let ops = accumulate(ctx, pr, sp, w, nnz, dm, dst);
+    let (mut cores, msgs) = messages(ctx, pr, sp, emit, nnz, dm);
     for (b, &n) in ops.iter().enumerate() {
         cores[ctx.map.block_core[dm.first_block + b]].synaptic_ops += n;
     }
     (cores, msgs)
 }
 
-/// The accumulation of one part, compiled for the CPU's SIMD by `pulp`.
+/// The accumulation of one part, compiled for the CPU's SIMD (`simd`).
 struct Accumulate<'a, 'b> {
     pr: &'a Projection,
     sp: &'a SpikeList,
@@ -75,11 +76,11 @@ struct Accumulate<'a, 'b> {
     part: Part<'b>,
 }
 
-impl pulp::WithSimd for Accumulate<'_, '_> {
+impl super::simd::Kernel for Accumulate<'_, '_> {
     type Output = Vec<u64>;
 
     #[inline(always)]
-    fn with_simd<S: pulp::Simd>(self, _simd: S) -> Vec<u64> {
+    fn run(self) -> Vec<u64> {
         accumulate_part(self)
     }
 }
@@ -222,7 +223,7 @@ fn accumulate(
     let bounds = aligned_bounds(pr.dst_grid.sites(), pr.dst_grid.x, ctx.threads);
     let (shared, parts) = dst.parts(&bounds);
     let per_part = par_map(parts, |part| {
-        pulp::Arch::new().dispatch(Accumulate {
+        super::simd::dispatch(Accumulate {
             pr,
             sp,
             w,
@@ -298,50 +299,67 @@ fn messages(
     let ncores = map.cores.len();
     let runs = x_runs(pr);
     let (spb, groups) = (dm.sites_per_block, dm.channel_groups);
-    let n = sp.packed.len();
+    let src = ctx.map.pops[pr.src.index()].as_ref().expect("mapped");
+    // Detailed timing keeps each spike's messages: split by spikes; else by spiking sites.
+    let n = if ctx.keep_messages {
+        sp.packed.len()
+    } else {
+        sp.sites.len()
+    };
     let bounds = aligned_bounds(n, 1, ctx.threads);
     let ranges: Vec<(usize, usize)> = bounds.windows(2).map(|b| (b[0], b[1])).collect();
     let work = |(lo, hi): (usize, usize)| -> (Vec<Counts>, Vec<Message>) {
         let mut cc = vec![Counts::default(); ncores];
         let mut msgs = Vec::new();
-        let mut sbs: Vec<usize> = Vec::new();
+        if !ctx.keep_messages {
+            // Every spike of a site reaches the same site blocks, and every
+            // spike of one of its channel groups leaves from the same core.
+            let mut sbs: Vec<usize> = Vec::new();
+            for i in lo..hi {
+                let site = sp.sites[i] as usize;
+                target_site_blocks(pr, &runs, site, spb, &mut sbs);
+                let chans = &sp.chans[sp.ptr[i] as usize..sp.ptr[i + 1] as usize];
+                for run in chans.chunk_by(|a, b| {
+                    *a as usize / src.channels_per_block == *b as usize / src.channels_per_block
+                }) {
+                    let src_core = map.core_of(pr.src.index(), site, run[0] as usize);
+                    for &sb in &sbs {
+                        for grp in 0..groups {
+                            let core = map.block_core[dm.first_block + sb * groups + grp];
+                            ctx.count_messages(&mut cc, src_core, core, run.len() as u64);
+                        }
+                    }
+                }
+            }
+            return (cc, msgs);
+        }
         let mut per_block: Vec<(usize, u32)> = Vec::new();
         for (n, &k) in sp.packed.iter().enumerate().take(hi).skip(lo) {
             let (site, ci) = unpack(k);
             let [z, y, x] = pr.src_grid.coords(site);
             let src_core = map.core_of(pr.src.index(), site, ci);
-            if ctx.keep_messages {
-                // Target by target, with each core's synaptic ops.
-                per_block.clear();
-                for &(oz, kz) in pr.fwd[0].of(z) {
-                    for &(oy, ky) in pr.fwd[1].of(y) {
-                        for &(ox, kx) in pr.fwd[2].of(x) {
-                            let o = pr.dst_grid.site(oz as usize, oy as usize, ox as usize);
-                            let r = pr.k_index(kz, ky, kx) * pr.c_in + ci;
-                            for grp in 0..groups {
-                                let b = (o / spb) * groups + grp;
-                                let ops = nnz[r * groups + grp];
-                                match per_block.iter_mut().find(|e| e.0 == b) {
-                                    Some(e) => e.1 += ops,
-                                    None => per_block.push((b, ops)),
-                                }
+            // Target by target, with each core's synaptic ops.
+            per_block.clear();
+            for &(oz, kz) in pr.fwd[0].of(z) {
+                for &(oy, ky) in pr.fwd[1].of(y) {
+                    for &(ox, kx) in pr.fwd[2].of(x) {
+                        let o = pr.dst_grid.site(oz as usize, oy as usize, ox as usize);
+                        let r = pr.k_index(kz, ky, kx) * pr.c_in + ci;
+                        for grp in 0..groups {
+                            let b = (o / spb) * groups + grp;
+                            let ops = nnz[r * groups + grp];
+                            match per_block.iter_mut().find(|e| e.0 == b) {
+                                Some(e) => e.1 += ops,
+                                None => per_block.push((b, ops)),
                             }
                         }
                     }
                 }
-                for &(b, ops) in &per_block {
-                    let core = map.block_core[dm.first_block + b];
-                    ctx.count_message(&mut cc, src_core, core);
-                    msgs.push(Message::new(src_core, core, ops, emit[n], n));
-                }
-                continue;
             }
-            target_site_blocks(pr, &runs, site, spb, &mut sbs);
-            for &sb in &sbs {
-                for grp in 0..groups {
-                    let core = map.block_core[dm.first_block + sb * groups + grp];
-                    ctx.count_message(&mut cc, src_core, core);
-                }
+            for &(b, ops) in &per_block {
+                let core = map.block_core[dm.first_block + b];
+                ctx.count_messages(&mut cc, src_core, core, 1);
+                msgs.push(Message::new(src_core, core, ops, emit[n], n));
             }
         }
         (cc, msgs)

@@ -21,7 +21,8 @@
 //! soma's order: site by site, channel by channel within a core) are integer
 //! picoseconds, as in the reference.
 
-use super::lif_fixed::State;
+use super::fixed_delivery::stored_per_group;
+use super::lif_fixed::{Lanes, State, NONZERO, SATURATED, SPIKED, WRAPPED};
 use super::sim::{
     aligned_bounds, par_map, ChipState, Counts, Ctx, Message, Role, Soma, SpikeList, Update,
 };
@@ -87,6 +88,8 @@ impl PopState {
 /// Event-driven state of every on-chip population.
 pub(super) struct EventState {
     pub pops: Vec<Option<PopState>>,
+    /// Per projection into a chip population: `stored_per_group` of its weights.
+    pub nnz: Vec<Vec<u32>>,
 }
 
 /// The shared trajectories' outcome in one step, per channel group of a core.
@@ -120,7 +123,24 @@ impl ChipState for EventState {
                 })
             })
             .collect();
-        EventState { pops }
+        let nnz = ctx
+            .g
+            .projs
+            .iter()
+            .enumerate()
+            .map(|(j, pr)| {
+                match (
+                    ctx.q.projs[j].as_ref(),
+                    ctx.map.pops[pr.dst.index()].as_ref(),
+                ) {
+                    (Some(qj), Some(dm)) if ctx.roles[pr.dst.index()] == Role::Chip => {
+                        stored_per_group(&qj.weight, pr.kernel.volume() * pr.c_in, pr.c_out, dm)
+                    }
+                    _ => Vec::new(),
+                }
+            })
+            .collect();
+        EventState { pops, nnz }
     }
 
     fn update(
@@ -144,7 +164,7 @@ impl ChipState for EventState {
     ) -> (Vec<Counts>, Vec<Message>) {
         let d = ctx.g.projs[j].dst.index();
         let ps = self.pops[d].as_mut().expect("chip");
-        super::fixed_delivery::deliver(ctx, j, sp, emit, ps)
+        super::fixed_delivery::deliver(ctx, j, sp, emit, &self.nnz[j], ps)
     }
 
     fn voltages(&self, ctx: &Ctx<'_>, p: usize) -> Vec<i32> {
@@ -233,90 +253,187 @@ fn update_pop(
     base_ps: &[u64],
     prev: &[Option<SpikeList>],
 ) -> Update {
-    let map = ctx.map;
     let qp = ctx.q.pops[p].as_ref().expect("checked");
-    let m = map.pops[p].as_ref().expect("checked");
+    let m = ctx.map.pops[p].as_ref().expect("checked");
     let sh = step_shared(ctx, p, ps, window);
-    let c = ps.c;
-    let (spb, groups, cpb) = (m.sites_per_block, m.channel_groups, m.channels_per_block);
-    let bounds = aligned_bounds(ps.tracked.len(), spb, ctx.threads);
-    let (_, parts) = ps.parts(&bounds);
-    let lat = ctx.soma_ps;
-    let sh = &sh;
-    let bias_now: Vec<i64> = qp
+    let bounds = aligned_bounds(ps.tracked.len(), m.sites_per_block, ctx.threads);
+    let bias: Vec<i64> = qp
         .bias
         .iter()
         .map(|&b| if window { b } else { 0 })
         .collect();
-    let bias_now = &bias_now[..];
-    let work = |part: Part<'_>| -> Update {
-        let Part {
-            lo: s0,
-            tracked: tr,
-            touched: to,
-            u,
-            v,
-            a,
-            ..
-        } = part;
-        let sb0 = s0 / spb;
-        let first = m.first_block + sb0 * groups;
-        let mut blocks: Vec<(Counts, u64)> = (0..tr.len().div_ceil(spb) * groups)
-            .map(|b| (Counts::default(), base_ps[map.block_core[first + b]]))
-            .collect();
-        let mut soma = Soma::default();
-        let mut untracked = 0u64;
-        for l in 0..tr.len() {
-            let site = s0 + l;
-            let bb = (l / spb) * groups;
-            if !tr[l] {
-                untracked += 1;
-                for (gi, &(act, inact, spk, t)) in sh.group.iter().enumerate() {
-                    let (cc, bt) = &mut blocks[bb + gi];
-                    cc.neuron_updates_active += act;
-                    cc.neuron_updates_inactive += inact;
-                    cc.spikes += spk;
-                    if spk > 0 {
-                        for ch in gi * cpb..((gi + 1) * cpb).min(c) {
-                            if sh.spiked[ch] {
-                                soma.spikes.push(pack(site, ch));
-                                soma.emit.push(*bt + sh.prefix_ps[ch]);
-                            }
-                        }
-                    }
-                    *bt += t;
-                }
-                continue;
-            }
-            let touched = std::mem::take(&mut to[l]);
-            for gi in 0..groups {
-                let blk = &mut blocks[bb + gi];
-                let c0 = gi * cpb;
-                for (ch, &bias) in bias_now.iter().enumerate().take((c0 + cpb).min(c)).skip(c0) {
-                    let i = l * c + ch;
-                    let mut s = State { u: u[i], v: v[i] };
-                    let ai = std::mem::take(&mut a[i]);
-                    // A non-zero current implies input; a zero one may come from inputs that cancel.
-                    let active = s.v != 0
-                        || s.u != 0
-                        || ai != 0
-                        || bias != 0
-                        || (touched && had_input(ctx, p, site, ch, prev));
-                    if active {
-                        soma.update(&qp.lif, &mut s, ai as i64, bias, blk, lat, (site, ch));
-                        (u[i], v[i]) = (s.u, s.v);
-                    } else {
-                        Soma::idle(blk, lat);
-                    }
-                }
-            }
-        }
-        // Every untracked neuron of a channel had the shared outcome.
-        for ch in 0..c {
-            soma.wraps += untracked * sh.wrapped[ch] as u64;
-            soma.sats += untracked * sh.saturated[ch] as u64;
-        }
-        Update::from_blocks(blocks, first, map, soma)
+    let max_bias = bias.iter().map(|b| b.unsigned_abs()).max().unwrap_or(0);
+    let lanes = qp.lif.lanes(max_bias.min(i64::MAX as u64) as i64);
+    // The i32 copy exists only when the lanes are exact (every bias below 2^29).
+    let bias32: Vec<i32> = match lanes {
+        Some(_) => bias.iter().map(|&b| b as i32).collect(),
+        None => Vec::new(),
+    };
+    let c = ps.c;
+    let (_, parts) = ps.parts(&bounds);
+    let (sh, bias, bias32) = (&sh, &bias[..], &bias32[..]);
+    let work = |part: Part<'_>| {
+        super::simd::dispatch(UpdatePart {
+            ctx,
+            p,
+            c,
+            prev,
+            base_ps,
+            sh,
+            lanes,
+            bias,
+            bias32,
+            part,
+        })
     };
     Update::merge(par_map(parts, work))
+}
+
+/// The update of one part of a population (a range of its site blocks).
+struct UpdatePart<'a, 'b> {
+    ctx: &'a Ctx<'a>,
+    p: usize,
+    c: usize,
+    prev: &'a [Option<SpikeList>],
+    base_ps: &'a [u64],
+    sh: &'a SharedStep,
+    /// The i32 step, when exact; else the scalar step on every lane.
+    lanes: Option<Lanes>,
+    bias: &'a [i64],
+    bias32: &'a [i32],
+    part: Part<'b>,
+}
+
+impl super::simd::Kernel for UpdatePart<'_, '_> {
+    type Output = Update;
+
+    #[inline(always)]
+    fn run(self) -> Update {
+        update_part(self)
+    }
+}
+
+#[inline(always)]
+fn update_part(x: UpdatePart<'_, '_>) -> Update {
+    let UpdatePart {
+        ctx,
+        p,
+        c,
+        prev,
+        base_ps,
+        sh,
+        lanes,
+        bias,
+        bias32,
+        part,
+    } = x;
+    let map = ctx.map;
+    let qp = ctx.q.pops[p].as_ref().expect("checked");
+    let m = map.pops[p].as_ref().expect("checked");
+    let (spb, groups, cpb) = (m.sites_per_block, m.channel_groups, m.channels_per_block);
+    let lat = ctx.soma_ps;
+    let Part {
+        lo: s0,
+        tracked: tr,
+        touched: to,
+        u,
+        v,
+        a,
+        ..
+    } = part;
+    let first = m.first_block + (s0 / spb) * groups;
+    let mut blocks: Vec<(Counts, u64)> = (0..tr.len().div_ceil(spb) * groups)
+        .map(|b| (Counts::default(), base_ps[map.block_core[first + b]]))
+        .collect();
+    let mut soma = Soma::default();
+    let mut untracked = 0u64;
+    let mut flags = vec![0u8; c];
+    for l in 0..tr.len() {
+        let site = s0 + l;
+        let bb = (l / spb) * groups;
+        if !tr[l] {
+            untracked += 1;
+            for (gi, &(act, inact, spk, t)) in sh.group.iter().enumerate() {
+                let (cc, bt) = &mut blocks[bb + gi];
+                cc.neuron_updates_active += act;
+                cc.neuron_updates_inactive += inact;
+                cc.spikes += spk;
+                if spk > 0 {
+                    for ch in gi * cpb..((gi + 1) * cpb).min(c) {
+                        if sh.spiked[ch] {
+                            soma.spikes.push(pack(site, ch));
+                            soma.emit.push(*bt + sh.prefix_ps[ch]);
+                        }
+                    }
+                }
+                *bt += t;
+            }
+            continue;
+        }
+        let n = l * c..(l + 1) * c;
+        let (u, v, a) = (&mut u[n.clone()], &mut v[n.clone()], &mut a[n]);
+        match lanes {
+            Some(k) => k.step(u, v, a, bias32, &mut flags),
+            None => qp.lif.step_flags(u, v, a, bias, &mut flags),
+        }
+        // A zero current with a zero state may still come from inputs that cancel.
+        if std::mem::take(&mut to[l]) {
+            for (ch, f) in flags.iter_mut().enumerate() {
+                if *f & NONZERO == 0 && had_input(ctx, p, site, ch, prev) {
+                    *f |= NONZERO;
+                }
+            }
+        }
+        for gi in 0..groups {
+            let c0 = gi * cpb;
+            let fl = &flags[c0..(c0 + cpb).min(c)];
+            let (act, spk) = count_flags(fl, &mut soma);
+            let (cc, t) = &mut blocks[bb + gi];
+            cc.neuron_updates_active += act;
+            cc.neuron_updates_inactive += fl.len() as u64 - act;
+            cc.spikes += spk;
+            if spk == 0 {
+                *t += act * lat.active + (fl.len() as u64 - act) * lat.inactive;
+                continue;
+            }
+            // The soma's order within the group gives each spike its emission time.
+            for (k, &f) in fl.iter().enumerate() {
+                if f & NONZERO == 0 {
+                    *t += lat.inactive;
+                    continue;
+                }
+                *t += lat.active;
+                if f & SPIKED != 0 {
+                    *t += lat.spike;
+                    soma.spikes.push(pack(site, c0 + k));
+                    soma.emit.push(*t);
+                }
+            }
+        }
+    }
+    // Every untracked neuron of a channel had the shared outcome.
+    for ch in 0..c {
+        soma.wraps += untracked * sh.wrapped[ch] as u64;
+        soma.sats += untracked * sh.saturated[ch] as u64;
+    }
+    Update::from_blocks(blocks, first, map, soma)
+}
+
+/// Updated and spiking (updated and above threshold) lanes of `fl`; adds
+/// the wrapped and saturated ones to `soma`. (Four plain counters: this
+/// form vectorises, one packed sum does not.)
+#[inline(always)]
+fn count_flags(fl: &[u8], soma: &mut Soma) -> (u64, u64) {
+    let (mut act, mut spk, mut wr, mut sat) = (0u32, 0u32, 0u32, 0u32);
+    for &f in fl {
+        let f = f as u32;
+        let a = (f / NONZERO as u32) & 1;
+        act += a;
+        spk += f & SPIKED as u32 & a;
+        wr += (f / WRAPPED as u32) & 1;
+        sat += (f / SATURATED as u32) & 1;
+    }
+    soma.wraps += wr as u64;
+    soma.sats += sat as u64;
+    (act as u64, spk as u64)
 }

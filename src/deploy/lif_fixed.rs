@@ -15,6 +15,12 @@
 //! (see `quant`). Lava adds one to du (its `ds_offset`) and nothing to dv.
 //! The current wraps in `current_bits` two's complement; the voltage
 //! saturates at `+-(2^(voltage_bits - 1) - 1)`.
+//!
+//! `Lanes` is the same step over a site's channels in i32 lanes (for SIMD),
+//! valid when every intermediate fits in 32 bits; `FixedLif::lanes` says
+//! when. It writes per-lane flags (`SPIKED`, `WRAPPED`, `SATURATED`,
+//! `NONZERO`) that `step_flags` also writes from the scalar step, which stays
+//! the reference.
 
 use super::hw::Formats;
 
@@ -104,6 +110,134 @@ impl FixedLif {
     }
 }
 
+/// Lane flag: the step's v exceeded the threshold.
+pub const SPIKED: u8 = 1;
+/// Lane flag: the current wrapped.
+pub const WRAPPED: u8 = 2;
+/// Lane flag: the voltage saturated.
+pub const SATURATED: u8 = 4;
+/// Lane flag: v, u, the input current or the bias was non-zero before the
+/// step (the neuron counts as updated; a neuron without it is unchanged by
+/// the step unless the threshold is negative, so callers mask `SPIKED` with
+/// their final activity).
+pub const NONZERO: u8 = 8;
+
+/// The flags of one lane.
+#[inline(always)]
+fn lane_flags(spiked: bool, wrapped: bool, saturated: bool, nonzero: bool) -> u8 {
+    (spiked as u8 * SPIKED)
+        | (wrapped as u8 * WRAPPED)
+        | (saturated as u8 * SATURATED)
+        | (nonzero as u8 * NONZERO)
+}
+
+/// The step of `FixedLif` in i32 lanes.
+#[derive(Debug, Clone, Copy)]
+pub struct Lanes {
+    du_keep: i32,
+    dv_keep: i32,
+    decay_bits: u32,
+    wrap_shift: u32,
+    lim: i32,
+    threshold: i32,
+}
+
+impl FixedLif {
+    /// The i32 form of `step` for biases of magnitude at most `max_bias`,
+    /// when it is exact: decay products split in two stay below 2^31 with
+    /// at most 15 decay bits, and `decay(v) + u + bias` stays below 2^31
+    /// with current and voltage of at most 29 bits and biases below 2^29.
+    pub fn lanes(&self, max_bias: i64) -> Option<Lanes> {
+        if self.decay_bits > 15
+            || !(1..=29).contains(&self.current_bits)
+            || !(2..=29).contains(&self.voltage_bits)
+            || max_bias >= 1 << 29
+        {
+            return None;
+        }
+        let unity = 1i64 << self.decay_bits;
+        let keep = |d: i64| (unity - d.min(unity)).max(0) as i32;
+        let thr = (self.vth_mant as i128) << self.threshold_shift;
+        Some(Lanes {
+            du_keep: keep(self.du as i64 + 1),
+            dv_keep: keep(self.dv as i64),
+            decay_bits: self.decay_bits,
+            wrap_shift: 32 - self.current_bits,
+            lim: (1i32 << (self.voltage_bits - 1)) - 1,
+            // Every reachable v is within +-lim, so a threshold beyond i32 compares the same clamped.
+            threshold: thr.clamp(i32::MIN as i128, i32::MAX as i128) as i32,
+        })
+    }
+
+    /// `step` on every lane, writing the lane flags; the reference of
+    /// `Lanes::step`. `a` is taken (left zero).
+    pub fn step_flags(
+        &self,
+        u: &mut [i32],
+        v: &mut [i32],
+        a: &mut [i32],
+        bias: &[i64],
+        flags: &mut [u8],
+    ) {
+        for i in 0..u.len() {
+            let ai = std::mem::take(&mut a[i]);
+            let mut s = State { u: u[i], v: v[i] };
+            let nz = s.u != 0 || s.v != 0 || ai != 0 || bias[i] != 0;
+            let o = self.step(&mut s, ai as i64, bias[i]);
+            (u[i], v[i]) = (s.u, s.v);
+            flags[i] = lane_flags(o.spiked, o.wrapped, o.saturated, nz);
+        }
+    }
+}
+
+impl Lanes {
+    /// `sign(x) * ((|x| * keep) >> bits)` without a 64-bit product:
+    /// `|x| = h * 2^bits + l` gives `h * keep + ((l * keep) >> bits)` exactly.
+    #[inline(always)]
+    fn decay(&self, x: i32, keep: i32) -> i32 {
+        let a = x.abs();
+        let mask = (1i32 << self.decay_bits) - 1;
+        let m = (a >> self.decay_bits) * keep + (((a & mask) * keep) >> self.decay_bits);
+        // The sign without a branch (a branch keeps the loop scalar): s is 0 or -1.
+        let s = x >> 31;
+        (m ^ s) - s
+    }
+
+    /// One step of every lane (as `FixedLif::step_flags`, bit for bit).
+    #[inline(always)]
+    pub fn step(
+        &self,
+        u: &mut [i32],
+        v: &mut [i32],
+        a: &mut [i32],
+        bias: &[i32],
+        flags: &mut [u8],
+    ) {
+        let n = u.len();
+        let (v, a, bias, flags) = (&mut v[..n], &mut a[..n], &bias[..n], &mut flags[..n]);
+        for i in 0..n {
+            let (u0, v0, ai, b) = (u[i], v[i], a[i], bias[i]);
+            a[i] = 0;
+            let du = self.decay(u0, self.du_keep);
+            let x = du.wrapping_add(ai);
+            // An i32 overflow means the true sum is outside any current of at most 29 bits.
+            let overflow = ((du ^ x) & (ai ^ x)) < 0;
+            let w = (x << self.wrap_shift) >> self.wrap_shift;
+            let raw = self.decay(v0, self.dv_keep) + w + b;
+            let vc = raw.clamp(-self.lim, self.lim);
+            let spiked = vc > self.threshold;
+            u[i] = w;
+            v[i] = if spiked { 0 } else { vc };
+            flags[i] = lane_flags(
+                spiked,
+                overflow | (w != x),
+                vc != raw,
+                (u0 | v0 | ai | b) != 0,
+            );
+        }
+    }
+}
+
 /// Lava's bit-accurate Dense weight handling: clip a mantissa to the
 /// 8-bit-plus-sign range `[-256, 255]` (mixed sign) or `[0, 255]`, then drop
 /// `8 - weight_bits + mixed_sign` low bits by an arithmetic shift (rounds
@@ -179,5 +313,73 @@ mod tests {
         assert_eq!(truncate_weight(-300, 8, true), -256);
         assert_eq!(truncate_weight(7, 6, true), 0);
         assert_eq!(truncate_weight(-3, 8, false), 0);
+    }
+
+    /// The i32 lanes equal the scalar step lane for lane (state, flags),
+    /// over random states at the edges of the formats, several decays and
+    /// thresholds (a negative one included), through the SIMD dispatch.
+    #[test]
+    fn lanes_equal_the_scalar_step() {
+        use rand::{Rng, SeedableRng};
+        struct Both<'a>(
+            &'a Lanes,
+            &'a mut [i32],
+            &'a mut [i32],
+            &'a mut [i32],
+            &'a [i32],
+            &'a mut [u8],
+        );
+        impl crate::deploy::simd::Kernel for Both<'_> {
+            type Output = ();
+            #[inline(always)]
+            fn run(self) {
+                self.0.step(self.1, self.2, self.3, self.4, self.5)
+            }
+        }
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+        for (du, dv, vth) in [
+            (4095, 3072, 128),
+            (1000, 0, 3),
+            (0, 4095, -2),
+            (4096, 17, 1 << 20),
+        ] {
+            let l = FixedLif {
+                du,
+                dv,
+                vth_mant: vth,
+                ..lif()
+            };
+            let k = l.lanes(1 << 28).expect("24-bit formats fit i32 lanes");
+            for _ in 0..200 {
+                let n = rng.gen_range(1..80);
+                let lim = (1i32 << 23) - 1;
+                let edge = |r: &mut rand_chacha::ChaCha8Rng, m: i32| match r.gen_range(0..4) {
+                    0 => 0,
+                    1 => m,
+                    2 => -m,
+                    _ => r.gen_range(-m..=m),
+                };
+                let u: Vec<i32> = (0..n).map(|_| edge(&mut rng, 1 << 23)).collect();
+                let v: Vec<i32> = (0..n).map(|_| edge(&mut rng, lim)).collect();
+                let a: Vec<i32> = (0..n).map(|_| edge(&mut rng, i32::MAX)).collect();
+                let b: Vec<i64> = (0..n).map(|_| edge(&mut rng, 1 << 28) as i64).collect();
+                let b32: Vec<i32> = b.iter().map(|&x| x as i32).collect();
+                let (mut u1, mut v1, mut a1, mut f1) =
+                    (u.clone(), v.clone(), a.clone(), vec![0u8; n]);
+                l.step_flags(&mut u1, &mut v1, &mut a1, &b, &mut f1);
+                let (mut u2, mut v2, mut a2, mut f2) =
+                    (u.clone(), v.clone(), a.clone(), vec![0u8; n]);
+                crate::deploy::simd::dispatch(Both(&k, &mut u2, &mut v2, &mut a2, &b32, &mut f2));
+                assert_eq!((u1, v1, f1), (u2, v2, f2), "du {du} dv {dv} vth {vth}");
+                assert!(a1.iter().chain(&a2).all(|&x| x == 0));
+            }
+        }
+        assert!(lif().lanes(1 << 29).is_none());
+        assert!(FixedLif {
+            decay_bits: 16,
+            ..lif()
+        }
+        .lanes(0)
+        .is_none());
     }
 }

@@ -24,4 +24,5 @@ pub mod report;
 pub mod sanafe;
 pub mod sim;
 pub mod sim_reference;
+pub(crate) mod simd;
 pub mod timing;

@@ -268,17 +268,17 @@ pub(super) struct Ctx<'a> {
 }
 
 impl Ctx<'_> {
-    /// Counts one message from core `a` to core `b` (hops by X-then-Y
+    /// Counts `n` messages from core `a` to core `b` (hops by X-then-Y
     /// routing, as `noc::route`).
     #[inline(always)]
-    pub fn count_message(&self, cc: &mut [Counts], a: usize, b: usize) {
+    pub fn count_messages(&self, cc: &mut [Counts], a: usize, b: usize, n: u64) {
         let (p, q) = (self.core_xy[a], self.core_xy[b]);
         let s = &mut cc[a];
-        s.messages_out += 1;
-        s.hops_ew += p[0].abs_diff(q[0]);
-        s.hops_ns += p[1].abs_diff(q[1]);
-        s.chip_hops += p[2].abs_diff(q[2]) + p[3].abs_diff(q[3]);
-        cc[b].messages_in += 1;
+        s.messages_out += n;
+        s.hops_ew += n * p[0].abs_diff(q[0]);
+        s.hops_ns += n * p[1].abs_diff(q[1]);
+        s.chip_hops += n * (p[2].abs_diff(q[2]) + p[3].abs_diff(q[3]));
+        cc[b].messages_in += n;
     }
 }
 

@@ -211,7 +211,7 @@ fn deliver(
                 }
                 let src_core = map.core_of(p, site, ci);
                 for &(core, ops) in &per_dst {
-                    ctx.count_message(&mut cc, src_core, core);
+                    ctx.count_messages(&mut cc, src_core, core, 1);
                     cc[core].synaptic_ops += ops as u64;
                     if ctx.keep_messages {
                         msgs.push(Message::new(src_core, core, ops, emit[n], n));
