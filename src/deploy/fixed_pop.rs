@@ -396,19 +396,24 @@ fn update_part(x: UpdatePart<'_, '_>) -> Update {
                 *t += act * lat.active + (fl.len() as u64 - act) * lat.inactive;
                 continue;
             }
-            // The soma's order within the group gives each spike its emission time.
+            // The soma's order within the group gives each spike its emission
+            // time. Every lane is written and only spiking ones kept, which
+            // avoids a branch per lane on whether it spiked.
+            let at = soma.spikes.len();
+            soma.spikes.resize(at + fl.len(), 0);
+            soma.emit.resize(at + fl.len(), 0);
+            let (sk, em) = (&mut soma.spikes[at..], &mut soma.emit[at..]);
+            let mut n = 0;
             for (k, &f) in fl.iter().enumerate() {
-                if f & NONZERO == 0 {
-                    *t += lat.inactive;
-                    continue;
-                }
-                *t += lat.active;
-                if f & SPIKED != 0 {
-                    *t += lat.spike;
-                    soma.spikes.push(pack(site, c0 + k));
-                    soma.emit.push(*t);
-                }
+                let active = f & NONZERO != 0;
+                let spiked = f & SPIKED != 0 && active;
+                *t += if active { lat.active } else { lat.inactive } + spiked as u64 * lat.spike;
+                sk[n] = pack(site, c0 + k);
+                em[n] = *t;
+                n += spiked as usize;
             }
+            soma.spikes.truncate(at + n);
+            soma.emit.truncate(at + n);
         }
     }
     // Every untracked neuron of a channel had the shared outcome.

@@ -183,7 +183,14 @@ impl Deployment {
             .iter()
             .map(|r| matches!(r, Role::Chip | Role::Source))
             .collect();
-        let mapping = Mapping::auto(g, &cfg.hw, &mapped, cfg.sharing, cfg.placement)?;
+        let mapping = Mapping::auto(
+            g,
+            &cfg.hw,
+            &mapped,
+            cfg.sharing,
+            cfg.placement,
+            cfg.threads,
+        )?;
         Ok(Deployment {
             cfg,
             roles,

@@ -230,7 +230,8 @@ impl Mapping {
             mapped[p] = true;
         }
         for &(p, a) in placed {
-            let u = block_usage(g, hw, &pops, &mapped, p, 0, sharing);
+            let out = destination_cores(g, &pops, &mapped, p);
+            let u = block_usage(g, hw, &pops, &mapped, p, 0, sharing, &out);
             let e = per_core.entry(a).or_default();
             e.neurons += u.neurons;
             e.input_axons += u.input_axons;
@@ -260,13 +261,15 @@ impl Mapping {
         Ok(Mapping::finish(pops, addrs, layers, sharing))
     }
 
-    /// Partitions and places the populations with `mapped[p]`.
+    /// Partitions and places the populations with `mapped[p]` (the block
+    /// report on `threads` threads; the result does not depend on them).
     pub fn auto(
         g: &SynapticGraph,
         hw: &Hardware,
         mapped: &[bool],
         sharing: bool,
         placement: Placement,
+        threads: usize,
     ) -> Result<Mapping> {
         let mut pops: Vec<Option<PopMap>> = vec![None; g.pops.len()];
         let caps = Usage::caps(&hw.core);
@@ -275,6 +278,7 @@ impl Mapping {
         for p in (0..g.pops.len()).rev().filter(|&p| mapped[p]) {
             let pop = &g.pops[p];
             let nmax = hw.core.neurons;
+            let out = destination_cores(g, &pops, mapped, p);
             let mut best: Option<PopMap> = None;
             let mut failure: Option<(usize, u64, u64)> = None;
             let mut groups = 1;
@@ -304,7 +308,7 @@ impl Mapping {
                             let mut worst = Usage::default();
                             let mut b = 0;
                             while b < nb {
-                                let u = block_usage(g, hw, &trial, mapped, p, b, sharing);
+                                let u = block_usage(g, hw, &trial, mapped, p, b, sharing, &out);
                                 if let Some(x) = u.exceeds(&caps) {
                                     return Err(x);
                                 }
@@ -392,9 +396,16 @@ impl Mapping {
         let addrs = super::placement::place(g, &hw.mesh, &mut pops, placement);
         for p in 0..g.pops.len() {
             let Some(m) = pops[p].as_ref() else { continue };
-            let uses: Vec<Usage> = (0..m.blocks())
-                .map(|b| block_usage(g, hw, &pops, mapped, p, b, sharing))
-                .collect();
+            let out = destination_cores(g, &pops, mapped, p);
+            // Every block's use, on `threads` threads over block ranges (the same result).
+            let bounds = super::sim::aligned_bounds(m.blocks(), 1, threads);
+            let ranges: Vec<(usize, usize)> = bounds.windows(2).map(|w| (w[0], w[1])).collect();
+            let uses: Vec<Usage> = super::sim::par_map(ranges, |(lo, hi)| {
+                (lo..hi)
+                    .map(|b| block_usage(g, hw, &pops, mapped, p, b, sharing, &out))
+                    .collect::<Vec<_>>()
+            })
+            .concat();
             reports[p] = Some(layer_report(&g.pops[p].name, m.blocks(), m, &uses, &caps));
         }
         Ok(Mapping::finish(
@@ -423,7 +434,8 @@ thread_local! {
     static REACH: std::cell::RefCell<(Vec<u32>, Vec<usize>)> = const { std::cell::RefCell::new((Vec::new(), Vec::new())) };
 }
 
-/// What block `b` of population `p` uses.
+/// What block `b` of population `p` uses; `out` is `destination_cores` of `p`.
+#[allow(clippy::too_many_arguments)]
 fn block_usage(
     g: &SynapticGraph,
     hw: &Hardware,
@@ -432,6 +444,7 @@ fn block_usage(
     p: usize,
     b: usize,
     sharing: bool,
+    out: &[u64],
 ) -> Usage {
     let c = &hw.core;
     let pop = &g.pops[p];
@@ -494,8 +507,31 @@ fn block_usage(
                 .sum::<u64>();
         }
     }
+    // One output axon per destination core of each of the block's sites.
+    let nd = out[s1] - out[s0];
+    u.output_axons += if sharing {
+        nd * c.population_axon_slots as u64
+    } else {
+        nd * cg as u64
+    };
+    u
+}
+
+/// Prefix sums over the sites of population `p` of their destination cores:
+/// per outgoing projection, every channel group of every site block of a
+/// mapped destination that the site reaches (one for a destination off
+/// chip). `out[s1] - out[s0]` counts sites `s0..s1`; it depends only on the
+/// destinations' block shapes, so one table serves every shape tried for `p`.
+fn destination_cores(
+    g: &SynapticGraph,
+    pops: &[Option<PopMap>],
+    mapped: &[bool],
+    p: usize,
+) -> Vec<u64> {
+    let sites = g.pops[p].grid.sites();
+    let mut out = vec![0u64; sites + 1];
     let mut sbs = Vec::new();
-    for &j in &pop.outgoing {
+    for &j in &g.pops[p].outgoing {
         let pr = &g.projs[j];
         let dm = if mapped[pr.dst.index()] {
             pops[pr.dst.index()].as_ref()
@@ -503,9 +539,8 @@ fn block_usage(
             None
         };
         let runs = dm.map(|_| super::fixed_delivery::x_runs(pr));
-        for s in s0..s1 {
-            // One output axon per destination core (every channel group of every site block reached).
-            let nd = match (dm, runs.as_ref()) {
+        for s in 0..sites {
+            out[s + 1] += match (dm, runs.as_ref()) {
                 (Some(dm), Some(runs)) => {
                     super::fixed_delivery::target_site_blocks(
                         pr,
@@ -518,14 +553,12 @@ fn block_usage(
                 }
                 _ => 1,
             };
-            u.output_axons += if sharing {
-                nd * c.population_axon_slots as u64
-            } else {
-                nd * cg as u64
-            };
         }
     }
-    u
+    for s in 0..sites {
+        out[s + 1] += out[s];
+    }
+    out
 }
 
 fn layer_report(name: &str, cores: usize, m: &PopMap, uses: &[Usage], caps: &Usage) -> LayerMap {
