@@ -45,19 +45,26 @@ pub(super) fn stored_per_group(w: &[i32], rows: usize, c_out: usize, dm: &PopMap
 }
 
 /// Delivers `sp` (of `j`'s source) through projection `j` into `dst`;
-/// `nnz` is `stored_per_group` of `j`'s weights.
+/// `nnz` is `stored_per_group` of `j`'s weights, `narrow` their `narrow`
+/// form when there is one.
 pub(super) fn deliver(
     ctx: &Ctx<'_>,
     j: usize,
     sp: &SpikeList,
     emit: &[u64],
     nnz: &[u32],
+    narrow: Option<&(Vec<i16>, u32)>,
     dst: &mut PopState,
 ) -> (Vec<Counts>, Vec<Message>) {
     let pr = &ctx.g.projs[j];
     let dm = ctx.map.pops[pr.dst.index()].as_ref().expect("mapped");
-    let w = &ctx.q.projs[j].as_ref().expect("quantised").weight;
-    let ops = accumulate(ctx, pr, sp, w, nnz, dm, dst);
+    let ops = match narrow {
+        Some((w, shift)) => accumulate(ctx, pr, sp, w, *shift, nnz, dm, dst),
+        None => {
+            let w = &ctx.q.projs[j].as_ref().expect("quantised").weight;
+            accumulate(ctx, pr, sp, w, 0, nnz, dm, dst)
+        }
+    };
     let (mut cores, msgs) = messages(ctx, pr, sp, emit, nnz, dm);
     for (b, &n) in ops.iter().enumerate() {
         cores[ctx.map.block_core[dm.first_block + b]].synaptic_ops += n;
@@ -65,18 +72,55 @@ pub(super) fn deliver(
     (cores, msgs)
 }
 
+/// The stored weights as i16 mantissas `w >> shift` with one shift per
+/// projection, when every weight is such a mantissa times `2^shift` (the
+/// quantised weights are `m << (6 + exp)` with 9-bit `m`): the accumulation
+/// then reads half the bytes. `None` when some weight does not fit.
+pub(super) fn narrow(w: &[i32]) -> Option<(Vec<i16>, u32)> {
+    let shift = w
+        .iter()
+        .filter(|&&x| x != 0)
+        .map(|x| x.trailing_zeros())
+        .min()
+        .unwrap_or(0);
+    w.iter()
+        .map(|&x| i16::try_from(x >> shift).ok())
+        .collect::<Option<Vec<i16>>>()
+        .map(|m| (m, shift))
+}
+
+/// A weight as read by the accumulation: its current is `row << shift`.
+pub(super) trait Row: Copy + Send + Sync {
+    fn current(self, shift: u32) -> i32;
+}
+
+impl Row for i32 {
+    #[inline(always)]
+    fn current(self, _shift: u32) -> i32 {
+        self
+    }
+}
+
+impl Row for i16 {
+    #[inline(always)]
+    fn current(self, shift: u32) -> i32 {
+        (self as i32) << shift
+    }
+}
+
 /// The accumulation of one part, compiled for the CPU's SIMD (`simd`).
-struct Accumulate<'a, 'b> {
+struct Accumulate<'a, 'b, W> {
     pr: &'a Projection,
     sp: &'a SpikeList,
-    w: &'a [i32],
+    w: &'a [W],
+    shift: u32,
     nnz: &'a [u32],
     dm: &'a PopMap,
     shared: &'a [State],
     part: Part<'b>,
 }
 
-impl super::simd::Kernel for Accumulate<'_, '_> {
+impl<W: Row> super::simd::Kernel for Accumulate<'_, '_, W> {
     type Output = Vec<u64>;
 
     #[inline(always)]
@@ -86,11 +130,12 @@ impl super::simd::Kernel for Accumulate<'_, '_> {
 }
 
 #[inline(always)]
-fn accumulate_part(x: Accumulate<'_, '_>) -> Vec<u64> {
+fn accumulate_part<W: Row>(x: Accumulate<'_, '_, W>) -> Vec<u64> {
     let Accumulate {
         pr,
         sp,
         w,
+        shift,
         nnz,
         dm,
         shared,
@@ -153,7 +198,7 @@ fn accumulate_part(x: Accumulate<'_, '_>) -> Vec<u64> {
                             }
                             part.touched[l] = true;
                             let chans = &sp.chans[sp.ptr[t] as usize..sp.ptr[t + 1] as usize];
-                            add_rows(&mut part.a[l * c..(l + 1) * c], wk, chans);
+                            add_rows(&mut part.a[l * c..(l + 1) * c], wk, shift, chans);
                             let ob = &mut ops[(o / dm.sites_per_block) * groups..][..groups];
                             for &ci in chans {
                                 let ci = ci as usize;
@@ -177,33 +222,33 @@ fn accumulate_part(x: Accumulate<'_, '_>) -> Vec<u64> {
 /// currents `acc`, lane block by lane block so that a block's currents stay
 /// in registers over all rows.
 #[inline(always)]
-fn add_rows(acc: &mut [i32], w: &[i32], chans: &[u32]) {
+fn add_rows<W: Row>(acc: &mut [i32], w: &[W], shift: u32, chans: &[u32]) {
     let c = acc.len();
     let mut lo = 0;
     while lo + 64 <= c {
-        lanes::<64>(acc, w, chans, lo);
+        lanes::<64, W>(acc, w, shift, chans, lo);
         lo += 64;
     }
     while lo + 8 <= c {
-        lanes::<8>(acc, w, chans, lo);
+        lanes::<8, W>(acc, w, shift, chans, lo);
         lo += 8;
     }
     while lo < c {
-        lanes::<1>(acc, w, chans, lo);
+        lanes::<1, W>(acc, w, shift, chans, lo);
         lo += 1;
     }
 }
 
 #[inline(always)]
-fn lanes<const B: usize>(acc: &mut [i32], w: &[i32], chans: &[u32], lo: usize) {
+fn lanes<const B: usize, W: Row>(acc: &mut [i32], w: &[W], shift: u32, chans: &[u32], lo: usize) {
     let c = acc.len();
     let mut r = [0i32; B];
     r.copy_from_slice(&acc[lo..lo + B]);
     for &ci in chans {
         let at = ci as usize * c + lo;
-        let row: &[i32; B] = w[at..at + B].try_into().expect("B lanes");
+        let row: &[W; B] = w[at..at + B].try_into().expect("B lanes");
         for l in 0..B {
-            r[l] = r[l].wrapping_add(row[l]);
+            r[l] = r[l].wrapping_add(row[l].current(shift));
         }
     }
     acc[lo..lo + B].copy_from_slice(&r);
@@ -211,11 +256,13 @@ fn lanes<const B: usize>(acc: &mut [i32], w: &[i32], chans: &[u32], lo: usize) {
 
 /// Adds every spike's weight rows to its targets' currents; returns the
 /// synaptic ops per block of the destination.
-fn accumulate(
+#[allow(clippy::too_many_arguments)]
+fn accumulate<W: Row>(
     ctx: &Ctx<'_>,
     pr: &Projection,
     sp: &SpikeList,
-    w: &[i32],
+    w: &[W],
+    shift: u32,
     nnz: &[u32],
     dm: &PopMap,
     dst: &mut PopState,
@@ -227,6 +274,7 @@ fn accumulate(
             pr,
             sp,
             w,
+            shift,
             nnz,
             dm,
             shared,

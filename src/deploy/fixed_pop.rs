@@ -90,6 +90,8 @@ pub(super) struct EventState {
     pub pops: Vec<Option<PopState>>,
     /// Per projection into a chip population: `stored_per_group` of its weights.
     pub nnz: Vec<Vec<u32>>,
+    /// Per projection: its weights as i16 mantissas (`fixed_delivery::narrow`), if they fit.
+    pub narrow: Vec<Option<(Vec<i16>, u32)>>,
 }
 
 /// The shared trajectories' outcome in one step, per channel group of a core.
@@ -140,7 +142,14 @@ impl ChipState for EventState {
                 }
             })
             .collect();
-        EventState { pops, nnz }
+        let narrow = (0..ctx.g.projs.len())
+            .map(|j| {
+                let on_chip = ctx.roles[ctx.g.projs[j].dst.index()] == Role::Chip;
+                let q = ctx.q.projs[j].as_ref().filter(|_| on_chip)?;
+                super::fixed_delivery::narrow(&q.weight)
+            })
+            .collect();
+        EventState { pops, nnz, narrow }
     }
 
     fn update(
@@ -164,7 +173,8 @@ impl ChipState for EventState {
     ) -> (Vec<Counts>, Vec<Message>) {
         let d = ctx.g.projs[j].dst.index();
         let ps = self.pops[d].as_mut().expect("chip");
-        super::fixed_delivery::deliver(ctx, j, sp, emit, &self.nnz[j], ps)
+        let narrow = self.narrow[j].as_ref();
+        super::fixed_delivery::deliver(ctx, j, sp, emit, &self.nnz[j], narrow, ps)
     }
 
     fn voltages(&self, ctx: &Ctx<'_>, p: usize) -> Vec<i32> {

@@ -183,14 +183,7 @@ impl Deployment {
             .iter()
             .map(|r| matches!(r, Role::Chip | Role::Source))
             .collect();
-        let mapping = Mapping::auto(
-            g,
-            &cfg.hw,
-            &mapped,
-            cfg.sharing,
-            cfg.placement,
-            cfg.threads,
-        )?;
+        let mapping = Mapping::auto(g, &cfg.hw, &mapped, cfg.sharing, cfg.placement, cfg.threads)?;
         Ok(Deployment {
             cfg,
             roles,
