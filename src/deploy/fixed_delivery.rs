@@ -414,3 +414,24 @@ fn messages(
     };
     merge_cores(par_map(ranges, work), ncores)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Weights that are mantissas times one power of two narrow to i16
+    /// exactly; a weight that does not fit keeps the i32 path.
+    #[test]
+    fn narrow_weights_are_exact_or_refused() {
+        let w = [-256 << 9, 0, 255 << 9, 3 << 10, -1 << 9];
+        let (m, shift) = narrow(&w).expect("fits");
+        assert_eq!(shift, 9);
+        assert_eq!(m, vec![-256, 0, 255, 6, -1]);
+        for (&x, &y) in w.iter().zip(&m) {
+            assert_eq!(y.current(shift), x);
+        }
+        assert_eq!(narrow(&[0, 0]), Some((vec![0, 0], 0)));
+        assert_eq!(narrow(&[1 << 20, 1]), None);
+        assert_eq!(narrow(&[i32::MIN]), Some((vec![-1], 31)));
+    }
+}

@@ -305,21 +305,31 @@ impl Mapping {
                             let m = trial[p].as_ref().expect("set");
                             let nb = m.blocks();
                             let step = if sample { (nb / 48).max(1) } else { 1 };
-                            let mut worst = Usage::default();
-                            let mut b = 0;
-                            while b < nb {
-                                let u = block_usage(g, hw, &trial, mapped, p, b, sharing, &out);
-                                if let Some(x) = u.exceeds(&caps) {
-                                    return Err(x);
-                                }
-                                worst = worst.max(&u);
-                                b = if b + step >= nb && b != nb - 1 {
-                                    nb - 1
-                                } else {
-                                    b + step
-                                };
+                            // The blocks checked: every step-th and the last.
+                            let mut checked: Vec<usize> = (0..nb).step_by(step).collect();
+                            if checked.last() != Some(&(nb - 1)) {
+                                checked.push(nb - 1);
                             }
-                            Ok(worst)
+                            // On the threads over ranges of them; the first
+                            // failing block in order is the error, as in one pass.
+                            let bounds = super::sim::aligned_bounds(checked.len(), 1, threads);
+                            let ranges: Vec<&[usize]> =
+                                bounds.windows(2).map(|w| &checked[w[0]..w[1]]).collect();
+                            let trial = &trial;
+                            let per_range = super::sim::par_map(ranges, |bs| {
+                                let mut worst = Usage::default();
+                                for &b in bs {
+                                    let u = block_usage(g, hw, trial, mapped, p, b, sharing, &out);
+                                    if let Some(x) = u.exceeds(&caps) {
+                                        return Err(x);
+                                    }
+                                    worst = worst.max(&u);
+                                }
+                                Ok(worst)
+                            });
+                            per_range
+                                .into_iter()
+                                .try_fold(Usage::default(), |w, r| r.map(|u| w.max(&u)))
                         };
                     let hi = (nmax / cpb).max(1).min(pop.grid.sites());
                     match fits(1, true) {
