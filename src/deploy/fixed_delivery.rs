@@ -131,16 +131,8 @@ impl<W: Row> super::simd::Kernel for Accumulate<'_, '_, W> {
 
 #[inline(always)]
 fn accumulate_part<W: Row>(x: Accumulate<'_, '_, W>) -> Vec<u64> {
-    let Accumulate {
-        pr,
-        sp,
-        w,
-        shift,
-        nnz,
-        dm,
-        shared,
-        part,
-    } = x;
+    let (pr, sp, w, nnz, dm) = (x.pr, x.sp, x.w, x.nnz, x.dm);
+    let part = x.part;
     let c = pr.c_out;
     let block = pr.c_in * c;
     let groups = dm.channel_groups;
@@ -191,14 +183,14 @@ fn accumulate_part<W: Row>(x: Accumulate<'_, '_, W>) -> Vec<u64> {
                             if !part.tracked[l] {
                                 // Until now it followed the shared trajectories.
                                 part.tracked[l] = true;
-                                for (ch, s) in shared.iter().enumerate() {
+                                for (ch, s) in x.shared.iter().enumerate() {
                                     part.u[l * c + ch] = s.u;
                                     part.v[l * c + ch] = s.v;
                                 }
                             }
                             part.touched[l] = true;
                             let chans = &sp.chans[sp.ptr[t] as usize..sp.ptr[t + 1] as usize];
-                            add_rows(&mut part.a[l * c..(l + 1) * c], wk, shift, chans);
+                            add_rows(&mut part.a[l * c..(l + 1) * c], wk, x.shift, chans);
                             let ob = &mut ops[(o / dm.sites_per_block) * groups..][..groups];
                             for &ci in chans {
                                 let ci = ci as usize;

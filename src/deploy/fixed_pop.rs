@@ -24,7 +24,8 @@
 use super::fixed_delivery::stored_per_group;
 use super::lif_fixed::{Lanes, State, NONZERO, SATURATED, SPIKED, WRAPPED};
 use super::sim::{
-    aligned_bounds, par_map, ChipState, Counts, Ctx, Message, Role, Soma, SpikeList, Update,
+    aligned_bounds, par_map, ChipState, Counts, Ctx, Delivered, Emitted, Role, Soma, SpikeList,
+    StepAt, Update,
 };
 use crate::engine::pack;
 
@@ -152,25 +153,12 @@ impl ChipState for EventState {
         EventState { pops, nnz, narrow }
     }
 
-    fn update(
-        &mut self,
-        ctx: &Ctx<'_>,
-        p: usize,
-        window: bool,
-        base_ps: &[u64],
-        prev: &[Option<SpikeList>],
-    ) -> Update {
+    fn update(&mut self, ctx: &Ctx<'_>, p: usize, at: &StepAt<'_>) -> Update {
         let ps = self.pops[p].as_mut().expect("chip state");
-        update_pop(ctx, p, ps, window, base_ps, prev)
+        update_pop(ctx, p, ps, at.window, at.base_ps, at.prev)
     }
 
-    fn deliver(
-        &mut self,
-        ctx: &Ctx<'_>,
-        j: usize,
-        sp: &SpikeList,
-        emit: &[u64],
-    ) -> (Vec<Counts>, Vec<Message>) {
+    fn deliver(&mut self, ctx: &Ctx<'_>, j: usize, (sp, emit): &Emitted) -> Delivered {
         let d = ctx.g.projs[j].dst.index();
         let ps = self.pops[d].as_mut().expect("chip");
         let narrow = self.narrow[j].as_ref();
@@ -325,18 +313,7 @@ impl super::simd::Kernel for UpdatePart<'_, '_> {
 
 #[inline(always)]
 fn update_part(x: UpdatePart<'_, '_>) -> Update {
-    let UpdatePart {
-        ctx,
-        p,
-        c,
-        prev,
-        base_ps,
-        sh,
-        lanes,
-        bias,
-        bias32,
-        part,
-    } = x;
+    let (ctx, p, c, sh) = (x.ctx, x.p, x.c, x.sh);
     let map = ctx.map;
     let qp = ctx.q.pops[p].as_ref().expect("checked");
     let m = map.pops[p].as_ref().expect("checked");
@@ -350,10 +327,10 @@ fn update_part(x: UpdatePart<'_, '_>) -> Update {
         v,
         a,
         ..
-    } = part;
+    } = x.part;
     let first = m.first_block + (s0 / spb) * groups;
     let mut blocks: Vec<(Counts, u64)> = (0..tr.len().div_ceil(spb) * groups)
-        .map(|b| (Counts::default(), base_ps[map.block_core[first + b]]))
+        .map(|b| (Counts::default(), x.base_ps[map.block_core[first + b]]))
         .collect();
     let mut soma = Soma::default();
     let mut untracked = 0u64;
@@ -382,14 +359,14 @@ fn update_part(x: UpdatePart<'_, '_>) -> Update {
         }
         let n = l * c..(l + 1) * c;
         let (u, v, a) = (&mut u[n.clone()], &mut v[n.clone()], &mut a[n]);
-        match lanes {
-            Some(k) => k.step(u, v, a, bias32, &mut flags),
-            None => qp.lif.step_flags(u, v, a, bias, &mut flags),
+        match x.lanes {
+            Some(k) => k.step(u, v, a, x.bias32, &mut flags),
+            None => qp.lif.step_flags(u, v, a, x.bias, &mut flags),
         }
         // A zero current with a zero state may still come from inputs that cancel.
         if std::mem::take(&mut to[l]) {
             for (ch, f) in flags.iter_mut().enumerate() {
-                if *f & NONZERO == 0 && had_input(ctx, p, site, ch, prev) {
+                if *f & NONZERO == 0 && had_input(ctx, p, site, ch, x.prev) {
                     *f |= NONZERO;
                 }
             }

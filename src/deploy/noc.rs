@@ -48,24 +48,19 @@ pub fn route(m: &Mesh, a: CoreAddr, b: CoreAddr) -> Hops {
 /// whether it crosses a chip boundary.
 pub fn path(m: &Mesh, a: CoreAddr, b: CoreAddr, out: &mut Vec<(Link, bool)>) {
     out.clear();
-    let (mut x, mut y) = tile_xy(m, a);
-    let (bx, by) = tile_xy(m, b);
-    let (tx, ty) = (m.tiles_x as i64, m.tiles_y as i64);
-    while x != bx {
-        let nx = if bx > x { x + 1 } else { x - 1 };
-        out.push((
-            (x as u32, y as u32, if bx > x { 0 } else { 1 }),
-            x / tx != nx / tx,
-        ));
-        x = nx;
-    }
-    while y != by {
-        let ny = if by > y { y + 1 } else { y - 1 };
-        out.push((
-            (x as u32, y as u32, if by > y { 2 } else { 3 }),
-            y / ty != ny / ty,
-        ));
-        y = ny;
+    let mut at = <[i64; 2]>::from(tile_xy(m, a));
+    let to = <[i64; 2]>::from(tile_xy(m, b));
+    let tiles = [m.tiles_x as i64, m.tiles_y as i64];
+    // Axis 0 (x: directions 0 east, 1 west) first, then axis 1 (y: 2 north, 3 south).
+    for axis in 0..2 {
+        while at[axis] != to[axis] {
+            let back = to[axis] < at[axis];
+            let next = if back { at[axis] - 1 } else { at[axis] + 1 };
+            let dir = 2 * axis as u8 + back as u8;
+            let crosses = at[axis] / tiles[axis] != next / tiles[axis];
+            out.push(((at[0] as u32, at[1] as u32, dir), crosses));
+            at[axis] = next;
+        }
     }
 }
 

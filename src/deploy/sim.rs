@@ -382,29 +382,30 @@ impl Update {
     }
 }
 
+/// One population's spikes of a step with their emission times (ps).
+pub(super) type Emitted = (SpikeList, Vec<u64>);
+
+/// What a delivery counted per core, and its messages.
+pub(super) type Delivered = (Vec<Counts>, Vec<Message>);
+
+/// Where the step is when a population is updated.
+pub(super) struct StepAt<'a> {
+    /// The population's bias is on (its window of chip steps).
+    pub window: bool,
+    /// Each core's soma time so far in the step (ps).
+    pub base_ps: &'a [u64],
+    /// The spikes of the previous step (delivered into this step's input).
+    pub prev: &'a [Option<SpikeList>],
+}
+
 /// The state of the on-chip populations in one implementation.
 pub(super) trait ChipState: Sized {
     fn new(ctx: &Ctx<'_>) -> Self;
-    /// Updates on-chip population `p` (bias on when `window`); `base_ps` is
-    /// each core's soma time so far in the step; `prev` the spikes of the
-    /// previous step (delivered into this step's input).
-    fn update(
-        &mut self,
-        ctx: &Ctx<'_>,
-        p: usize,
-        window: bool,
-        base_ps: &[u64],
-        prev: &[Option<SpikeList>],
-    ) -> Update;
-    /// Delivers the spikes `sp` of population `p` through projection `j`;
+    /// Updates on-chip population `p` in the step `at`.
+    fn update(&mut self, ctx: &Ctx<'_>, p: usize, at: &StepAt<'_>) -> Update;
+    /// Delivers the spikes `em` of `j`'s source through projection `j`:
     /// per-core counts and (with `keep_messages`) the messages.
-    fn deliver(
-        &mut self,
-        ctx: &Ctx<'_>,
-        j: usize,
-        sp: &SpikeList,
-        emit: &[u64],
-    ) -> (Vec<Counts>, Vec<Message>);
+    fn deliver(&mut self, ctx: &Ctx<'_>, j: usize, em: &Emitted) -> Delivered;
     /// The voltage of every neuron of `p`.
     fn voltages(&self, ctx: &Ctx<'_>, p: usize) -> Vec<i32>;
 }
@@ -517,7 +518,7 @@ fn drive<S: ChipState>(inputs: &Inputs<'_>, opts: SimOptions) -> Result<SimResul
         // Soma time (ps) of each core so far in this step, for emission times.
         let mut soma_ps = vec![0u64; ncores];
         // 1. Updates.
-        let mut emitted: Vec<Option<(SpikeList, Vec<u64>)>> = vec![None; np];
+        let mut emitted: Vec<Option<Emitted>> = vec![None; np];
         for p in 0..np {
             match roles[p] {
                 Role::Source => {
@@ -536,7 +537,12 @@ fn drive<S: ChipState>(inputs: &Inputs<'_>, opts: SimOptions) -> Result<SimResul
                 Role::Chip => {
                     // The bias is on only in the layer's window of float steps.
                     let window = tau >= depth[p] && tau < depth[p] + float_steps;
-                    let up = state.update(&ctx, p, window, &soma_ps, &prev);
+                    let at = StepAt {
+                        window,
+                        base_ps: &soma_ps,
+                        prev: &prev,
+                    };
+                    let up = state.update(&ctx, p, &at);
                     for (core, cnt, t) in up.cores {
                         let cc = &mut per_core[core];
                         cc.neuron_updates_active += cnt.neuron_updates_active;
@@ -558,17 +564,17 @@ fn drive<S: ChipState>(inputs: &Inputs<'_>, opts: SimOptions) -> Result<SimResul
         // 2. Delivery of this step's spikes.
         let mut messages = Vec::new();
         for (p, em) in emitted.iter().enumerate() {
-            let Some((sp, emit)) = em.as_ref() else {
+            let Some(em) = em.as_ref() else {
                 continue;
             };
-            if sp.packed.is_empty() {
+            if em.0.packed.is_empty() {
                 continue;
             }
             for &j in &g.pops[p].outgoing {
                 if roles[g.projs[j].dst.index()] != Role::Chip {
                     continue;
                 }
-                let (cores, msgs) = state.deliver(&ctx, j, sp, emit);
+                let (cores, msgs) = state.deliver(&ctx, j, em);
                 for (a, b) in per_core.iter_mut().zip(&cores) {
                     a.add(b);
                 }

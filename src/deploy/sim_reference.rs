@@ -10,8 +10,8 @@
 
 use super::lif_fixed::State;
 use super::sim::{
-    aligned_bounds, merge_cores, par_map, ChipState, Counts, Ctx, Message, Role, Soma, SpikeList,
-    Update,
+    aligned_bounds, merge_cores, par_map, ChipState, Counts, Ctx, Delivered, Emitted, Message,
+    Role, Soma, StepAt, Update,
 };
 use crate::engine::unpack;
 
@@ -43,25 +43,12 @@ impl ChipState for ReferenceState {
         ReferenceState { pops }
     }
 
-    fn update(
-        &mut self,
-        ctx: &Ctx<'_>,
-        p: usize,
-        window: bool,
-        base_ps: &[u64],
-        _prev: &[Option<SpikeList>],
-    ) -> Update {
+    fn update(&mut self, ctx: &Ctx<'_>, p: usize, at: &StepAt<'_>) -> Update {
         let ps = self.pops[p].as_mut().expect("chip state");
-        update_pop(ctx, p, ps, window, base_ps)
+        update_pop(ctx, p, ps, at.window, at.base_ps)
     }
 
-    fn deliver(
-        &mut self,
-        ctx: &Ctx<'_>,
-        j: usize,
-        sp: &SpikeList,
-        emit: &[u64],
-    ) -> (Vec<Counts>, Vec<Message>) {
+    fn deliver(&mut self, ctx: &Ctx<'_>, j: usize, (sp, emit): &Emitted) -> Delivered {
         let d = ctx.g.projs[j].dst.index();
         let ps = self.pops[d].as_mut().expect("chip");
         deliver(ctx, j, &sp.packed, emit, ps)
