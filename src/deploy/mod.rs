@@ -7,8 +7,8 @@
 //! onto cores), `noc`
 //! (routing and hops), `sim` (the fixed-point run with its delays: its
 //! driver; `fixed_pop` and `fixed_delivery` the event-driven state,
-//! `sim_reference` the per-neuron reference),
-//! `timing` (simple and detailed latency), `report`, `sanafe` (export).
+//! `sim_reference` the per-neuron reference; `simd` the run-time SIMD
+//! dispatch of its integer loops), `timing` (simple and detailed latency), `report`, `sanafe` (export).
 
 pub mod fixed_delivery;
 pub mod fixed_pop;
