@@ -19,7 +19,7 @@
 //!   message's synaptic ops are counted target by target.
 //!
 //! The additions are plain integer loops compiled for the widest SIMD the
-//! CPU has (`pulp` dispatch); the results do not depend on it.
+//! CPU has (`simd::dispatch`); the results do not depend on it.
 
 use super::fixed_pop::{Part, PopState};
 use super::lif_fixed::State;
@@ -44,57 +44,95 @@ pub(super) fn stored_per_group(w: &[i32], rows: usize, c_out: usize, dm: &PopMap
         .collect()
 }
 
-/// Delivers `sp` (of `j`'s source) through projection `j` into `dst`.
+/// Delivers `sp` (of `j`'s source) through projection `j` into `dst`;
+/// `nnz` is `stored_per_group` of `j`'s weights, `narrow` their `narrow`
+/// form when there is one.
 pub(super) fn deliver(
     ctx: &Ctx<'_>,
     j: usize,
     sp: &SpikeList,
     emit: &[u64],
+    nnz: &[u32],
+    narrow: Option<&(Vec<i16>, u32)>,
     dst: &mut PopState,
 ) -> (Vec<Counts>, Vec<Message>) {
     let pr = &ctx.g.projs[j];
     let dm = ctx.map.pops[pr.dst.index()].as_ref().expect("mapped");
-    let w = &ctx.q.projs[j].as_ref().expect("quantised").weight;
-    let nnz = stored_per_group(w, pr.kernel.volume() * pr.c_in, pr.c_out, dm);
-    let ops = accumulate(ctx, pr, sp, w, &nnz, dm, dst);
-    let (mut cores, msgs) = messages(ctx, pr, sp, emit, &nnz, dm);
+    let ops = match narrow {
+        Some((w, shift)) => accumulate(ctx, pr, sp, w, *shift, nnz, dm, dst),
+        None => {
+            let w = &ctx.q.projs[j].as_ref().expect("quantised").weight;
+            accumulate(ctx, pr, sp, w, 0, nnz, dm, dst)
+        }
+    };
+    let (mut cores, msgs) = messages(ctx, pr, sp, emit, nnz, dm);
     for (b, &n) in ops.iter().enumerate() {
         cores[ctx.map.block_core[dm.first_block + b]].synaptic_ops += n;
     }
     (cores, msgs)
 }
 
-/// The accumulation of one part, compiled for the CPU's SIMD by `pulp`.
-struct Accumulate<'a, 'b> {
+/// The stored weights as i16 mantissas `w >> shift` with one shift per
+/// projection, when every weight is such a mantissa times `2^shift` (the
+/// quantised weights are `m << (6 + exp)` with 9-bit `m`): the accumulation
+/// then reads half the bytes. `None` when some weight does not fit.
+pub(super) fn narrow(w: &[i32]) -> Option<(Vec<i16>, u32)> {
+    let shift = w
+        .iter()
+        .filter(|&&x| x != 0)
+        .map(|x| x.trailing_zeros())
+        .min()
+        .unwrap_or(0);
+    w.iter()
+        .map(|&x| i16::try_from(x >> shift).ok())
+        .collect::<Option<Vec<i16>>>()
+        .map(|m| (m, shift))
+}
+
+/// A weight as read by the accumulation: its current is `row << shift`.
+pub(super) trait Row: Copy + Send + Sync {
+    fn current(self, shift: u32) -> i32;
+}
+
+impl Row for i32 {
+    #[inline(always)]
+    fn current(self, _shift: u32) -> i32 {
+        self
+    }
+}
+
+impl Row for i16 {
+    #[inline(always)]
+    fn current(self, shift: u32) -> i32 {
+        (self as i32) << shift
+    }
+}
+
+/// The accumulation of one part, compiled for the CPU's SIMD (`simd`).
+struct Accumulate<'a, 'b, W> {
     pr: &'a Projection,
     sp: &'a SpikeList,
-    w: &'a [i32],
+    w: &'a [W],
+    shift: u32,
     nnz: &'a [u32],
     dm: &'a PopMap,
     shared: &'a [State],
     part: Part<'b>,
 }
 
-impl pulp::WithSimd for Accumulate<'_, '_> {
+impl<W: Row> super::simd::Kernel for Accumulate<'_, '_, W> {
     type Output = Vec<u64>;
 
     #[inline(always)]
-    fn with_simd<S: pulp::Simd>(self, _simd: S) -> Vec<u64> {
+    fn run(self) -> Vec<u64> {
         accumulate_part(self)
     }
 }
 
 #[inline(always)]
-fn accumulate_part(x: Accumulate<'_, '_>) -> Vec<u64> {
-    let Accumulate {
-        pr,
-        sp,
-        w,
-        nnz,
-        dm,
-        shared,
-        part,
-    } = x;
+fn accumulate_part<W: Row>(x: Accumulate<'_, '_, W>) -> Vec<u64> {
+    let (pr, sp, w, nnz, dm) = (x.pr, x.sp, x.w, x.nnz, x.dm);
+    let part = x.part;
     let c = pr.c_out;
     let block = pr.c_in * c;
     let groups = dm.channel_groups;
@@ -145,14 +183,14 @@ fn accumulate_part(x: Accumulate<'_, '_>) -> Vec<u64> {
                             if !part.tracked[l] {
                                 // Until now it followed the shared trajectories.
                                 part.tracked[l] = true;
-                                for (ch, s) in shared.iter().enumerate() {
+                                for (ch, s) in x.shared.iter().enumerate() {
                                     part.u[l * c + ch] = s.u;
                                     part.v[l * c + ch] = s.v;
                                 }
                             }
                             part.touched[l] = true;
                             let chans = &sp.chans[sp.ptr[t] as usize..sp.ptr[t + 1] as usize];
-                            add_rows(&mut part.a[l * c..(l + 1) * c], wk, chans);
+                            add_rows(&mut part.a[l * c..(l + 1) * c], wk, x.shift, chans);
                             let ob = &mut ops[(o / dm.sites_per_block) * groups..][..groups];
                             for &ci in chans {
                                 let ci = ci as usize;
@@ -176,33 +214,33 @@ fn accumulate_part(x: Accumulate<'_, '_>) -> Vec<u64> {
 /// currents `acc`, lane block by lane block so that a block's currents stay
 /// in registers over all rows.
 #[inline(always)]
-fn add_rows(acc: &mut [i32], w: &[i32], chans: &[u32]) {
+fn add_rows<W: Row>(acc: &mut [i32], w: &[W], shift: u32, chans: &[u32]) {
     let c = acc.len();
     let mut lo = 0;
     while lo + 64 <= c {
-        lanes::<64>(acc, w, chans, lo);
+        lanes::<64, W>(acc, w, shift, chans, lo);
         lo += 64;
     }
     while lo + 8 <= c {
-        lanes::<8>(acc, w, chans, lo);
+        lanes::<8, W>(acc, w, shift, chans, lo);
         lo += 8;
     }
     while lo < c {
-        lanes::<1>(acc, w, chans, lo);
+        lanes::<1, W>(acc, w, shift, chans, lo);
         lo += 1;
     }
 }
 
 #[inline(always)]
-fn lanes<const B: usize>(acc: &mut [i32], w: &[i32], chans: &[u32], lo: usize) {
+fn lanes<const B: usize, W: Row>(acc: &mut [i32], w: &[W], shift: u32, chans: &[u32], lo: usize) {
     let c = acc.len();
     let mut r = [0i32; B];
     r.copy_from_slice(&acc[lo..lo + B]);
     for &ci in chans {
         let at = ci as usize * c + lo;
-        let row: &[i32; B] = w[at..at + B].try_into().expect("B lanes");
+        let row: &[W; B] = w[at..at + B].try_into().expect("B lanes");
         for l in 0..B {
-            r[l] = r[l].wrapping_add(row[l]);
+            r[l] = r[l].wrapping_add(row[l].current(shift));
         }
     }
     acc[lo..lo + B].copy_from_slice(&r);
@@ -210,11 +248,13 @@ fn lanes<const B: usize>(acc: &mut [i32], w: &[i32], chans: &[u32], lo: usize) {
 
 /// Adds every spike's weight rows to its targets' currents; returns the
 /// synaptic ops per block of the destination.
-fn accumulate(
+#[allow(clippy::too_many_arguments)]
+fn accumulate<W: Row>(
     ctx: &Ctx<'_>,
     pr: &Projection,
     sp: &SpikeList,
-    w: &[i32],
+    w: &[W],
+    shift: u32,
     nnz: &[u32],
     dm: &PopMap,
     dst: &mut PopState,
@@ -222,10 +262,11 @@ fn accumulate(
     let bounds = aligned_bounds(pr.dst_grid.sites(), pr.dst_grid.x, ctx.threads);
     let (shared, parts) = dst.parts(&bounds);
     let per_part = par_map(parts, |part| {
-        pulp::Arch::new().dispatch(Accumulate {
+        super::simd::dispatch(Accumulate {
             pr,
             sp,
             w,
+            shift,
             nnz,
             dm,
             shared,
@@ -298,53 +339,91 @@ fn messages(
     let ncores = map.cores.len();
     let runs = x_runs(pr);
     let (spb, groups) = (dm.sites_per_block, dm.channel_groups);
-    let n = sp.packed.len();
+    let src = ctx.map.pops[pr.src.index()].as_ref().expect("mapped");
+    // Detailed timing keeps each spike's messages: split by spikes; else by spiking sites.
+    let n = if ctx.keep_messages {
+        sp.packed.len()
+    } else {
+        sp.sites.len()
+    };
     let bounds = aligned_bounds(n, 1, ctx.threads);
     let ranges: Vec<(usize, usize)> = bounds.windows(2).map(|b| (b[0], b[1])).collect();
     let work = |(lo, hi): (usize, usize)| -> (Vec<Counts>, Vec<Message>) {
         let mut cc = vec![Counts::default(); ncores];
         let mut msgs = Vec::new();
-        let mut sbs: Vec<usize> = Vec::new();
+        if !ctx.keep_messages {
+            // Every spike of a site reaches the same site blocks, and every
+            // spike of one of its channel groups leaves from the same core.
+            let mut sbs: Vec<usize> = Vec::new();
+            for i in lo..hi {
+                let site = sp.sites[i] as usize;
+                target_site_blocks(pr, &runs, site, spb, &mut sbs);
+                let chans = &sp.chans[sp.ptr[i] as usize..sp.ptr[i + 1] as usize];
+                for run in chans.chunk_by(|a, b| {
+                    *a as usize / src.channels_per_block == *b as usize / src.channels_per_block
+                }) {
+                    let src_core = map.core_of(pr.src.index(), site, run[0] as usize);
+                    for &sb in &sbs {
+                        for grp in 0..groups {
+                            let core = map.block_core[dm.first_block + sb * groups + grp];
+                            ctx.count_messages(&mut cc, src_core, core, run.len() as u64);
+                        }
+                    }
+                }
+            }
+            return (cc, msgs);
+        }
         let mut per_block: Vec<(usize, u32)> = Vec::new();
         for (n, &k) in sp.packed.iter().enumerate().take(hi).skip(lo) {
             let (site, ci) = unpack(k);
             let [z, y, x] = pr.src_grid.coords(site);
             let src_core = map.core_of(pr.src.index(), site, ci);
-            if ctx.keep_messages {
-                // Target by target, with each core's synaptic ops.
-                per_block.clear();
-                for &(oz, kz) in pr.fwd[0].of(z) {
-                    for &(oy, ky) in pr.fwd[1].of(y) {
-                        for &(ox, kx) in pr.fwd[2].of(x) {
-                            let o = pr.dst_grid.site(oz as usize, oy as usize, ox as usize);
-                            let r = pr.k_index(kz, ky, kx) * pr.c_in + ci;
-                            for grp in 0..groups {
-                                let b = (o / spb) * groups + grp;
-                                let ops = nnz[r * groups + grp];
-                                match per_block.iter_mut().find(|e| e.0 == b) {
-                                    Some(e) => e.1 += ops,
-                                    None => per_block.push((b, ops)),
-                                }
+            // Target by target, with each core's synaptic ops.
+            per_block.clear();
+            for &(oz, kz) in pr.fwd[0].of(z) {
+                for &(oy, ky) in pr.fwd[1].of(y) {
+                    for &(ox, kx) in pr.fwd[2].of(x) {
+                        let o = pr.dst_grid.site(oz as usize, oy as usize, ox as usize);
+                        let r = pr.k_index(kz, ky, kx) * pr.c_in + ci;
+                        for grp in 0..groups {
+                            let b = (o / spb) * groups + grp;
+                            let ops = nnz[r * groups + grp];
+                            match per_block.iter_mut().find(|e| e.0 == b) {
+                                Some(e) => e.1 += ops,
+                                None => per_block.push((b, ops)),
                             }
                         }
                     }
                 }
-                for &(b, ops) in &per_block {
-                    let core = map.block_core[dm.first_block + b];
-                    ctx.count_message(&mut cc, src_core, core);
-                    msgs.push(Message::new(src_core, core, ops, emit[n], n));
-                }
-                continue;
             }
-            target_site_blocks(pr, &runs, site, spb, &mut sbs);
-            for &sb in &sbs {
-                for grp in 0..groups {
-                    let core = map.block_core[dm.first_block + sb * groups + grp];
-                    ctx.count_message(&mut cc, src_core, core);
-                }
+            for &(b, ops) in &per_block {
+                let core = map.block_core[dm.first_block + b];
+                ctx.count_messages(&mut cc, src_core, core, 1);
+                msgs.push(Message::new(src_core, core, ops, emit[n], n));
             }
         }
         (cc, msgs)
     };
     merge_cores(par_map(ranges, work), ncores)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Weights that are mantissas times one power of two narrow to i16
+    /// exactly; a weight that does not fit keeps the i32 path.
+    #[test]
+    fn narrow_weights_are_exact_or_refused() {
+        let w = [-256 << 9, 0, 255 << 9, 3 << 10, -1 << 9];
+        let (m, shift) = narrow(&w).expect("fits");
+        assert_eq!(shift, 9);
+        assert_eq!(m, vec![-256, 0, 255, 6, -1]);
+        for (&x, &y) in w.iter().zip(&m) {
+            assert_eq!(y.current(shift), x);
+        }
+        assert_eq!(narrow(&[0, 0]), Some((vec![0, 0], 0)));
+        assert_eq!(narrow(&[1 << 20, 1]), None);
+        assert_eq!(narrow(&[i32::MIN]), Some((vec![-1], 31)));
+    }
 }
