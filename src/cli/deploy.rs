@@ -150,10 +150,7 @@ pub struct Args {
 }
 
 pub fn run(a: Args) -> anyhow::Result<()> {
-    let threads = a
-        .threads
-        .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
-        .max(1);
+    let threads = super::validate::threads("--threads", a.threads)?;
     let plan = Plan::load(&a.files.model, &a.files.weights, false)?;
     let cfg = a.deploy.config(&a.hw, a.timing.into(), threads)?;
     let t0 = Instant::now();

@@ -138,6 +138,9 @@ fn load_average() -> Option<String> {
 
 pub fn run(args: Args) -> anyhow::Result<()> {
     let start = Instant::now();
+    // Checked first, as every command checks its thread count: a bad value
+    // fails before any input is read.
+    let jobs = super::validate::threads("--jobs", args.jobs)?;
     if !args.merge.is_empty() {
         let n = spikingrtnh::study::merge::merge(&args.merge, &args.out)
             .with_context(|| format!("merging into {}", args.out.display()))?;
@@ -194,10 +197,6 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         None => Shard::ALL,
     };
     let inputs = StudyInputs::load(&spec).context("loading the study's inputs")?;
-    let jobs = args
-        .jobs
-        .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
-        .max(1);
     let bars = Bars {
         multi: MultiProgress::new(),
         bars: std::sync::Mutex::new(Vec::new()),

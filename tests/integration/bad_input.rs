@@ -594,6 +594,50 @@ fn cli_rejects_bad_points_steps_and_ratio_without_panicking() {
     assert!(!err.contains("panicked"), "no panic: {err}");
 }
 
+/// `deploy --threads 0` and `study --jobs 0` became one thread silently,
+/// and neither capped the count, where every other command refuses both.
+#[test]
+fn zero_threads_is_refused_by_deploy_and_study() {
+    let f = cli_files();
+    let model = f.model.to_str().unwrap();
+    let weights = f.weights.to_str().unwrap();
+    let points = f.good_points.to_str().unwrap();
+    let deploy = [
+        "deploy",
+        "--model",
+        model,
+        "--weights",
+        weights,
+        "--points",
+        points,
+        "--hw",
+        "loihi1.toml",
+        "--threads",
+    ];
+    let study = [
+        "study",
+        "--model",
+        model,
+        "--weights",
+        weights,
+        "--data",
+        "data",
+        "--out",
+        "out",
+        "--jobs",
+    ];
+    for (args, flag) in [(&deploy[..], "--threads"), (&study[..], "--jobs")] {
+        for n in ["0", "100000"] {
+            let mut v: Vec<OsString> = args.iter().map(OsString::from).collect();
+            v.push(n.into());
+            let (ok, err) = cli(&v);
+            assert!(!ok, "{} {flag} {n} must fail", args[0]);
+            assert_mentions(&err, &[flag]);
+            assert!(!err.contains("panicked"), "no panic: {err}");
+        }
+    }
+}
+
 // ---- issue 13: range checks, bounded reads, safe outputs, content-keyed reuse ----
 
 mod issue13 {
