@@ -1,39 +1,70 @@
-//! A deterministic parallel map: item `i` is computed by some worker, but
-//! the results come back in item order, so whatever the thread count the
-//! caller reduces them in the same order.
+//! A deterministic parallel map on a persistent pool: item `i` is computed
+//! by some worker, but the results come back in item order, so whatever the
+//! thread count the caller reduces them in the same order.
+//!
+//! A training step runs a few hundred short parallel phases (every layer's
+//! conv, BatchNorm sums and element-wise passes, forward and backward), so
+//! the workers are spawned once per thread count and kept (a rayon pool)
+//! rather than spawned per phase: spawning two threads per phase cost about
+//! 6 % of the CPU time of a 2-thread run in system time alone (thread
+//! stacks mapped and faulted in afresh).
 
-use std::sync::atomic::{AtomicUsize, Ordering};
-use std::sync::Mutex;
+use std::collections::HashMap;
+use std::sync::{Arc, Mutex, OnceLock, PoisonError};
 
-/// `(0..n).map(f)` on up to `threads` scoped workers.
-pub fn par_map<R: Send>(threads: usize, n: usize, f: impl Fn(usize) -> R + Sync) -> Vec<R> {
-    let threads = threads.max(1).min(n.max(1));
-    if threads == 1 {
+use rayon::prelude::*;
+
+/// The pool of `threads` workers, built on first use and kept for the
+/// process (`None` if it could not be built: then the map runs inline).
+fn pool(threads: usize) -> Option<Arc<rayon::ThreadPool>> {
+    static POOLS: OnceLock<Mutex<HashMap<usize, Arc<rayon::ThreadPool>>>> = OnceLock::new();
+    let mut pools = POOLS
+        .get_or_init(Default::default)
+        .lock()
+        .unwrap_or_else(PoisonError::into_inner);
+    if let Some(p) = pools.get(&threads) {
+        return Some(Arc::clone(p));
+    }
+    let p = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .thread_name(|i| format!("train-{i}"))
+        .build()
+        .ok()
+        .map(Arc::new)?;
+    pools.insert(threads, Arc::clone(&p));
+    Some(p)
+}
+
+/// `(0..n).map(f)` on up to `threads` workers, results in item order.
+pub fn par_map<R: Send>(threads: usize, n: usize, f: impl Fn(usize) -> R + Sync + Send) -> Vec<R> {
+    let threads = threads.max(1);
+    if threads == 1 || n <= 1 {
         return (0..n).map(f).collect();
     }
-    let next = AtomicUsize::new(0);
-    let slots: Vec<Mutex<Option<R>>> = (0..n).map(|_| Mutex::new(None)).collect();
-    std::thread::scope(|s| {
-        for _ in 0..threads {
-            s.spawn(|| loop {
-                let i = next.fetch_add(1, Ordering::Relaxed);
-                if i >= n {
-                    break;
-                }
-                let r = f(i);
-                if let Ok(mut slot) = slots[i].lock() {
-                    *slot = Some(r);
-                }
-            });
+    match pool(threads) {
+        // One item per task, so a slow sample does not hold up the others.
+        Some(p) => p.install(|| (0..n).into_par_iter().with_max_len(1).map(f).collect()),
+        None => (0..n).map(f).collect(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn results_come_in_item_order_on_any_thread_count() {
+        for threads in [1, 2, 3, 8] {
+            let v = par_map(threads, 37, |i| i * i);
+            assert_eq!(v, (0..37).map(|i| i * i).collect::<Vec<_>>());
         }
-    });
-    slots
-        .into_iter()
-        .map(|m| {
-            m.into_inner()
-                .ok()
-                .flatten()
-                .expect("every item is computed once (a worker panicked otherwise)")
-        })
-        .collect()
+        assert!(par_map(2, 0, |i| i).is_empty());
+    }
+
+    #[test]
+    fn the_pool_is_kept_between_calls() {
+        let a = pool(2).expect("a pool of two threads");
+        let b = pool(2).expect("a pool of two threads");
+        assert!(Arc::ptr_eq(&a, &b));
+    }
 }
