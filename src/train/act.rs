@@ -125,25 +125,59 @@ fn exp(x: f32) -> f32 {
     p * f32::from_bits(biased << 23)
 }
 
-/// `out[i] = f(xs[i])`, compiled for AVX2 + FMA when the CPU has them so
-/// that an inlined, branch-free `f` vectorises 8 wide.
-pub fn map_into(xs: &[f32], out: &mut [f32], f: &impl Fn(f32) -> f32) {
+/// `f(xs[i])` for every value, compiled for AVX2 + FMA when the CPU has
+/// them so that an inlined, branch-free `f` vectorises 8 wide.
+pub fn map(xs: &[f32], f: &impl Fn(f32) -> f32) -> Vec<f32> {
     #[cfg(target_arch = "x86_64")]
     if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
         // SAFETY: the CPU supports the enabled features.
-        return unsafe { map_avx2(xs, out, f) };
+        return unsafe { map_avx2(xs, f) };
     }
-    for (o, &x) in out.iter_mut().zip(xs) {
-        *o = f(x);
-    }
+    xs.iter().map(|&x| f(x)).collect()
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-unsafe fn map_avx2(xs: &[f32], out: &mut [f32], f: &impl Fn(f32) -> f32) {
-    for (o, &x) in out.iter_mut().zip(xs) {
-        *o = f(x);
+unsafe fn map_avx2(xs: &[f32], f: &impl Fn(f32) -> f32) -> Vec<f32> {
+    xs.iter().map(|&x| f(x)).collect()
+}
+
+/// `f(gamma[ch] * xhat + beta[ch])` for every value of a channels-last map
+/// of `gamma.len()` channels: the activation of a BatchNorm output
+/// recomputed from its normalised input (the same expression, so the same
+/// value as the forward pass's), as `map` compiled for AVX2 + FMA.
+pub fn map_affine(xhat: &[f32], gamma: &[f32], beta: &[f32], f: &impl Fn(f32) -> f32) -> Vec<f32> {
+    #[cfg(target_arch = "x86_64")]
+    if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+        // SAFETY: the CPU supports the enabled features.
+        return unsafe { map_affine_avx2(xhat, gamma, beta, f) };
     }
+    map_affine_body(xhat, gamma, beta, f)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn map_affine_avx2(
+    xhat: &[f32],
+    gamma: &[f32],
+    beta: &[f32],
+    f: &impl Fn(f32) -> f32,
+) -> Vec<f32> {
+    map_affine_body(xhat, gamma, beta, f)
+}
+
+#[inline(always)]
+fn map_affine_body(xhat: &[f32], gamma: &[f32], beta: &[f32], f: &impl Fn(f32) -> f32) -> Vec<f32> {
+    let mut out = Vec::with_capacity(xhat.len());
+    for row in xhat.chunks_exact(gamma.len()) {
+        out.extend(
+            row.iter()
+                .zip(gamma)
+                .zip(beta)
+                .map(|((&v, &g), &b)| f(g * v + b)),
+        );
+    }
+    out
 }
 
 /// One element's forward value: for LIF, the simulator's rule

@@ -10,7 +10,7 @@
 //! `threads` workers) and the per-sample sums added in batch order, so
 //! results do not depend on the thread count.
 
-use super::par::par_map;
+use super::par::{par_map, par_map_mut};
 use crate::model::network::fold_bn;
 
 /// Learnable parameters and running statistics of one BatchNorm.
@@ -86,6 +86,27 @@ pub fn forward_train(
     state: &mut BnState,
     threads: usize,
 ) -> (Vec<Vec<f32>>, BnCache) {
+    let (ys, _, cache) =
+        forward_train_map(xs, c, gamma, beta, eps, momentum, state, threads, &|y| y);
+    (ys, cache)
+}
+
+/// `forward_train` followed by the activation `f`, in one pass over each
+/// sample: returns `f(y)` per sample, which of its rows hold a non-zero
+/// value, and the cache. The BatchNorm output `y` itself is not kept; the
+/// backward pass recomputes it from the cache (`act::map_affine`).
+#[allow(clippy::too_many_arguments)]
+pub fn forward_train_map(
+    xs: &[&[f32]],
+    c: usize,
+    gamma: &[f32],
+    beta: &[f32],
+    eps: f64,
+    momentum: f64,
+    state: &mut BnState,
+    threads: usize,
+    f: &(impl Fn(f32) -> f32 + Sync),
+) -> (Vec<Vec<f32>>, Vec<Vec<bool>>, BnCache) {
     let (mean, var, n) = batch_stats(xs, c, threads);
     let inv_std: Vec<f32> = var
         .iter()
@@ -103,29 +124,42 @@ pub fn forward_train(
         state.running_var[ch] = ((1.0 - momentum) * rv + momentum * var[ch] * unbias) as f32;
     }
     let meanf: Vec<f32> = mean.iter().map(|&m| m as f32).collect();
-    let (mut ys, mut xhats) = (Vec::with_capacity(xs.len()), Vec::with_capacity(xs.len()));
-    for (y, xh) in par_map(threads, xs.len(), |b| {
+    let (mut ys, mut active, mut xhats) = (
+        Vec::with_capacity(xs.len()),
+        Vec::with_capacity(xs.len()),
+        Vec::with_capacity(xs.len()),
+    );
+    for (y, a, xh) in par_map(threads, xs.len(), |b| {
         let x = xs[b];
-        let mut xh = vec![0.0f32; x.len()];
-        let mut y = vec![0.0f32; x.len()];
-        for ((r, h), o) in x
-            .chunks_exact(c)
-            .zip(xh.chunks_exact_mut(c))
-            .zip(y.chunks_exact_mut(c))
-        {
-            for ch in 0..c {
-                let v = (r[ch] - meanf[ch]) * inv_std[ch];
-                h[ch] = v;
-                o[ch] = gamma[ch] * v + beta[ch];
-            }
+        let mut xh = Vec::with_capacity(x.len());
+        let mut y = Vec::with_capacity(x.len());
+        let mut active = Vec::with_capacity(x.len() / c.max(1));
+        for r in x.chunks_exact(c) {
+            let at = xh.len();
+            xh.extend(
+                r.iter()
+                    .zip(&meanf)
+                    .zip(&inv_std)
+                    .map(|((&v, &m), &s)| (v - m) * s),
+            );
+            let h = &xh[at..];
+            y.extend(
+                h.iter()
+                    .zip(gamma)
+                    .zip(beta)
+                    .map(|((&v, &g), &b)| f(g * v + b)),
+            );
+            active.push(y[at..].iter().any(|&v| v != 0.0));
         }
-        (y, xh)
+        (y, active, xh)
     }) {
         ys.push(y);
+        active.push(a);
         xhats.push(xh);
     }
     (
         ys,
+        active,
         BnCache {
             xhat: xhats,
             inv_std,
@@ -169,10 +203,35 @@ pub fn backward_train(
     dbeta: &mut [f32],
     threads: usize,
 ) -> Vec<Vec<f32>> {
+    let mut dx: Vec<Vec<f32>> = gs.iter().map(|g| g.to_vec()).collect();
+    backward_train_in_place(&mut dx, None, cache, c, gamma, dgamma, dbeta, threads);
+    dx
+}
+
+/// `backward_train` with `dL/dy` given as `gs[b]` times `scale[b]` (the
+/// activation's derivative, when given), overwritten by `dL/dx`: the
+/// product, the sums and the result take two passes over each sample and
+/// no new map.
+#[allow(clippy::too_many_arguments)]
+pub fn backward_train_in_place(
+    gs: &mut [Vec<f32>],
+    scale: Option<&[Vec<f32>]>,
+    cache: &BnCache,
+    c: usize,
+    gamma: &[f32],
+    dgamma: &mut [f32],
+    dbeta: &mut [f32],
+    threads: usize,
+) {
     let n: usize = gs.iter().map(|g| g.len() / c).sum();
-    let parts = par_map(threads, gs.len(), |b| {
+    let parts = par_map_mut(threads, gs, |b, g| {
+        if let Some(s) = scale {
+            for (v, d) in g.iter_mut().zip(&s[b]) {
+                *v *= d;
+            }
+        }
         let (mut sg, mut sgx) = (vec![0.0f64; c], vec![0.0f64; c]);
-        for (gr, hr) in gs[b].chunks_exact(c).zip(cache.xhat[b].chunks_exact(c)) {
+        for (gr, hr) in g.chunks_exact(c).zip(cache.xhat[b].chunks_exact(c)) {
             for ch in 0..c {
                 sg[ch] += gr[ch] as f64;
                 sgx[ch] += gr[ch] as f64 * hr[ch] as f64;
@@ -195,18 +254,11 @@ pub fn backward_train(
     let mg: Vec<f32> = sg.iter().map(|s| (s / nf) as f32).collect();
     let mgx: Vec<f32> = sgx.iter().map(|s| (s / nf) as f32).collect();
     let k: Vec<f32> = (0..c).map(|ch| gamma[ch] * cache.inv_std[ch]).collect();
-    par_map(threads, gs.len(), |b| {
-        let (g, xh) = (gs[b], &cache.xhat[b]);
-        let mut dx = vec![0.0f32; g.len()];
-        for ((d, gr), hr) in dx
-            .chunks_exact_mut(c)
-            .zip(g.chunks_exact(c))
-            .zip(xh.chunks_exact(c))
-        {
+    par_map_mut(threads, gs, |b, g| {
+        for (gr, hr) in g.chunks_exact_mut(c).zip(cache.xhat[b].chunks_exact(c)) {
             for ch in 0..c {
-                d[ch] = k[ch] * (gr[ch] - mg[ch] - hr[ch] * mgx[ch]);
+                gr[ch] = k[ch] * (gr[ch] - mg[ch] - hr[ch] * mgx[ch]);
             }
         }
-        dx
-    })
+    });
 }

@@ -22,7 +22,7 @@
 use super::act::{self, Surrogate};
 use super::bn::{self, BnCache, BnState};
 use super::conv::{active_rows, ConvPlan};
-use super::par::par_map;
+use super::par::{par_map, par_map_mut};
 use crate::error::{Error, InputProblem, Place, Result, TensorProblem};
 use crate::graph::{NodeId, PopId, SynapticGraph};
 use crate::input::VoxelFrame;
@@ -87,7 +87,9 @@ pub struct TrainNet {
 pub struct NodeCache {
     /// The node's output (activation, or readout value).
     pub out: Vec<Vec<f32>>,
-    /// Pre-activation values (BatchNorm output) of activation layers.
+    /// Pre-activation values of activation layers without a training-mode
+    /// BatchNorm (with one, they are `gamma * xhat + beta` of `bn`, not
+    /// kept).
     pub x: Vec<Vec<f32>>,
     /// Rows of `out` holding a non-zero value.
     pub active: Vec<Vec<bool>>,
@@ -437,20 +439,25 @@ impl TrainNet {
                 let state = self.bn_state[li].as_mut().expect("bn layer");
                 let refs: Vec<&[f32]> = per.iter().map(|(v, _)| v.as_slice()).collect();
                 let (gamma, beta) = (&self.params[gi], &self.params[bi]);
-                let (ys, bc) =
-                    bn::forward_train(&refs, c, gamma, beta, eps, BN_MOMENTUM, state, self.threads);
+                // The activation applied in the normalising pass; its
+                // input is recomputed from the cache when the backward pass
+                // needs it.
+                let a = l.activation;
+                let (outs, active, bc) = bn::forward_train_map(
+                    &refs,
+                    c,
+                    gamma,
+                    beta,
+                    eps,
+                    BN_MOMENTUM,
+                    state,
+                    self.threads,
+                    &|v| a.map_or(v, |a| act::forward(a, v, &lif)),
+                );
                 drop(per);
                 cache.bn = Some(bc);
-                match l.activation {
-                    Some(a) => {
-                        let outs: Vec<Vec<f32>> = par_map(self.threads, batch, |b| {
-                            ys[b].iter().map(|&v| act::forward(a, v, &lif)).collect()
-                        });
-                        cache.out = outs;
-                        cache.x = ys;
-                    }
-                    None => cache.out = ys,
-                }
+                cache.out = outs;
+                cache.active = active;
             } else {
                 for (o, x) in per {
                     cache.out.push(o);
@@ -458,8 +465,8 @@ impl TrainNet {
                         cache.x.push(x);
                     }
                 }
+                cache.active = par_map(self.threads, batch, |b| active_rows(&cache.out[b], c));
             }
-            cache.active = par_map(self.threads, batch, |b| active_rows(&cache.out[b], c));
             nodes.push(cache);
         }
         Ok(Forward { mode, batch, nodes })
@@ -508,25 +515,19 @@ impl TrainNet {
             let l = &self.topology.nodes[li];
             let cache = &fwd.nodes[li];
             let c = l.out_channels;
-            // Through the activation (surrogate for LIF).
-            let gx: Vec<Vec<f32>> = match l.activation {
-                Some(_) => {
-                    let dv = derivs[li]
-                        .take()
-                        .unwrap_or_else(|| self.derivative(fwd, li));
-                    par_map(self.threads, batch, |b| {
-                        g[b].iter().zip(&dv[b]).map(|(&d, &v)| d * v).collect()
-                    })
-                }
-                None => g,
-            };
-            // Through BatchNorm.
+            // Through the activation (surrogate for LIF) and BatchNorm.
+            let mut g = g;
+            let dv = l.activation.map(|_| {
+                derivs[li]
+                    .take()
+                    .unwrap_or_else(|| self.derivative(fwd, li))
+            });
             let gpre: Vec<Vec<f32>> = match (slot.bn, &cache.bn) {
                 (Some((gi, bi)), Some(bc)) => {
-                    let refs: Vec<&[f32]> = gx.iter().map(|v| v.as_slice()).collect();
                     let (mut dg, mut db) = (vec![0.0f32; c], vec![0.0f32; c]);
-                    let r = bn::backward_train(
-                        &refs,
+                    bn::backward_train_in_place(
+                        &mut g,
+                        dv.as_deref(),
                         bc,
                         c,
                         &self.params[gi],
@@ -536,10 +537,20 @@ impl TrainNet {
                     );
                     grads[gi] = dg;
                     grads[bi] = db;
-                    r
+                    g
                 }
-                _ => gx,
+                _ => {
+                    if let Some(dv) = &dv {
+                        par_map_mut(self.threads, &mut g, |b, gb| {
+                            for (v, d) in gb.iter_mut().zip(&dv[b]) {
+                                *v *= d;
+                            }
+                        });
+                    }
+                    g
+                }
             };
+            drop(dv);
             // Input-gradient masks of the sources: where a source's
             // activation derivative is zero its gradient reaches nothing.
             for link in &slot.links {
@@ -648,17 +659,31 @@ impl TrainNet {
             .activation
             .unwrap_or(Activation::Relu);
         let thr = self.topology.lif.threshold;
-        par_map(self.threads, fwd.batch, |b| {
-            let x = &fwd.nodes[j].x[b];
-            let mut out = vec![0.0f32; x.len()];
-            match a {
-                Activation::Lif => act::map_into(x, &mut out, &self.surrogate.grad_fn(thr)),
-                Activation::Relu => {
-                    act::map_into(x, &mut out, &act::grad_fn(a, thr, self.surrogate))
-                }
+        match a {
+            Activation::Lif => self.derivative_with(fwd, j, &self.surrogate.grad_fn(thr)),
+            Activation::Relu => self.derivative_with(fwd, j, &act::grad_fn(a, thr, self.surrogate)),
+        }
+    }
+
+    /// `f` of node `j`'s activation input, per sample.
+    fn derivative_with(
+        &self,
+        fwd: &Forward,
+        j: usize,
+        f: &(impl Fn(f32) -> f32 + Sync),
+    ) -> Vec<Vec<f32>> {
+        let node = &fwd.nodes[j];
+        match (&node.bn, self.slots[j].as_ref().and_then(|s| s.bn)) {
+            // A training-mode BatchNorm output, recomputed as the forward
+            // pass computed it.
+            (Some(bc), Some((gi, bi))) => {
+                let (gamma, beta) = (&self.params[gi], &self.params[bi]);
+                par_map(self.threads, fwd.batch, |b| {
+                    act::map_affine(&bc.xhat[b], gamma, beta, f)
+                })
             }
-            out
-        })
+            _ => par_map(self.threads, fwd.batch, |b| act::map(&node.x[b], f)),
+        }
     }
 }
 

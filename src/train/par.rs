@@ -48,6 +48,31 @@ pub fn par_map<R: Send>(threads: usize, n: usize, f: impl Fn(usize) -> R + Sync 
     }
 }
 
+/// `f(i, &mut items[i])` for every item on up to `threads` workers,
+/// results in item order (each item is touched by one worker only, so the
+/// outcome does not depend on the thread count).
+pub fn par_map_mut<T: Send, R: Send>(
+    threads: usize,
+    items: &mut [T],
+    f: impl Fn(usize, &mut T) -> R + Sync + Send,
+) -> Vec<R> {
+    let threads = threads.max(1);
+    if threads == 1 || items.len() <= 1 {
+        return items.iter_mut().enumerate().map(|(i, t)| f(i, t)).collect();
+    }
+    match pool(threads) {
+        Some(p) => p.install(|| {
+            items
+                .par_iter_mut()
+                .with_max_len(1)
+                .enumerate()
+                .map(|(i, t)| f(i, t))
+                .collect()
+        }),
+        None => items.iter_mut().enumerate().map(|(i, t)| f(i, t)).collect(),
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -59,6 +84,15 @@ mod tests {
             assert_eq!(v, (0..37).map(|i| i * i).collect::<Vec<_>>());
         }
         assert!(par_map(2, 0, |i| i).is_empty());
+    }
+
+    #[test]
+    fn each_item_is_updated_once() {
+        for threads in [1, 2, 5] {
+            let mut v: Vec<usize> = (0..23).collect();
+            par_map_mut(threads, &mut v, |i, x| *x += 10 * i);
+            assert_eq!(v, (0..23).map(|i| 11 * i).collect::<Vec<_>>());
+        }
     }
 
     #[test]
