@@ -133,13 +133,22 @@ pub fn map(xs: &[f32], f: &impl Fn(f32) -> f32) -> Vec<f32> {
         // SAFETY: the CPU supports the enabled features.
         return unsafe { map_avx2(xs, f) };
     }
-    xs.iter().map(|&x| f(x)).collect()
+    map_body(xs, f)
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn map_avx2(xs: &[f32], f: &impl Fn(f32) -> f32) -> Vec<f32> {
-    xs.iter().map(|&x| f(x)).collect()
+    map_body(xs, f)
+}
+
+#[inline(always)]
+fn map_body(xs: &[f32], f: &impl Fn(f32) -> f32) -> Vec<f32> {
+    let mut out = vec![0.0f32; xs.len()];
+    for (o, &x) in out.iter_mut().zip(xs) {
+        *o = f(x);
+    }
+    out
 }
 
 /// `f(gamma[ch] * xhat + beta[ch])` for every value of a channels-last map
@@ -168,14 +177,18 @@ unsafe fn map_affine_avx2(
 
 #[inline(always)]
 fn map_affine_body(xhat: &[f32], gamma: &[f32], beta: &[f32], f: &impl Fn(f32) -> f32) -> Vec<f32> {
-    let mut out = Vec::with_capacity(xhat.len());
-    for row in xhat.chunks_exact(gamma.len()) {
-        out.extend(
-            row.iter()
-                .zip(gamma)
-                .zip(beta)
-                .map(|((&v, &g), &b)| f(g * v + b)),
-        );
+    // Plain loops (not an iterator adaptor's `fold`, which is compiled as a
+    // function of its own, without the caller's vector extensions), and `f`
+    // over the flat map, so that it vectorises whatever the channel count.
+    let c = gamma.len();
+    let mut out = vec![0.0f32; xhat.len()];
+    for (o, h) in out.chunks_exact_mut(c).zip(xhat.chunks_exact(c)) {
+        for ch in 0..c {
+            o[ch] = gamma[ch] * h[ch] + beta[ch];
+        }
+    }
+    for o in out.iter_mut() {
+        *o = f(*o);
     }
     out
 }

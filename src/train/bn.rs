@@ -131,25 +131,23 @@ pub fn forward_train_map(
     );
     for (y, a, xh) in par_map(threads, xs.len(), |b| {
         let x = xs[b];
-        let mut xh = Vec::with_capacity(x.len());
-        let mut y = Vec::with_capacity(x.len());
-        let mut active = Vec::with_capacity(x.len() / c.max(1));
-        for r in x.chunks_exact(c) {
-            let at = xh.len();
-            xh.extend(
-                r.iter()
-                    .zip(&meanf)
-                    .zip(&inv_std)
-                    .map(|((&v, &m), &s)| (v - m) * s),
-            );
-            let h = &xh[at..];
-            y.extend(
-                h.iter()
-                    .zip(gamma)
-                    .zip(beta)
-                    .map(|((&v, &g), &b)| f(g * v + b)),
-            );
-            active.push(y[at..].iter().any(|&v| v != 0.0));
+        let mut xh = vec![0.0f32; x.len()];
+        let mut y = vec![0.0f32; x.len()];
+        let mut active = vec![false; x.len() / c.max(1)];
+        for (((r, h), o), live) in x
+            .chunks_exact(c)
+            .zip(xh.chunks_exact_mut(c))
+            .zip(y.chunks_exact_mut(c))
+            .zip(active.iter_mut())
+        {
+            let mut any = false;
+            for ch in 0..c {
+                let v = (r[ch] - meanf[ch]) * inv_std[ch];
+                h[ch] = v;
+                o[ch] = f(gamma[ch] * v + beta[ch]);
+                any |= o[ch] != 0.0;
+            }
+            *live = any;
         }
         (y, active, xh)
     }) {

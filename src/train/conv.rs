@@ -652,7 +652,10 @@ fn reached(
 
 /// Rows of `x` (`c` channels) holding a non-zero value.
 pub fn active_rows(x: &[f32], c: usize) -> Vec<bool> {
-    x.chunks_exact(c)
-        .map(|r| r.iter().any(|&v| v != 0.0))
-        .collect()
+    // Without the early exit of `any`, so the row's test vectorises.
+    let mut out = vec![false; x.len() / c.max(1)];
+    for (o, r) in out.iter_mut().zip(x.chunks_exact(c)) {
+        *o = r.iter().fold(false, |a, &v| a | (v != 0.0));
+    }
+    out
 }
