@@ -28,7 +28,7 @@
 use faer::linalg::matmul::matmul;
 use faer::{Accum, MatMut, MatRef, Par};
 
-use super::direct;
+use super::{direct, shifted};
 use crate::graph::Projection;
 use crate::ops::AxisTable;
 
@@ -44,6 +44,9 @@ pub enum Method {
     Gemm,
     /// The register kernels of `train::direct` wherever one exists.
     Direct,
+    /// The shifted-view GEMMs of `train::shifted` wherever they apply
+    /// (stride-1 "same" convolutions), gather + GEMM elsewhere.
+    Shifted,
 }
 
 /// Target size of one gathered block, in f32 values (256 KiB: L2-resident).
@@ -268,6 +271,8 @@ pub struct ConvPlan {
     pub c_out: usize,
     pub method: Method,
     ksize: [usize; 3],
+    /// Whether `train::shifted` applies.
+    shifted: bool,
     /// Forward links per source site, averaged.
     fanout: f64,
     inv: GatherPlan,
@@ -304,7 +309,7 @@ fn gemm(
 /// (libm's `expf` in the surrogate, for one) pays a transition penalty,
 /// which was measured to make `expf` about 30x slower.
 #[inline]
-fn clear_upper_state() {
+pub(super) fn clear_upper_state() {
     #[cfg(target_arch = "x86_64")]
     if std::is_x86_feature_detected!("avx") {
         // SAFETY: the CPU supports AVX.
@@ -331,6 +336,7 @@ impl ConvPlan {
             c_out: p.c_out,
             method: Method::Auto,
             ksize: p.kernel.size,
+            shifted: shifted::applies(p),
             fanout: per(&p.fwd),
             inv: GatherPlan::new(&p.inv, p.kernel.size, k),
             fwd: GatherPlan::new(&p.fwd, p.kernel.size, k),
@@ -353,7 +359,7 @@ impl ConvPlan {
     /// which was measured to pay off on the wide model.
     fn scatter_wins(&self, active: &[bool]) -> bool {
         match self.method {
-            Method::Gemm => false,
+            Method::Gemm | Method::Shifted => false,
             Method::Direct => true,
             Method::Auto => {
                 if self.fanout < 8.0 || self.c_out > 32 {
@@ -361,6 +367,23 @@ impl ConvPlan {
                 }
                 let live = active.iter().filter(|&&a| a).count();
                 100 * live <= 35 * active.len()
+            }
+        }
+    }
+
+    /// Whether the shifted-view GEMMs (`train::shifted`) run for maps whose
+    /// live rows are `lives`: in `Auto` where they apply and every map has
+    /// at least half its rows live (they compute every row; the gathering
+    /// path skips the dead ones).
+    fn shifted_wins(&self, lives: &[&[bool]]) -> bool {
+        match self.method {
+            Method::Gemm | Method::Direct => false,
+            Method::Shifted => self.shifted,
+            Method::Auto => {
+                self.shifted
+                    && lives
+                        .iter()
+                        .all(|l| 2 * l.iter().filter(|&&a| a).count() >= l.len())
             }
         }
     }
@@ -396,6 +419,9 @@ impl ConvPlan {
         w: &[f32],
         acc: &mut [f32],
     ) {
+        if self.shifted_wins(&[active]) {
+            return shifted::forward_add(p, x, w, acc);
+        }
         if self.scatter_wins(active) {
             return direct::scatter_forward(p, x, active, w, acc);
         }
@@ -436,6 +462,9 @@ impl ConvPlan {
         g_live: &[bool],
         dw: &mut [f32],
     ) {
+        if self.shifted_wins(&[active, g_live]) {
+            return shifted::weight_grad_add(p, x, g, dw);
+        }
         if self.scatter_wins(active) {
             return direct::scatter_weight_grad(p, x, active, g, g_live, dw);
         }
@@ -520,8 +549,14 @@ impl ConvPlan {
         need: &[bool],
         dx: &mut [f32],
     ) {
+        if self.method == Method::Shifted && self.shifted {
+            return shifted::input_grad_add(p, g, w, need, dx);
+        }
         if self.method != Method::Gemm && direct::gather_input_grad(p, g, g_live, w, need, dx) {
             return;
+        }
+        if self.shifted_wins(&[g_live, need]) {
+            return shifted::input_grad_add(p, g, w, need, dx);
         }
         let (ci, co) = (self.c_in, self.c_out);
         let sd = p.src_grid.dims();

@@ -13,7 +13,9 @@
 //! Files: `conv` (every weighted op over a `Projection`, forward and
 //! backward, as gather + faer GEMM, or through `direct`), `direct`
 //! (register kernels for small channel counts: pushes of the non-zero
-//! inputs, and the input gradient without a gathered matrix), `bn`, `act` (the simulator's LIF step,
+//! inputs, and the input gradient without a gathered matrix), `shifted`
+//! (stride-1 "same" convolutions of dense maps as GEMMs on shifted views of
+//! the padded input), `bn`, `act` (the simulator's LIF step,
 //! surrogates, ReLU), `net`, `assign`, `loss`, `optim`,
 //! `data` (samples and flip augmentation), `state` (optimiser sidecar),
 //! `par` (deterministic parallel map), `trainer`.
@@ -28,6 +30,7 @@ pub mod loss;
 pub mod net;
 pub mod optim;
 pub mod par;
+pub mod shifted;
 pub mod state;
 pub mod trainer;
 

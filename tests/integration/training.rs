@@ -400,14 +400,16 @@ fn register_kernels_equal_the_gemm_path() {
                 row.fill(0.0);
             }
             let a = passes(&plan.clone().with_method(Method::Gemm), &p, &x, &w, &rr);
-            let b = passes(&plan.clone().with_method(Method::Direct), &p, &x, &w, &rr);
-            for (name, (u, v)) in ["forward", "dw", "dx"].iter().zip(a.iter().zip(&b)) {
-                let scale = u.iter().fold(1.0f32, |m, x| m.max(x.abs()));
-                for (i, (p, q)) in u.iter().zip(v).enumerate() {
-                    assert!(
-                        (p - q).abs() <= 1e-5 * scale,
-                        "case {n} sparse {sparse} {name}[{i}]: gemm {p} vs direct {q}"
-                    );
+            for other in [Method::Direct, Method::Shifted] {
+                let b = passes(&plan.clone().with_method(other), &p, &x, &w, &rr);
+                for (name, (u, v)) in ["forward", "dw", "dx"].iter().zip(a.iter().zip(&b)) {
+                    let scale = u.iter().fold(1.0f32, |m, x| m.max(x.abs()));
+                    for (i, (p, q)) in u.iter().zip(v).enumerate() {
+                        assert!(
+                            (p - q).abs() <= 1e-5 * scale,
+                            "case {n} sparse {sparse} {name}[{i}]: gemm {p} vs {other:?} {q}"
+                        );
+                    }
                 }
             }
         }
