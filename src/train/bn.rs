@@ -73,30 +73,14 @@ pub fn batch_stats(xs: &[&[f32]], c: usize, threads: usize) -> (Vec<f64>, Vec<f6
     (mean, var, n)
 }
 
-/// Training-mode forward: returns the outputs and the cache, and updates
-/// `state`'s running statistics.
+/// Training-mode forward followed by the activation `f` (the identity for
+/// the BatchNorm output itself), in one pass over each sample: returns
+/// `f(y)` per sample, which of its rows hold a non-zero value, and the
+/// cache, and updates `state`'s running statistics. The BatchNorm output
+/// `y` is not kept; the backward pass recomputes it from the cache
+/// (`act::map_affine`).
 #[allow(clippy::too_many_arguments)]
 pub fn forward_train(
-    xs: &[&[f32]],
-    c: usize,
-    gamma: &[f32],
-    beta: &[f32],
-    eps: f64,
-    momentum: f64,
-    state: &mut BnState,
-    threads: usize,
-) -> (Vec<Vec<f32>>, BnCache) {
-    let (ys, _, cache) =
-        forward_train_map(xs, c, gamma, beta, eps, momentum, state, threads, &|y| y);
-    (ys, cache)
-}
-
-/// `forward_train` followed by the activation `f`, in one pass over each
-/// sample: returns `f(y)` per sample, which of its rows hold a non-zero
-/// value, and the cache. The BatchNorm output `y` itself is not kept; the
-/// backward pass recomputes it from the cache (`act::map_affine`).
-#[allow(clippy::too_many_arguments)]
-pub fn forward_train_map(
     xs: &[&[f32]],
     c: usize,
     gamma: &[f32],

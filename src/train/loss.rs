@@ -18,6 +18,7 @@
 //! by its weight (1, 2, 0.2 in the SpikingRTNH config); the loss is their sum.
 
 use super::assign::Targets;
+use super::par::par_map;
 use crate::detect::anchors::AnchorGrid;
 use crate::detect::coder::CODE_SIZE;
 use crate::detect::iou::limit_period;
@@ -115,72 +116,95 @@ pub fn dir_target(code6: f64, anchor_yaw: f64, offset: f64, bins: usize) -> usiz
     ((rot / (period / bins as f64)).floor().max(0.0) as usize).min(bins - 1)
 }
 
-/// Losses of a batch and the gradient of their sum for every sample.
+/// The losses of a batch and their gradients, samples on up to `threads`
+/// workers; the per-sample sums are added in sample order, so the result
+/// does not depend on the thread count.
 pub fn head_loss(
     maps: &[HeadMaps],
     targets: &[Targets],
     anchors: &AnchorGrid,
     cfg: &LossConfig,
+    threads: usize,
 ) -> (LossParts, Vec<HeadGrads>) {
-    let k = anchors.classes;
-    let bins = cfg.dir_bins;
     let bs = maps.len().max(1) as f64;
+    let per = par_map(threads, maps.len().min(targets.len()), |b| {
+        sample_loss(&maps[b], &targets[b], anchors, cfg, bs)
+    });
     let mut parts = LossParts::default();
-    let mut grads = Vec::with_capacity(maps.len());
-    for (m, t) in maps.iter().zip(targets) {
-        let na = t.labels.len();
-        let pos = t.positives();
-        parts.positives += pos;
-        let norm = pos.max(1) as f64;
-        let mut g = HeadGrads {
-            cls: vec![0.0; m.cls.len()],
-            box_: vec![0.0; m.box_.len()],
-            dir: vec![0.0; m.dir.len()],
-        };
-        let wc = cfg.cls_weight / (norm * bs);
-        let wl = cfg.loc_weight / (norm * bs);
-        let wd = cfg.dir_weight / (norm * bs);
-        for a in 0..na {
-            let lab = t.labels[a];
-            if lab < 0 {
-                continue;
-            }
-            for c in 0..k {
-                let tgt = if lab == c as i32 + 1 { 1.0 } else { 0.0 };
-                let (l, d) = focal(m.cls[a * k + c] as f64, tgt, cfg.alpha, cfg.gamma);
-                parts.cls += wc * l;
-                g.cls[a * k + c] = (wc * d) as f32;
-            }
-            if lab == 0 {
-                continue;
-            }
-            let tb = &t.boxes[a];
-            for j in 0..CODE_SIZE {
-                let p = m.box_[a * CODE_SIZE + j] as f64;
-                let (diff, dd) = if j == 6 {
-                    ((p - tb[6]).sin(), (p - tb[6]).cos())
-                } else {
-                    (p - tb[j], 1.0)
-                };
-                let (l, d) = smooth_l1(diff, cfg.beta);
-                parts.loc += wl * l;
-                g.box_[a * CODE_SIZE + j] = (wl * d * dd) as f32;
-            }
-            let bin = dir_target(tb[6], anchors.anchors[a].yaw, cfg.dir_offset, bins);
-            let logits = &m.dir[a * bins..(a + 1) * bins];
-            let mx = logits
-                .iter()
-                .fold(f64::NEG_INFINITY, |acc, &v| acc.max(v as f64));
-            let z: f64 = logits.iter().map(|&v| (v as f64 - mx).exp()).sum();
-            let lse = mx + z.ln();
-            parts.dir += wd * (lse - logits[bin] as f64);
-            for (b, &lg) in logits.iter().enumerate() {
-                let sm = (lg as f64 - lse).exp();
-                let tgt = if b == bin { 1.0 } else { 0.0 };
-                g.dir[a * bins + b] = (wd * (sm - tgt)) as f32;
-            }
-        }
+    let mut grads = Vec::with_capacity(per.len());
+    for (p, g) in per {
+        parts.cls += p.cls;
+        parts.loc += p.loc;
+        parts.dir += p.dir;
+        parts.positives += p.positives;
         grads.push(g);
     }
     (parts, grads)
+}
+
+/// One sample's share of the batch losses (divided by the batch size `bs`)
+/// and its gradients.
+fn sample_loss(
+    m: &HeadMaps,
+    t: &Targets,
+    anchors: &AnchorGrid,
+    cfg: &LossConfig,
+    bs: f64,
+) -> (LossParts, HeadGrads) {
+    let k = anchors.classes;
+    let bins = cfg.dir_bins;
+    let mut parts = LossParts::default();
+    let na = t.labels.len();
+    let pos = t.positives();
+    parts.positives = pos;
+    let norm = pos.max(1) as f64;
+    let mut g = HeadGrads {
+        cls: vec![0.0; m.cls.len()],
+        box_: vec![0.0; m.box_.len()],
+        dir: vec![0.0; m.dir.len()],
+    };
+    let wc = cfg.cls_weight / (norm * bs);
+    let wl = cfg.loc_weight / (norm * bs);
+    let wd = cfg.dir_weight / (norm * bs);
+    for a in 0..na {
+        let lab = t.labels[a];
+        if lab < 0 {
+            continue;
+        }
+        for c in 0..k {
+            let tgt = if lab == c as i32 + 1 { 1.0 } else { 0.0 };
+            let (l, d) = focal(m.cls[a * k + c] as f64, tgt, cfg.alpha, cfg.gamma);
+            parts.cls += wc * l;
+            g.cls[a * k + c] = (wc * d) as f32;
+        }
+        if lab == 0 {
+            continue;
+        }
+        let tb = &t.boxes[a];
+        for j in 0..CODE_SIZE {
+            let p = m.box_[a * CODE_SIZE + j] as f64;
+            let (diff, dd) = if j == 6 {
+                ((p - tb[6]).sin(), (p - tb[6]).cos())
+            } else {
+                (p - tb[j], 1.0)
+            };
+            let (l, d) = smooth_l1(diff, cfg.beta);
+            parts.loc += wl * l;
+            g.box_[a * CODE_SIZE + j] = (wl * d * dd) as f32;
+        }
+        let bin = dir_target(tb[6], anchors.anchors[a].yaw, cfg.dir_offset, bins);
+        let logits = &m.dir[a * bins..(a + 1) * bins];
+        let mx = logits
+            .iter()
+            .fold(f64::NEG_INFINITY, |acc, &v| acc.max(v as f64));
+        let z: f64 = logits.iter().map(|&v| (v as f64 - mx).exp()).sum();
+        let lse = mx + z.ln();
+        parts.dir += wd * (lse - logits[bin] as f64);
+        for (b, &lg) in logits.iter().enumerate() {
+            let sm = (lg as f64 - lse).exp();
+            let tgt = if b == bin { 1.0 } else { 0.0 };
+            g.dir[a * bins + b] = (wd * (sm - tgt)) as f32;
+        }
+    }
+    (parts, g)
 }

@@ -443,7 +443,7 @@ impl TrainNet {
                 // input is recomputed from the cache when the backward pass
                 // needs it.
                 let a = l.activation;
-                let (outs, active, bc) = bn::forward_train_map(
+                let (outs, active, bc) = bn::forward_train(
                     &refs,
                     c,
                     gamma,

@@ -202,7 +202,13 @@ impl Trainer {
                 dir: &fwd.nodes[d].out[b],
             })
             .collect();
-        let (parts, grads) = head_loss(&maps, &targets, &self.assigner.anchors, &self.cfg.loss);
+        let (parts, grads) = head_loss(
+            &maps,
+            &targets,
+            &self.assigner.anchors,
+            &self.cfg.loss,
+            self.cfg.threads,
+        );
         Ok((parts, grads, fwd, targets))
     }
 

@@ -102,33 +102,23 @@ fn conv_out(plan: &ConvPlan, p: &Projection, x: &[f32], w: &[f32], b: &[f32]) ->
     acc
 }
 
-/// A conv of `kernel` on `in_grid`, checked on L = sum(out * R), with the
-/// GEMM kernels and with the register kernels of `train::direct`.
-fn conv_gradcheck(
-    op: OpName,
-    kernel: Kernel,
-    ci: usize,
-    co: usize,
-    in_grid: Grid,
-    sparse: bool,
-    seed: u64,
-) {
-    for method in [Method::Gemm, Method::Direct] {
-        conv_gradcheck_with(op, kernel, ci, co, in_grid, sparse, seed, method);
+/// One finite-difference case: op, kernel, c_in, c_out, input grid,
+/// sparse (spike) input, seed.
+type GradCase = (OpName, Kernel, usize, usize, Grid, bool, u64);
+
+/// Each conv of `cases` checked on L = sum(out * R), with the GEMM kernels,
+/// the register kernels of `train::direct` and the shifted-view GEMMs of
+/// `train::shifted` (each where it applies; the GEMM path elsewhere).
+fn conv_gradchecks(cases: &[GradCase]) {
+    for &case in cases {
+        for method in [Method::Gemm, Method::Direct, Method::Shifted] {
+            conv_gradcheck_with(case, method);
+        }
     }
 }
 
-#[allow(clippy::too_many_arguments)]
-fn conv_gradcheck_with(
-    op: OpName,
-    kernel: Kernel,
-    ci: usize,
-    co: usize,
-    in_grid: Grid,
-    sparse: bool,
-    seed: u64,
-    method: Method,
-) {
+fn conv_gradcheck_with(case: GradCase, method: Method) {
+    let (op, kernel, ci, co, in_grid, sparse, seed) = case;
     let p = projection(op, kernel, ci, co, in_grid);
     let g = ConvPlan::new(&p).with_method(method);
     let out_grid = p.dst_grid;
@@ -196,126 +186,55 @@ fn conv_gradcheck_with(
 
 #[test]
 fn conv3d_backward_matches_finite_differences() {
-    conv_gradcheck(
-        OpName::Conv3d,
-        ops::conv3d::kernel(3, 1, 1),
-        3,
-        5,
-        Grid::new(3, 4, 5),
-        false,
-        1,
-    );
+    let k = ops::conv3d::kernel(3, 1, 1);
+    conv_gradchecks(&[(OpName::Conv3d, k, 3, 5, Grid::new(3, 4, 5), false, 1)]);
 }
 
 #[test]
 fn conv3d_stride2_backward_matches_finite_differences() {
-    conv_gradcheck(
-        OpName::Conv3d,
-        ops::conv3d::kernel(3, 2, 1),
-        4,
-        3,
-        Grid::new(4, 5, 6),
-        false,
-        2,
-    );
-    conv_gradcheck(
-        OpName::Conv3d,
-        ops::conv3d::kernel(3, 2, 1),
-        4,
-        3,
-        Grid::new(4, 5, 6),
-        true,
-        3,
-    );
+    let (k, grid) = (ops::conv3d::kernel(3, 2, 1), Grid::new(4, 5, 6));
+    conv_gradchecks(&[
+        (OpName::Conv3d, k, 4, 3, grid, false, 2),
+        (OpName::Conv3d, k, 4, 3, grid, true, 3),
+    ]);
 }
 
 #[test]
 fn to_bev_backward_matches_finite_differences() {
-    conv_gradcheck(
-        OpName::ToBev,
-        ops::to_bev::kernel(None, ops::Grid::new(4, 1, 1)).unwrap(),
-        3,
-        3,
-        Grid::new(4, 3, 5),
-        false,
-        4,
-    );
+    let k = ops::to_bev::kernel(None, ops::Grid::new(4, 1, 1)).unwrap();
+    conv_gradchecks(&[(OpName::ToBev, k, 3, 3, Grid::new(4, 3, 5), false, 4)]);
 }
 
 #[test]
 fn conv_transpose2d_backward_matches_finite_differences() {
-    conv_gradcheck(
-        OpName::ConvTranspose2d,
-        ops::conv_transpose2d::kernel(3, 1, 1),
-        3,
-        4,
-        Grid::new(1, 4, 5),
-        false,
-        5,
-    );
-    conv_gradcheck(
-        OpName::ConvTranspose2d,
-        ops::conv_transpose2d::kernel(6, 2, 2),
-        3,
-        4,
-        Grid::new(1, 3, 4),
-        false,
-        6,
-    );
-    conv_gradcheck(
-        OpName::ConvTranspose2d,
-        ops::conv_transpose2d::kernel(12, 4, 4),
-        2,
-        3,
-        Grid::new(1, 2, 3),
-        true,
-        7,
-    );
+    let (op, k) = (OpName::ConvTranspose2d, ops::conv_transpose2d::kernel);
+    conv_gradchecks(&[
+        (op, k(3, 1, 1), 3, 4, Grid::new(1, 4, 5), false, 5),
+        (op, k(6, 2, 2), 3, 4, Grid::new(1, 3, 4), false, 6),
+        (op, k(12, 4, 4), 2, 3, Grid::new(1, 2, 3), true, 7),
+    ]);
 }
 
 #[test]
 fn conv2d_1x1_backward_matches_finite_differences() {
-    conv_gradcheck(
-        OpName::Conv2d,
-        ops::conv2d::kernel(1, 1, 0),
-        6,
-        5,
-        Grid::new(1, 3, 4),
-        false,
-        8,
-    );
+    let k = ops::conv2d::kernel(1, 1, 0);
+    conv_gradchecks(&[(OpName::Conv2d, k, 6, 5, Grid::new(1, 3, 4), false, 8)]);
 }
 
 #[test]
 fn register_kernel_sizes_match_finite_differences() {
     // The channel counts with vector kernels (rows of 8, 16 and 32 lanes;
     // the input-gradient kernels 4x8, 8x8, 8x16 and 16x8).
-    let k3 = ops::conv3d::kernel(3, 1, 1);
-    let grid = Grid::new(3, 4, 5);
-    let cases = [
-        (OpName::Conv3d, k3, 4, 8, grid, true),
-        (OpName::Conv3d, k3, 8, 8, grid, true),
-        (OpName::Conv3d, k3, 16, 8, grid, false),
-        (
-            OpName::Conv3d,
-            ops::conv3d::kernel(3, 2, 1),
-            8,
-            16,
-            Grid::new(4, 5, 6),
-            true,
-        ),
-        (
-            OpName::ConvTranspose2d,
-            ops::conv_transpose2d::kernel(6, 2, 2),
-            8,
-            32,
-            Grid::new(1, 3, 4),
-            true,
-        ),
-    ];
-    for (n, (op, kernel, ci, co, grid, sparse)) in cases.into_iter().enumerate() {
-        conv_gradcheck(op, kernel, ci, co, grid, sparse, 11 + n as u64);
-    }
+    let (k3, k3s2) = (ops::conv3d::kernel(3, 1, 1), ops::conv3d::kernel(3, 2, 1));
+    let kt6 = ops::conv_transpose2d::kernel(6, 2, 2);
+    let (grid, conv3d, convt) = (Grid::new(3, 4, 5), OpName::Conv3d, OpName::ConvTranspose2d);
+    conv_gradchecks(&[
+        (conv3d, k3, 4, 8, grid, true, 11),
+        (conv3d, k3, 8, 8, grid, true, 12),
+        (conv3d, k3, 16, 8, grid, false, 13),
+        (conv3d, k3s2, 8, 16, Grid::new(4, 5, 6), true, 14),
+        (convt, kt6, 8, 32, Grid::new(1, 3, 4), true, 15),
+    ]);
 }
 
 /// Forward, weight gradient and input gradient of one plan on one input.
@@ -520,7 +439,7 @@ fn batchnorm_training_backward_matches_finite_differences() {
     let loss = |xs: &[Vec<f32>], gamma: &[f32], beta: &[f32]| -> f64 {
         let refs: Vec<&[f32]> = xs.iter().map(|v| v.as_slice()).collect();
         let mut st = fresh();
-        let (ys, _) = bn::forward_train(&refs, c, gamma, beta, 1e-5, 0.1, &mut st, 2);
+        let (ys, _, _) = bn::forward_train(&refs, c, gamma, beta, 1e-5, 0.1, &mut st, 2, &|y| y);
         ys.iter()
             .zip(&rr)
             .map(|(y, rr)| dot64(y, rr) + 0.5 * dot64(y, y))
@@ -528,7 +447,7 @@ fn batchnorm_training_backward_matches_finite_differences() {
     };
     let refs: Vec<&[f32]> = xs.iter().map(|v| v.as_slice()).collect();
     let mut st = fresh();
-    let (ys, cache) = bn::forward_train(&refs, c, &gamma, &beta, 1e-5, 0.1, &mut st, 2);
+    let (ys, _, cache) = bn::forward_train(&refs, c, &gamma, &beta, 1e-5, 0.1, &mut st, 2, &|y| y);
     let gs: Vec<Vec<f32>> = ys
         .iter()
         .zip(&rr)
@@ -652,14 +571,14 @@ fn head_losses_backward_match_finite_differences() {
     let cfg = LossConfig::default();
     let total = |cls: &[f32], bx: &[f32], dir: &[f32]| {
         let m = [HeadMaps { cls, box_: bx, dir }];
-        head_loss(&m, &targets, &anchors, &cfg).0.total()
+        head_loss(&m, &targets, &anchors, &cfg, 2).0.total()
     };
     let m = [HeadMaps {
         cls: &cls,
         box_: &bx,
         dir: &dir,
     }];
-    let (parts, grads) = head_loss(&m, &targets, &anchors, &cfg);
+    let (parts, grads) = head_loss(&m, &targets, &anchors, &cfg, 2);
     assert!(parts.cls > 0.0 && parts.loc > 0.0 && parts.dir > 0.0);
     let eps = 1e-3f32;
     macro_rules! fd {
@@ -704,7 +623,7 @@ fn head_losses_match_hand_values() {
         box_: &bx,
         dir: &dir,
     }];
-    let (p, _) = head_loss(&m, &t, &anchors, &LossConfig::default());
+    let (p, _) = head_loss(&m, &t, &anchors, &LossConfig::default(), 1);
     let ln2 = 2f64.ln();
     // Focal at logit 0: positive target 0.25 * 0.25 * ln2; each negative 0.75 * 0.25 * ln2.
     let cls_expect = 0.25 * 0.25 * ln2 + 3.0 * 0.75 * 0.25 * ln2;
@@ -963,7 +882,7 @@ fn whole_ann_backward_matches_finite_differences() {
             dir: &fwd.nodes[d].out[b],
         })
         .collect();
-    let (_, hg) = head_loss(&maps, &targets, &tr.assigner.anchors, &tr.cfg.loss);
+    let (_, hg) = head_loss(&maps, &targets, &tr.assigner.anchors, &tr.cfg.loss, 2);
     let rg = vec![
         (c, hg.iter().map(|g| g.cls.clone()).collect()),
         (bx, hg.iter().map(|g| g.box_.clone()).collect()),
