@@ -173,29 +173,14 @@ pub fn fold_eval(
     (w, b)
 }
 
-/// Training-mode backward. `gs[b]` is `dL/dy`; returns `dL/dx` per sample
-/// and adds `dL/dgamma`, `dL/dbeta` to `dgamma`, `dbeta`:
-/// `dx = gamma * inv_std * (g - mean(g) - xhat * mean(g * xhat))`.
-pub fn backward_train(
-    gs: &[&[f32]],
-    cache: &BnCache,
-    c: usize,
-    gamma: &[f32],
-    dgamma: &mut [f32],
-    dbeta: &mut [f32],
-    threads: usize,
-) -> Vec<Vec<f32>> {
-    let mut dx: Vec<Vec<f32>> = gs.iter().map(|g| g.to_vec()).collect();
-    backward_train_in_place(&mut dx, None, cache, c, gamma, dgamma, dbeta, threads);
-    dx
-}
-
-/// `backward_train` with `dL/dy` given as `gs[b]` times `scale[b]` (the
-/// activation's derivative, when given), overwritten by `dL/dx`: the
+/// Training-mode backward, in place: `gs[b]` times `scale[b]` (the
+/// activation's derivative, when given) is `dL/dy`, and is overwritten by
+/// `dL/dx`; `dL/dgamma`, `dL/dbeta` are added to `dgamma`, `dbeta`:
+/// `dx = gamma * inv_std * (g - mean(g) - xhat * mean(g * xhat))`. The
 /// product, the sums and the result take two passes over each sample and
 /// no new map.
 #[allow(clippy::too_many_arguments)]
-pub fn backward_train_in_place(
+pub fn backward_train(
     gs: &mut [Vec<f32>],
     scale: Option<&[Vec<f32>]>,
     cache: &BnCache,

@@ -525,7 +525,7 @@ impl TrainNet {
             let gpre: Vec<Vec<f32>> = match (slot.bn, &cache.bn) {
                 (Some((gi, bi)), Some(bc)) => {
                     let (mut dg, mut db) = (vec![0.0f32; c], vec![0.0f32; c]);
-                    bn::backward_train_in_place(
+                    bn::backward_train(
                         &mut g,
                         dv.as_deref(),
                         bc,

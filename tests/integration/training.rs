@@ -453,9 +453,9 @@ fn batchnorm_training_backward_matches_finite_differences() {
         .zip(&rr)
         .map(|(y, rr)| y.iter().zip(rr).map(|(a, b)| a + b).collect())
         .collect();
-    let grefs: Vec<&[f32]> = gs.iter().map(|v| v.as_slice()).collect();
     let (mut dg, mut db) = (vec![0.0f32; c], vec![0.0f32; c]);
-    let dx = bn::backward_train(&grefs, &cache, c, &gamma, &mut dg, &mut db, 2);
+    let mut dx = gs.clone();
+    bn::backward_train(&mut dx, None, &cache, c, &gamma, &mut dg, &mut db, 2);
     let eps = 1e-3f32;
     for b in 0..2 {
         for i in 0..7 * c {
