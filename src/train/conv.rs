@@ -23,7 +23,9 @@
 //! strided convolution's input gradient), so no column is spent on taps a
 //! site can never use. A site whose gathered row is all zero is skipped.
 //! The blocking depends only on the data, never on the thread count, so
-//! results are identical on every run.
+//! results are identical on every run. `Method` picks, per call, this path,
+//! the register kernels of `train::direct` or the shifted-view GEMMs of
+//! `train::shifted`.
 
 use faer::linalg::matmul::matmul;
 use faer::{Accum, MatMut, MatRef, Par};
