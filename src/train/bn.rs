@@ -10,7 +10,7 @@
 //! `threads` workers) and the per-sample sums added in batch order, so
 //! results do not depend on the thread count.
 
-use super::par::par_map;
+use super::par::{par_map, par_map_mut};
 use crate::model::network::fold_bn;
 
 /// Learnable parameters and running statistics of one BatchNorm.
@@ -73,8 +73,12 @@ pub fn batch_stats(xs: &[&[f32]], c: usize, threads: usize) -> (Vec<f64>, Vec<f6
     (mean, var, n)
 }
 
-/// Training-mode forward: returns the outputs and the cache, and updates
-/// `state`'s running statistics.
+/// Training-mode forward followed by the activation `f` (the identity for
+/// the BatchNorm output itself), in one pass over each sample: returns
+/// `f(y)` per sample, which of its rows hold a non-zero value, and the
+/// cache, and updates `state`'s running statistics. The BatchNorm output
+/// `y` is not kept; the backward pass recomputes it from the cache
+/// (`act::map_affine`).
 #[allow(clippy::too_many_arguments)]
 pub fn forward_train(
     xs: &[&[f32]],
@@ -85,7 +89,8 @@ pub fn forward_train(
     momentum: f64,
     state: &mut BnState,
     threads: usize,
-) -> (Vec<Vec<f32>>, BnCache) {
+    f: &(impl Fn(f32) -> f32 + Sync),
+) -> (Vec<Vec<f32>>, Vec<Vec<bool>>, BnCache) {
     let (mean, var, n) = batch_stats(xs, c, threads);
     let inv_std: Vec<f32> = var
         .iter()
@@ -103,29 +108,40 @@ pub fn forward_train(
         state.running_var[ch] = ((1.0 - momentum) * rv + momentum * var[ch] * unbias) as f32;
     }
     let meanf: Vec<f32> = mean.iter().map(|&m| m as f32).collect();
-    let (mut ys, mut xhats) = (Vec::with_capacity(xs.len()), Vec::with_capacity(xs.len()));
-    for (y, xh) in par_map(threads, xs.len(), |b| {
+    let (mut ys, mut active, mut xhats) = (
+        Vec::with_capacity(xs.len()),
+        Vec::with_capacity(xs.len()),
+        Vec::with_capacity(xs.len()),
+    );
+    for (y, a, xh) in par_map(threads, xs.len(), |b| {
         let x = xs[b];
         let mut xh = vec![0.0f32; x.len()];
         let mut y = vec![0.0f32; x.len()];
-        for ((r, h), o) in x
+        let mut active = vec![false; x.len() / c.max(1)];
+        for (((r, h), o), live) in x
             .chunks_exact(c)
             .zip(xh.chunks_exact_mut(c))
             .zip(y.chunks_exact_mut(c))
+            .zip(active.iter_mut())
         {
+            let mut any = false;
             for ch in 0..c {
                 let v = (r[ch] - meanf[ch]) * inv_std[ch];
                 h[ch] = v;
-                o[ch] = gamma[ch] * v + beta[ch];
+                o[ch] = f(gamma[ch] * v + beta[ch]);
+                any |= o[ch] != 0.0;
             }
+            *live = any;
         }
-        (y, xh)
+        (y, active, xh)
     }) {
         ys.push(y);
+        active.push(a);
         xhats.push(xh);
     }
     (
         ys,
+        active,
         BnCache {
             xhat: xhats,
             inv_std,
@@ -157,22 +173,32 @@ pub fn fold_eval(
     (w, b)
 }
 
-/// Training-mode backward. `gs[b]` is `dL/dy`; returns `dL/dx` per sample
-/// and adds `dL/dgamma`, `dL/dbeta` to `dgamma`, `dbeta`:
-/// `dx = gamma * inv_std * (g - mean(g) - xhat * mean(g * xhat))`.
+/// Training-mode backward, in place: `gs[b]` times `scale[b]` (the
+/// activation's derivative, when given) is `dL/dy`, and is overwritten by
+/// `dL/dx`; `dL/dgamma`, `dL/dbeta` are added to `dgamma`, `dbeta`:
+/// `dx = gamma * inv_std * (g - mean(g) - xhat * mean(g * xhat))`. The
+/// product, the sums and the result take two passes over each sample and
+/// no new map.
+#[allow(clippy::too_many_arguments)]
 pub fn backward_train(
-    gs: &[&[f32]],
+    gs: &mut [Vec<f32>],
+    scale: Option<&[Vec<f32>]>,
     cache: &BnCache,
     c: usize,
     gamma: &[f32],
     dgamma: &mut [f32],
     dbeta: &mut [f32],
     threads: usize,
-) -> Vec<Vec<f32>> {
+) {
     let n: usize = gs.iter().map(|g| g.len() / c).sum();
-    let parts = par_map(threads, gs.len(), |b| {
+    let parts = par_map_mut(threads, gs, |b, g| {
+        if let Some(s) = scale {
+            for (v, d) in g.iter_mut().zip(&s[b]) {
+                *v *= d;
+            }
+        }
         let (mut sg, mut sgx) = (vec![0.0f64; c], vec![0.0f64; c]);
-        for (gr, hr) in gs[b].chunks_exact(c).zip(cache.xhat[b].chunks_exact(c)) {
+        for (gr, hr) in g.chunks_exact(c).zip(cache.xhat[b].chunks_exact(c)) {
             for ch in 0..c {
                 sg[ch] += gr[ch] as f64;
                 sgx[ch] += gr[ch] as f64 * hr[ch] as f64;
@@ -195,18 +221,11 @@ pub fn backward_train(
     let mg: Vec<f32> = sg.iter().map(|s| (s / nf) as f32).collect();
     let mgx: Vec<f32> = sgx.iter().map(|s| (s / nf) as f32).collect();
     let k: Vec<f32> = (0..c).map(|ch| gamma[ch] * cache.inv_std[ch]).collect();
-    par_map(threads, gs.len(), |b| {
-        let (g, xh) = (gs[b], &cache.xhat[b]);
-        let mut dx = vec![0.0f32; g.len()];
-        for ((d, gr), hr) in dx
-            .chunks_exact_mut(c)
-            .zip(g.chunks_exact(c))
-            .zip(xh.chunks_exact(c))
-        {
+    par_map_mut(threads, gs, |b, g| {
+        for (gr, hr) in g.chunks_exact_mut(c).zip(cache.xhat[b].chunks_exact(c)) {
             for ch in 0..c {
-                d[ch] = k[ch] * (gr[ch] - mg[ch] - hr[ch] * mgx[ch]);
+                gr[ch] = k[ch] * (gr[ch] - mg[ch] - hr[ch] * mgx[ch]);
             }
         }
-        dx
-    })
+    });
 }
