@@ -10,10 +10,10 @@ use anyhow::{bail, Context};
 use indicatif::{ProgressBar, ProgressStyle};
 
 use spikingrtnh::data::layout::{load_split, Layout};
+use spikingrtnh::data::roi::Roi;
 use spikingrtnh::model::topology::Topology;
 use spikingrtnh::model::weights;
 use spikingrtnh::neuron::Activation;
-use spikingrtnh::train::data::model_roi;
 use spikingrtnh::train::trainer::{self, initial_tensors, loss_log_path};
 use spikingrtnh::train::{state, Schedule, Surrogate, TrainConfig, Trainer};
 
@@ -150,7 +150,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         Some(s) => Layout::new(&args.data, s),
         None => Layout::synth(&args.data),
     };
-    let frames = load_split(&layout, &args.split, &model_roi(&topo))
+    let frames = load_split(&layout, &args.split, &Roi::of(&topo.geometry))
         .with_context(|| format!("reading split `{}` of {}", args.split, args.data.display()))?;
     let (tensors, start_epoch, sidecar) = match &args.resume {
         Some(p) => {

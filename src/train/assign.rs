@@ -41,15 +41,6 @@ pub struct Assigner {
     unmatched: Vec<f64>,
 }
 
-fn iou_aligned(p: &[f64; 4], q: &[f64; 4]) -> f64 {
-    let ix = (p[2].min(q[2]) - p[0].max(q[0])).max(0.0);
-    let iy = (p[3].min(q[3]) - p[1].max(q[1])).max(0.0);
-    let inter = ix * iy;
-    let ap = (p[2] - p[0]) * (p[3] - p[1]);
-    let aq = (q[2] - q[0]) * (q[3] - q[1]);
-    inter / (ap + aq - inter).max(1e-6)
-}
-
 impl Assigner {
     pub fn new(spec: &HeadSpec, anchors: AnchorGrid) -> Result<Self> {
         let aligned = anchors.anchors.iter().map(aligned_bev_box).collect();
@@ -84,7 +75,7 @@ impl Assigner {
             let mut ov = vec![0.0f64; idx.len() * ng];
             for (a, &i) in idx.iter().enumerate() {
                 for j in 0..ng {
-                    ov[a * ng + j] = iou_aligned(&self.aligned[i], &ga[j]);
+                    ov[a * ng + j] = crate::detect::iou::aligned_iou(&self.aligned[i], &ga[j]);
                 }
             }
             let mut a_arg = vec![0usize; idx.len()];

@@ -10,28 +10,16 @@
 use crate::boxes::Box3d;
 use crate::data::layout::FrameRef;
 use crate::data::points::{read_points, Points};
-use crate::data::roi::Roi;
 use crate::detect::iou::limit_period;
 use crate::error::Result;
 use crate::input::{step_inputs, VoxelFrame};
-use crate::model::topology::{Geometry, Topology};
+use crate::model::topology::Geometry;
 
 /// One training example.
 #[derive(Debug, Clone)]
 pub struct Sample {
     pub voxels: VoxelFrame,
     pub boxes: Vec<Box3d>,
-}
-
-/// The model's ROI as the data readers take it.
-pub fn model_roi(t: &Topology) -> Roi {
-    let g = &t.geometry;
-    Roi {
-        x: g.roi[0],
-        y: g.roi[1],
-        z: g.roi[2],
-        voxel: g.voxel_size,
-    }
 }
 
 /// The model's ROI in OpenPCDet order `[x0, y0, z0, x1, y1, z1]`.

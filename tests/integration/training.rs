@@ -933,9 +933,9 @@ fn whole_ann_backward_matches_finite_differences() {
 #[test]
 fn resuming_from_an_epoch_checkpoint_repeats_the_run() {
     use spikingrtnh::data::layout::{load_split, Layout};
+    use spikingrtnh::data::roi::Roi;
     use spikingrtnh::data::synth::SynthConfig;
     use spikingrtnh::data::writer::{write_dataset, DatasetOptions};
-    use spikingrtnh::train::data::model_roi;
     use spikingrtnh::train::trainer;
 
     let dir = tempfile::tempdir().unwrap();
@@ -950,7 +950,7 @@ fn resuming_from_an_epoch_checkpoint_repeats_the_run() {
     write_dataset(&SynthConfig::with_seed(5), &opts, &|| {}).unwrap();
     let p = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("models/spikingrtnh-tiny.toml");
     let t = Topology::from_file(&p).unwrap();
-    let frames = load_split(&Layout::synth(&data), "train", &model_roi(&t)).unwrap();
+    let frames = load_split(&Layout::synth(&data), "train", &Roi::of(&t.geometry)).unwrap();
     assert!(!frames.is_empty());
     let c = TrainConfig {
         epochs: 2,
