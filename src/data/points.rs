@@ -60,7 +60,7 @@ impl Points {
                 format!("expected 4 or 5 columns, got {}", self.cols),
             ));
         }
-        if self.data.len() % self.cols != 0 {
+        if !self.data.len().is_multiple_of(self.cols) {
             return Err(Error::format(
                 at,
                 format!(

@@ -354,7 +354,7 @@ unsafe fn gather_input_body<const CI: usize, const N8: usize>(
 ) {
     use std::arch::x86_64::_mm256_setzero_ps;
     let co = 8 * N8;
-    assert!(g.len() >= g_live.len() * co && w.len() % (CI * co) == 0);
+    assert!(g.len() >= g_live.len() * co && w.len().is_multiple_of(CI * co));
     let taps = w.len() / (CI * co);
     for_each_source!(p, need, |s, ls| {
         let mut acc = [[_mm256_setzero_ps(); N8]; CI];
