@@ -64,16 +64,21 @@ impl LifParams {
     /// post-reset potential.
     #[inline(always)]
     pub fn step(&self, u: &mut f32, x: f32) -> bool {
+        self.step_reset(self.reset, u, x)
+    }
+
+    /// `step` with the reset given by the caller, which must pass
+    /// `self.reset`: the engine's LIF blocks match the reset once outside
+    /// their lane loop, so that the loop body is straight-line code.
+    #[inline(always)]
+    pub fn step_reset(&self, reset: ResetMode, u: &mut f32, x: f32) -> bool {
         let v = self.decay * *u + x;
         let fired = v > self.threshold;
-        *u = if fired {
-            match self.reset {
-                ResetMode::Zero => 0.0,
-                ResetMode::Subtract => v - self.threshold,
-            }
-        } else {
-            v
+        let after = match reset {
+            ResetMode::Zero => 0.0,
+            ResetMode::Subtract => v - self.threshold,
         };
+        *u = if fired { after } else { v };
         fired
     }
 

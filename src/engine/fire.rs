@@ -3,8 +3,8 @@
 //! Contract: for every neuron `k` of `u` (one site's `c` membranes) the
 //! current is `acc[k] + bias[k]`, or `acc[k] * scale[k] + bias[k]` when a
 //! calibration rescales the summed input, and the neuron steps through
-//! exactly the IEEE operations of `LifParams::step` (a multiply, then an
-//! add, a compare, the reset). The channels that fire are appended to `out`
+//! `LifParams::step_reset`, the rule `LifParams::step` runs (a multiply,
+//! then an add, a compare, the reset). The channels that fire are appended to `out`
 //! in ascending order. Every variant gives the same membranes and spikes,
 //! bit for bit (tested against `LifParams::step` neuron by neuron).
 //!
@@ -36,14 +36,7 @@ pub type FireFn = fn(&LifParams, &mut [f32], Input<'_>, &mut Vec<u32>);
 fn block(p: &LifParams, reset: ResetMode, u: &mut [f32], x: Input<'_>) -> u64 {
     let mut mask = 0u64;
     let mut lane = |j: usize, v: &mut f32, x: f32| {
-        let next = p.decay * *v + x;
-        let fired = next > p.threshold;
-        let after = match reset {
-            ResetMode::Zero => 0.0,
-            ResetMode::Subtract => next - p.threshold,
-        };
-        *v = if fired { after } else { next };
-        mask |= (fired as u64) << j;
+        mask |= (p.step_reset(reset, v, x) as u64) << j;
     };
     let ab = x.acc.iter().zip(x.bias);
     match x.scale {

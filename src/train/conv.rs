@@ -454,7 +454,6 @@ impl ConvPlan {
 
     /// `dw += dL/dw` of one sample (`[k][c_in][c_out]`), given the input `x`
     /// and `g = dL/d(out)`; `g_live[o]` marks non-zero rows of `g`.
-    #[allow(clippy::too_many_arguments)]
     pub fn backward_weight_add(
         &self,
         p: &Projection,
