@@ -16,6 +16,7 @@
 //!
 //! ReLU: `max(x, 0)`, derivative 1 for `x > 0`.
 
+use super::lanes;
 use crate::neuron::{Activation, LifParams};
 
 /// The surrogate derivative of the spike function.
@@ -125,25 +126,19 @@ fn exp(x: f32) -> f32 {
     p * f32::from_bits(biased << 23)
 }
 
-/// `f(xs[i])` for every value, compiled for AVX2 + FMA when the CPU has
-/// them so that an inlined, branch-free `f` vectorises 8 wide.
-pub fn map(xs: &[f32], f: &impl Fn(f32) -> f32) -> Vec<f32> {
-    #[cfg(target_arch = "x86_64")]
-    if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
-        // SAFETY: the CPU supports the enabled features.
-        return unsafe { map_avx2(xs, f) };
-    }
-    map_body(xs, f)
+/// `f(xs[i])` for every value, compiled for the widest vector extensions
+/// present (`lanes`), so that an inlined, branch-free `f` vectorises.
+pub fn map<F: Fn(f32) -> f32>(xs: &[f32], f: &F) -> Vec<f32> {
+    map_pass(0, xs, f)
 }
 
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-unsafe fn map_avx2(xs: &[f32], f: &impl Fn(f32) -> f32) -> Vec<f32> {
-    map_body(xs, f)
-}
+lanes::channel_pass!(
+    /// `map_body` (flat: the channel count plays no part).
+    fn map_pass<F: Fn(f32) -> f32>(c, xs: &[f32], f: &F) -> Vec<f32> = map_body
+);
 
 #[inline(always)]
-fn map_body(xs: &[f32], f: &impl Fn(f32) -> f32) -> Vec<f32> {
+fn map_body<const C: usize, F: Fn(f32) -> f32>(_c: usize, xs: &[f32], f: &F) -> Vec<f32> {
     let mut out = vec![0.0f32; xs.len()];
     for (o, &x) in out.iter_mut().zip(xs) {
         *o = f(x);
@@ -154,33 +149,30 @@ fn map_body(xs: &[f32], f: &impl Fn(f32) -> f32) -> Vec<f32> {
 /// `f(gamma[ch] * xhat + beta[ch])` for every value of a channels-last map
 /// of `gamma.len()` channels: the activation of a BatchNorm output
 /// recomputed from its normalised input (the same expression, so the same
-/// value as the forward pass's), as `map` compiled for AVX2 + FMA.
-pub fn map_affine(xhat: &[f32], gamma: &[f32], beta: &[f32], f: &impl Fn(f32) -> f32) -> Vec<f32> {
-    #[cfg(target_arch = "x86_64")]
-    if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
-        // SAFETY: the CPU supports the enabled features.
-        return unsafe { map_affine_avx2(xhat, gamma, beta, f) };
-    }
-    map_affine_body(xhat, gamma, beta, f)
+/// value as the forward pass's), with the channel count a constant
+/// (`lanes`).
+pub fn map_affine<F: Fn(f32) -> f32>(xhat: &[f32], gamma: &[f32], beta: &[f32], f: &F) -> Vec<f32> {
+    map_affine_pass(gamma.len(), xhat, gamma, beta, f)
 }
 
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-unsafe fn map_affine_avx2(
+lanes::channel_pass!(
+    /// `map_affine_body` for `c` channels.
+    fn map_affine_pass<F: Fn(f32) -> f32>(c, xhat: &[f32], gamma: &[f32], beta: &[f32], f: &F) -> Vec<f32> = map_affine_body
+);
+
+#[inline(always)]
+fn map_affine_body<const C: usize, F: Fn(f32) -> f32>(
+    c: usize,
     xhat: &[f32],
     gamma: &[f32],
     beta: &[f32],
-    f: &impl Fn(f32) -> f32,
+    f: &F,
 ) -> Vec<f32> {
-    map_affine_body(xhat, gamma, beta, f)
-}
-
-#[inline(always)]
-fn map_affine_body(xhat: &[f32], gamma: &[f32], beta: &[f32], f: &impl Fn(f32) -> f32) -> Vec<f32> {
     // Plain loops (not an iterator adaptor's `fold`, which is compiled as a
     // function of its own, without the caller's vector extensions), and `f`
     // over the flat map, so that it vectorises whatever the channel count.
-    let c = gamma.len();
+    let c = lanes::width::<C>(c);
+    let (gamma, beta) = (&gamma[..c], &beta[..c]);
     let mut out = vec![0.0f32; xhat.len()];
     for (o, h) in out.chunks_exact_mut(c).zip(xhat.chunks_exact(c)) {
         for ch in 0..c {

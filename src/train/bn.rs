@@ -10,6 +10,7 @@
 //! `threads` workers) and the per-sample sums added in batch order, so
 //! results do not depend on the thread count.
 
+use super::lanes;
 use super::par::{par_map, par_map_mut};
 use crate::model::network::fold_bn;
 
@@ -29,21 +30,42 @@ pub struct BnCache {
     pub inv_std: Vec<f32>,
 }
 
-/// Per-channel sums of `f(row)` over each sample (`threads` workers),
-/// added in batch order.
-fn sum_rows(
-    xs: &[&[f32]],
-    c: usize,
-    threads: usize,
-    f: impl Fn(&[f32], &mut [f64]) + Sync,
-) -> Vec<f64> {
-    let parts = par_map(threads, xs.len(), |b| {
-        let mut s = vec![0.0f64; c];
-        for row in xs[b].chunks_exact(c) {
-            f(row, &mut s);
+/// Per-channel sums, in f64, of the values of one sample (`mean: None`) or
+/// of their squared deviations from `mean`.
+#[inline(always)]
+fn channel_sums_body<const C: usize>(c: usize, x: &[f32], mean: Option<&[f64]>) -> Vec<f64> {
+    let c = lanes::width::<C>(c);
+    let mut s = vec![0.0f64; c];
+    match mean {
+        None => {
+            for row in x.chunks_exact(c) {
+                for ch in 0..c {
+                    s[ch] += row[ch] as f64;
+                }
+            }
         }
-        s
-    });
+        Some(m) => {
+            let m = &m[..c];
+            for row in x.chunks_exact(c) {
+                for ch in 0..c {
+                    let d = row[ch] as f64 - m[ch];
+                    s[ch] += d * d;
+                }
+            }
+        }
+    }
+    s
+}
+
+lanes::channel_pass!(
+    /// `channel_sums_body` for `c` channels.
+    fn channel_sums(c, x: &[f32], mean: Option<&[f64]>) -> Vec<f64> = channel_sums_body
+);
+
+/// Per-channel sums over every sample (`threads` workers), added in batch
+/// order.
+fn sum_rows(xs: &[&[f32]], c: usize, threads: usize, mean: Option<&[f64]>) -> Vec<f64> {
+    let parts = par_map(threads, xs.len(), |b| channel_sums(c, xs[b], mean));
     let mut total = vec![0.0f64; c];
     for p in parts {
         for (t, v) in total.iter_mut().zip(p) {
@@ -57,21 +79,57 @@ fn sum_rows(
 pub fn batch_stats(xs: &[&[f32]], c: usize, threads: usize) -> (Vec<f64>, Vec<f64>, usize) {
     let n: usize = xs.iter().map(|x| x.len() / c).sum();
     let nf = n.max(1) as f64;
-    let sum = sum_rows(xs, c, threads, |row, s| {
-        for (s, v) in s.iter_mut().zip(row) {
-            *s += *v as f64;
-        }
-    });
+    let sum = sum_rows(xs, c, threads, None);
     let mean: Vec<f64> = sum.iter().map(|s| s / nf).collect();
-    let sq = sum_rows(xs, c, threads, |row, s| {
-        for ((s, v), m) in s.iter_mut().zip(row).zip(&mean) {
-            let d = *v as f64 - m;
-            *s += d * d;
-        }
-    });
+    let sq = sum_rows(xs, c, threads, Some(&mean));
     let var = sq.iter().map(|s| s / nf).collect();
     (mean, var, n)
 }
+
+/// The per-channel constants of one normalisation.
+struct Affine<'a> {
+    mean: &'a [f32],
+    inv_std: &'a [f32],
+    gamma: &'a [f32],
+    beta: &'a [f32],
+}
+
+/// One sample's normalised values, `f` of the BatchNorm output, and the
+/// rows of that holding a non-zero value.
+#[inline(always)]
+fn normalise_body<const C: usize, F: Fn(f32) -> f32>(
+    c: usize,
+    x: &[f32],
+    a: &Affine,
+    f: &F,
+) -> (Vec<f32>, Vec<bool>, Vec<f32>) {
+    let c = lanes::width::<C>(c);
+    let (mean, inv_std, gamma, beta) = (&a.mean[..c], &a.inv_std[..c], &a.gamma[..c], &a.beta[..c]);
+    let mut xh = vec![0.0f32; x.len()];
+    let mut y = vec![0.0f32; x.len()];
+    let mut active = vec![false; x.len() / c.max(1)];
+    for (((r, h), o), live) in x
+        .chunks_exact(c)
+        .zip(xh.chunks_exact_mut(c))
+        .zip(y.chunks_exact_mut(c))
+        .zip(active.iter_mut())
+    {
+        let mut any = false;
+        for ch in 0..c {
+            let v = (r[ch] - mean[ch]) * inv_std[ch];
+            h[ch] = v;
+            o[ch] = f(gamma[ch] * v + beta[ch]);
+            any |= o[ch] != 0.0;
+        }
+        *live = any;
+    }
+    (y, active, xh)
+}
+
+lanes::channel_pass!(
+    /// `normalise_body` for `c` channels.
+    fn normalise<F: Fn(f32) -> f32>(c, x: &[f32], a: &Affine, f: &F) -> (Vec<f32>, Vec<bool>, Vec<f32>) = normalise_body
+);
 
 /// Training-mode forward followed by the activation `f` (the identity for
 /// the BatchNorm output itself), in one pass over each sample: returns
@@ -113,28 +171,13 @@ pub fn forward_train(
         Vec::with_capacity(xs.len()),
         Vec::with_capacity(xs.len()),
     );
-    for (y, a, xh) in par_map(threads, xs.len(), |b| {
-        let x = xs[b];
-        let mut xh = vec![0.0f32; x.len()];
-        let mut y = vec![0.0f32; x.len()];
-        let mut active = vec![false; x.len() / c.max(1)];
-        for (((r, h), o), live) in x
-            .chunks_exact(c)
-            .zip(xh.chunks_exact_mut(c))
-            .zip(y.chunks_exact_mut(c))
-            .zip(active.iter_mut())
-        {
-            let mut any = false;
-            for ch in 0..c {
-                let v = (r[ch] - meanf[ch]) * inv_std[ch];
-                h[ch] = v;
-                o[ch] = f(gamma[ch] * v + beta[ch]);
-                any |= o[ch] != 0.0;
-            }
-            *live = any;
-        }
-        (y, active, xh)
-    }) {
+    let aff = Affine {
+        mean: &meanf,
+        inv_std: &inv_std,
+        gamma,
+        beta,
+    };
+    for (y, a, xh) in par_map(threads, xs.len(), |b| normalise(c, xs[b], &aff, f)) {
         ys.push(y);
         active.push(a);
         xhats.push(xh);
@@ -192,19 +235,7 @@ pub fn backward_train(
 ) {
     let n: usize = gs.iter().map(|g| g.len() / c).sum();
     let parts = par_map_mut(threads, gs, |b, g| {
-        if let Some(s) = scale {
-            for (v, d) in g.iter_mut().zip(&s[b]) {
-                *v *= d;
-            }
-        }
-        let (mut sg, mut sgx) = (vec![0.0f64; c], vec![0.0f64; c]);
-        for (gr, hr) in g.chunks_exact(c).zip(cache.xhat[b].chunks_exact(c)) {
-            for ch in 0..c {
-                sg[ch] += gr[ch] as f64;
-                sgx[ch] += gr[ch] as f64 * hr[ch] as f64;
-            }
-        }
-        (sg, sgx)
+        backward_sums(c, g, scale.map(|s| s[b].as_slice()), &cache.xhat[b])
     });
     let (mut sg, mut sgx) = (vec![0.0f64; c], vec![0.0f64; c]);
     for (a, b) in parts {
@@ -222,10 +253,55 @@ pub fn backward_train(
     let mgx: Vec<f32> = sgx.iter().map(|s| (s / nf) as f32).collect();
     let k: Vec<f32> = (0..c).map(|ch| gamma[ch] * cache.inv_std[ch]).collect();
     par_map_mut(threads, gs, |b, g| {
-        for (gr, hr) in g.chunks_exact_mut(c).zip(cache.xhat[b].chunks_exact(c)) {
-            for ch in 0..c {
-                gr[ch] = k[ch] * (gr[ch] - mg[ch] - hr[ch] * mgx[ch]);
-            }
-        }
+        backward_apply(c, g, &cache.xhat[b], [&k, &mg, &mgx])
     });
 }
+
+/// `g *= scale` (when given) and, per channel, the f64 sums of `g` and of
+/// `g * xhat` over one sample.
+#[inline(always)]
+fn backward_sums_body<const C: usize>(
+    c: usize,
+    g: &mut [f32],
+    scale: Option<&[f32]>,
+    xhat: &[f32],
+) -> (Vec<f64>, Vec<f64>) {
+    let c = lanes::width::<C>(c);
+    if let Some(s) = scale {
+        for (v, d) in g.iter_mut().zip(s) {
+            *v *= d;
+        }
+    }
+    let (mut sg, mut sgx) = (vec![0.0f64; c], vec![0.0f64; c]);
+    let (sg_c, sgx_c) = (&mut sg[..c], &mut sgx[..c]);
+    for (gr, hr) in g.chunks_exact(c).zip(xhat.chunks_exact(c)) {
+        for ch in 0..c {
+            sg_c[ch] += gr[ch] as f64;
+            sgx_c[ch] += gr[ch] as f64 * hr[ch] as f64;
+        }
+    }
+    (sg, sgx)
+}
+
+lanes::channel_pass!(
+    /// `backward_sums_body` for `c` channels.
+    fn backward_sums(c, g: &mut [f32], scale: Option<&[f32]>, xhat: &[f32]) -> (Vec<f64>, Vec<f64>) = backward_sums_body
+);
+
+/// `g = k * (g - mg - xhat * mgx)` per channel over one sample (`kc` holds
+/// `k`, `mg`, `mgx`).
+#[inline(always)]
+fn backward_apply_body<const C: usize>(c: usize, g: &mut [f32], xhat: &[f32], kc: [&[f32]; 3]) {
+    let c = lanes::width::<C>(c);
+    let (k, mg, mgx) = (&kc[0][..c], &kc[1][..c], &kc[2][..c]);
+    for (gr, hr) in g.chunks_exact_mut(c).zip(xhat.chunks_exact(c)) {
+        for ch in 0..c {
+            gr[ch] = k[ch] * (gr[ch] - mg[ch] - hr[ch] * mgx[ch]);
+        }
+    }
+}
+
+lanes::channel_pass!(
+    /// `backward_apply_body` for `c` channels.
+    fn backward_apply(c, g: &mut [f32], xhat: &[f32], kc: [&[f32]; 3]) -> () = backward_apply_body
+);

@@ -408,8 +408,14 @@ impl ConvPlan {
         buf
     }
 
-    fn block_rows(cols: usize) -> usize {
-        (BLOCK_VALUES / cols.max(1)).clamp(16, 1024)
+    /// Rows of one gathered block of `cols` columns for a class of `sites`
+    /// destination sites: never more than the class has, so a small layer
+    /// does not allocate (and zero) a full block. The cap changes no
+    /// product: a class that fits in one block is one GEMM either way.
+    fn block_rows(cols: usize, sites: usize) -> usize {
+        (BLOCK_VALUES / cols.max(1))
+            .clamp(16, 1024)
+            .min(sites.max(1))
     }
 
     /// `acc += conv(x)` over the projection (no bias).
@@ -435,7 +441,7 @@ impl ConvPlan {
         for class in &self.inv.classes {
             let kdim = class.taps.len() * ci;
             let wm = Self::stack(w, &class.taps, ci * co, &mut wbuf);
-            let mut block = RowBlock::new(Self::block_rows(kdim), kdim, co);
+            let mut block = RowBlock::new(Self::block_rows(kdim, class.sites.len()), kdim, co);
             for &o in &class.sites {
                 if reach.as_ref().is_some_and(|h| !h[o as usize]) {
                     continue;
@@ -475,7 +481,7 @@ impl ConvPlan {
         let reach = reached(&p.fwd, sd, dd, active);
         for class in &self.inv.classes {
             let kdim = class.taps.len() * ci;
-            let rows = Self::block_rows(kdim);
+            let rows = Self::block_rows(kdim, class.sites.len());
             let mut cols = vec![0.0f32; rows * kdim];
             let mut grows = vec![0.0f32; rows * co];
             let mut dwc = vec![0.0f32; kdim * co];
@@ -566,7 +572,7 @@ impl ConvPlan {
         for class in &self.fwd.classes {
             let kdim = class.taps.len() * co;
             let wm = Self::stack(wt, &class.taps, ci * co, &mut wbuf);
-            let mut block = RowBlock::new(Self::block_rows(kdim), kdim, ci);
+            let mut block = RowBlock::new(Self::block_rows(kdim, class.sites.len()), kdim, ci);
             for &s in &class.sites {
                 if !need[s as usize] {
                     continue;
@@ -688,9 +694,20 @@ fn reached(
 
 /// Rows of `x` (`c` channels) holding a non-zero value.
 pub fn active_rows(x: &[f32], c: usize) -> Vec<bool> {
+    active_rows_pass(c, x)
+}
+
+super::lanes::channel_pass!(
+    /// `active_rows_body` for `c` channels.
+    fn active_rows_pass(c, x: &[f32]) -> Vec<bool> = active_rows_body
+);
+
+#[inline(always)]
+fn active_rows_body<const C: usize>(c: usize, x: &[f32]) -> Vec<bool> {
+    let c = super::lanes::width::<C>(c);
     // Without the early exit of `any`, so the row's test vectorises.
     let mut out = vec![false; x.len() / c.max(1)];
-    for (o, r) in out.iter_mut().zip(x.chunks_exact(c)) {
+    for (o, r) in out.iter_mut().zip(x.chunks_exact(c.max(1))) {
         *o = r.iter().fold(false, |a, &v| a | (v != 0.0));
     }
     out

@@ -26,6 +26,7 @@ pub mod bn;
 pub mod conv;
 pub mod data;
 pub mod direct;
+pub(crate) mod lanes;
 pub mod loss;
 pub mod net;
 pub mod optim;

@@ -22,6 +22,7 @@
 use super::act::{self, Surrogate};
 use super::bn::{self, BnCache, BnState};
 use super::conv::{active_rows, ConvPlan};
+use super::lanes;
 use super::par::{par_map, par_map_mut};
 use crate::error::{Error, InputProblem, Place, Result, TensorProblem};
 use crate::graph::{NodeId, PopId, SynapticGraph};
@@ -419,11 +420,7 @@ impl TrainNet {
                     );
                 }
                 // The bias last, as the engines add it.
-                for row in acc.chunks_exact_mut(c) {
-                    for (a, b) in row.iter_mut().zip(bias.iter()) {
-                        *a += b;
-                    }
-                }
+                lanes::add_to_rows(c, &mut acc, &bias);
                 match activation {
                     Some(a) => {
                         let out = acc.iter().map(|&v| act::forward(a, v, &lif)).collect();
@@ -591,12 +588,7 @@ impl TrainNet {
             let per: Vec<SampleGrads> = par_map(self.threads, batch, |b| {
                 let gb = &gpre[b];
                 let live = active_rows(gb, c);
-                let mut db = vec![0.0f32; c];
-                for row in gb.chunks_exact(c) {
-                    for (d, v) in db.iter_mut().zip(row) {
-                        *d += v;
-                    }
-                }
+                let db = lanes::column_sums(c, gb);
                 let mut parts = Vec::with_capacity(slot.links.len());
                 for (k, link) in slot.links.iter().enumerate() {
                     let p = &graph.projs[link.proj];
