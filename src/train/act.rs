@@ -169,19 +169,23 @@ fn map_affine_body<const C: usize, F: Fn(f32) -> f32>(
     f: &F,
 ) -> Vec<f32> {
     // Plain loops (not an iterator adaptor's `fold`, which is compiled as a
-    // function of its own, without the caller's vector extensions), and `f`
-    // over the flat map, so that it vectorises whatever the channel count.
+    // function of its own, without the caller's vector extensions); the
+    // output is written in full, so it is not zeroed first.
     let c = lanes::width::<C>(c);
+    let n = xhat.len();
+    assert!(c > 0 && n.is_multiple_of(c), "a map of whole rows");
     let (gamma, beta) = (&gamma[..c], &beta[..c]);
-    let mut out = vec![0.0f32; xhat.len()];
-    for (o, h) in out.chunks_exact_mut(c).zip(xhat.chunks_exact(c)) {
+    let mut out = Vec::<f32>::with_capacity(n);
+    for (o, h) in out.spare_capacity_mut()[..n]
+        .chunks_exact_mut(c)
+        .zip(xhat.chunks_exact(c))
+    {
         for ch in 0..c {
-            o[ch] = gamma[ch] * h[ch] + beta[ch];
+            o[ch].write(f(gamma[ch] * h[ch] + beta[ch]));
         }
     }
-    for o in out.iter_mut() {
-        *o = f(*o);
-    }
+    // SAFETY: the loop wrote all `n` values (`n` is a multiple of `c`).
+    unsafe { out.set_len(n) };
     out
 }
 
