@@ -315,3 +315,67 @@ lanes::channel_pass!(
     /// `backward_apply_body` for `c` channels.
     fn backward_apply(c, g: &mut [f32], xhat: &[f32], kc: [&[f32]; 3]) -> () = backward_apply_body
 );
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
+    /// A map of `rows` rows of `c` channels, a third of its values zero.
+    fn map(rows: usize, c: usize, seed: u64) -> Vec<f32> {
+        let mut r = ChaCha8Rng::seed_from_u64(seed);
+        (0..rows * c)
+            .map(|_| {
+                if r.gen_range(0..3) == 0 {
+                    0.0
+                } else {
+                    r.gen_range(-2.0f32..2.0)
+                }
+            })
+            .collect()
+    }
+
+    /// Every dispatched variant (constant width, AVX-512 where present)
+    /// gives the bits of the body run with the width read at run time.
+    #[test]
+    fn each_pass_equals_its_run_time_width_body_bit_for_bit() {
+        let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        let bits64 = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        for (c, seed) in [(4, 1), (8, 2), (16, 3), (32, 4), (64, 5), (12, 6)] {
+            let x = map(301, c, seed);
+            let mean: Vec<f64> = (0..c).map(|ch| ch as f64 * 0.1 - 0.2).collect();
+            assert_eq!(
+                bits64(&channel_sums(c, &x, None)),
+                bits64(&channel_sums_body::<0>(c, &x, None))
+            );
+            assert_eq!(
+                bits64(&channel_sums(c, &x, Some(&mean))),
+                bits64(&channel_sums_body::<0>(c, &x, Some(&mean)))
+            );
+            let p = map(4, c, seed + 10);
+            let (m, s, g, b) = (&p[..c], &p[c..2 * c], &p[2 * c..3 * c], &p[3 * c..]);
+            let a = Affine {
+                mean: m,
+                inv_std: s,
+                gamma: g,
+                beta: b,
+            };
+            let step = |v: f32| if v > 0.5 { 1.0 } else { 0.0 };
+            let (y1, l1, h1) = normalise(c, &x, &a, &step);
+            let (y0, l0, h0) = normalise_body::<0, _>(c, &x, &a, &step);
+            assert_eq!((bits(&y1), l1, bits(&h1)), (bits(&y0), l0, bits(&h0)));
+            let scale = map(301, c, seed + 20);
+            let (mut g1, mut g0) = (x.clone(), x.clone());
+            let s1 = backward_sums(c, &mut g1, Some(&scale), &h1);
+            let s0 = backward_sums_body::<0>(c, &mut g0, Some(&scale), &h1);
+            assert_eq!(
+                (bits64(&s1.0), bits64(&s1.1)),
+                (bits64(&s0.0), bits64(&s0.1))
+            );
+            backward_apply(c, &mut g1, &h1, [g, m, s]);
+            backward_apply_body::<0>(c, &mut g0, &h1, [g, m, s]);
+            assert_eq!(bits(&g1), bits(&g0));
+        }
+    }
+}

@@ -117,3 +117,30 @@ channel_pass!(
     /// `column_sums_body` for `c` channels.
     pub fn column_sums(c, x: &[f32]) -> Vec<f32> = column_sums_body
 );
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn row_passes_equal_their_run_time_width_bodies_and_plain_sums() {
+        for c in [4, 8, 16, 32, 64, 128, 256, 3] {
+            let x: Vec<f32> = (0..c * 37)
+                .map(|i| ((i * 7919) % 23) as f32 * 0.37 - 4.0)
+                .collect();
+            let v: Vec<f32> = (0..c).map(|i| i as f32 * 0.25 - 1.0).collect();
+            let (mut a, mut b) = (x.clone(), x.clone());
+            add_to_rows(c, &mut a, &v);
+            add_to_rows_body::<0>(c, &mut b, &v);
+            assert_eq!(a, b);
+            assert_eq!(a[c + 1], x[c + 1] + v[1]);
+            let s = column_sums(c, &x);
+            assert_eq!(s, column_sums_body::<0>(c, &x));
+            let mut want = 0.0f32;
+            for r in 0..37 {
+                want += x[r * c + c - 1];
+            }
+            assert_eq!(s[c - 1].to_bits(), want.to_bits());
+        }
+    }
+}
