@@ -15,7 +15,9 @@
 //! (register kernels for small channel counts: pushes of the non-zero
 //! inputs, and the input gradient without a gathered matrix), `shifted`
 //! (stride-1 "same" convolutions of dense maps as GEMMs on shifted views of
-//! the padded input), `bn`, `act` (the simulator's LIF step,
+//! the padded input), `lanes` (the element-wise passes with the channel
+//! count a compile-time constant, compiled for AVX-512 when present), `bn`,
+//! `act` (the simulator's LIF step,
 //! surrogates, ReLU), `net`, `assign`, `loss`, `optim`,
 //! `data` (samples and flip augmentation), `state` (optimiser sidecar),
 //! `par` (deterministic parallel map), `trainer`.
