@@ -21,6 +21,7 @@
 //! The additions are plain integer loops compiled for the widest SIMD the
 //! CPU has (`simd::dispatch`); the results do not depend on it.
 
+use super::dot4::{Quads, SiteQuads};
 use super::fixed_pop::{Part, PopState};
 use super::lif_fixed::State;
 use super::mapping::PopMap;
@@ -44,8 +45,29 @@ pub(super) fn stored_per_group(w: &[i32], rows: usize, c_out: usize, dm: &PopMap
         .collect()
 }
 
+/// How the accumulation reads a projection's stored weights.
+pub(super) enum Form {
+    /// Byte mantissas, four input channels per VNNI instruction (`dot4`).
+    Quads(Quads),
+    /// i16 mantissas with one shift (`narrow`).
+    Narrow(Vec<i16>, u32),
+}
+
+impl Form {
+    /// The narrowest form of the weights `w` (`[offset][c_in][c_out]`):
+    /// quads when `vnni` and every mantissa fits a byte, else i16
+    /// mantissas when they fit, else `None` (the i32 weights themselves).
+    pub fn of(w: &[i32], c_in: usize, c_out: usize, vnni: bool) -> Option<Form> {
+        let (m, shift) = narrow(w)?;
+        match vnni.then(|| Quads::new(&m, shift, c_in, c_out)).flatten() {
+            Some(q) => Some(Form::Quads(q)),
+            None => Some(Form::Narrow(m, shift)),
+        }
+    }
+}
+
 /// Delivers `sp` (of `j`'s source) through projection `j` into `dst`;
-/// `nnz` is `stored_per_group` of `j`'s weights, `narrow` their `narrow`
+/// `nnz` is `stored_per_group` of `j`'s weights, `form` their narrower
 /// form when there is one.
 pub(super) fn deliver(
     ctx: &Ctx<'_>,
@@ -53,16 +75,24 @@ pub(super) fn deliver(
     sp: &SpikeList,
     emit: &[u64],
     nnz: &[u32],
-    narrow: Option<&(Vec<i16>, u32)>,
+    form: Option<&Form>,
     dst: &mut PopState,
 ) -> (Vec<Counts>, Vec<Message>) {
     let pr = &ctx.g.projs[j];
     let dm = ctx.map.pops[pr.dst.index()].as_ref().expect("mapped");
-    let ops = match narrow {
-        Some((w, shift)) => accumulate(ctx, pr, sp, w, *shift, nnz, dm, dst),
+    let ops = match form {
+        Some(Form::Quads(q)) => {
+            let sites = SiteQuads::new(sp);
+            accumulate(ctx, pr, sp, &QuadRows { q, sites: &sites }, nnz, dm, dst)
+        }
+        Some(Form::Narrow(w, shift)) => {
+            let rows = Rows { w: &w[..], shift: *shift, block: pr.c_in * pr.c_out };
+            accumulate(ctx, pr, sp, &rows, nnz, dm, dst)
+        }
         None => {
             let w = &ctx.q.projs[j].as_ref().expect("quantised").weight;
-            accumulate(ctx, pr, sp, w, 0, nnz, dm, dst)
+            let rows = Rows { w: &w[..], shift: 0, block: pr.c_in * pr.c_out };
+            accumulate(ctx, pr, sp, &rows, nnz, dm, dst)
         }
     };
     let (mut cores, msgs) = messages(ctx, pr, sp, emit, nnz, dm);
@@ -108,19 +138,55 @@ impl Row for i16 {
     }
 }
 
-/// The accumulation of one part, compiled for the CPU's SIMD (`simd`).
-struct Accumulate<'a, 'b, W> {
-    pr: &'a Projection,
-    sp: &'a SpikeList,
+/// Adds the weight rows of one spiking site's channels to one target's currents.
+pub(super) trait Adder: Sync {
+    /// `acc += ` the rows of kernel offset `k` for the channels `chans` of
+    /// the `t`-th spiking site.
+    fn add(&self, acc: &mut [i32], k: usize, t: usize, chans: &[u32]);
+}
+
+/// Weight rows read one channel at a time (`[offset][c_in][c_out]`).
+struct Rows<'a, W> {
     w: &'a [W],
     shift: u32,
+    /// Weights per kernel offset.
+    block: usize,
+}
+
+impl<W: Row> Adder for Rows<'_, W> {
+    #[inline(always)]
+    fn add(&self, acc: &mut [i32], k: usize, _t: usize, chans: &[u32]) {
+        let wk = &self.w[k * self.block..(k + 1) * self.block];
+        add_rows(acc, wk, self.shift, chans);
+    }
+}
+
+/// Weight rows read four channels at a time (`dot4`).
+struct QuadRows<'a> {
+    q: &'a Quads,
+    sites: &'a SiteQuads,
+}
+
+impl Adder for QuadRows<'_> {
+    #[inline(always)]
+    fn add(&self, acc: &mut [i32], k: usize, t: usize, _chans: &[u32]) {
+        // SAFETY: a `Form::Quads` exists only when `dot4::available()`.
+        unsafe { super::dot4::add(acc, self.q.offset(k), self.sites.of(t), self.q.shift) }
+    }
+}
+
+/// The accumulation of one part, compiled for the CPU's SIMD (`simd`).
+struct Accumulate<'a, 'b, A> {
+    pr: &'a Projection,
+    sp: &'a SpikeList,
+    w: &'a A,
     nnz: &'a [u32],
     dm: &'a PopMap,
     shared: &'a [State],
     part: Part<'b>,
 }
 
-impl<W: Row> super::simd::Kernel for Accumulate<'_, '_, W> {
+impl<A: Adder> super::simd::Kernel for Accumulate<'_, '_, A> {
     type Output = Vec<u64>;
 
     #[inline(always)]
@@ -130,11 +196,10 @@ impl<W: Row> super::simd::Kernel for Accumulate<'_, '_, W> {
 }
 
 #[inline(always)]
-fn accumulate_part<W: Row>(x: Accumulate<'_, '_, W>) -> Vec<u64> {
+fn accumulate_part<A: Adder>(x: Accumulate<'_, '_, A>) -> Vec<u64> {
     let (pr, sp, w, nnz, dm) = (x.pr, x.sp, x.w, x.nnz, x.dm);
     let part = x.part;
     let c = pr.c_out;
-    let block = pr.c_in * c;
     let groups = dm.channel_groups;
     let (ny, nx) = (pr.dst_grid.y, pr.dst_grid.x);
     let [sz, sy, sx] = pr.kernel.size;
@@ -170,7 +235,6 @@ fn accumulate_part<W: Row>(x: Accumulate<'_, '_, W>) -> Vec<u64> {
                     }
                     for &kx in &pr.k_order[2] {
                         let k = pr.k_index(kz, ky, kx);
-                        let wk = &w[k * block..(k + 1) * block];
                         let nk = &nnz[k * pr.c_in * groups..(k + 1) * pr.c_in * groups];
                         for t in i..end {
                             let ix = sp.sites[t] as usize % gx;
@@ -190,7 +254,7 @@ fn accumulate_part<W: Row>(x: Accumulate<'_, '_, W>) -> Vec<u64> {
                             }
                             part.touched[l] = true;
                             let chans = &sp.chans[sp.ptr[t] as usize..sp.ptr[t + 1] as usize];
-                            add_rows(&mut part.a[l * c..(l + 1) * c], wk, x.shift, chans);
+                            w.add(&mut part.a[l * c..(l + 1) * c], k, t, chans);
                             let ob = &mut ops[(o / dm.sites_per_block) * groups..][..groups];
                             for &ci in chans {
                                 let ci = ci as usize;
@@ -248,13 +312,11 @@ fn lanes<const B: usize, W: Row>(acc: &mut [i32], w: &[W], shift: u32, chans: &[
 
 /// Adds every spike's weight rows to its targets' currents; returns the
 /// synaptic ops per block of the destination.
-#[allow(clippy::too_many_arguments)]
-fn accumulate<W: Row>(
+fn accumulate<A: Adder>(
     ctx: &Ctx<'_>,
     pr: &Projection,
     sp: &SpikeList,
-    w: &[W],
-    shift: u32,
+    w: &A,
     nnz: &[u32],
     dm: &PopMap,
     dst: &mut PopState,
@@ -266,7 +328,6 @@ fn accumulate<W: Row>(
             pr,
             sp,
             w,
-            shift,
             nnz,
             dm,
             shared,

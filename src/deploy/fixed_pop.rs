@@ -21,7 +21,7 @@
 //! soma's order: site by site, channel by channel within a core) are integer
 //! picoseconds, as in the reference.
 
-use super::fixed_delivery::stored_per_group;
+use super::fixed_delivery::{stored_per_group, Form};
 use super::lif_fixed::{Lanes, State, NONZERO, SATURATED, SPIKED, WRAPPED};
 use super::sim::{
     aligned_bounds, par_map, ChipState, Counts, Ctx, Delivered, Emitted, Role, Soma, SpikeList,
@@ -91,8 +91,8 @@ pub(super) struct EventState {
     pub pops: Vec<Option<PopState>>,
     /// Per projection into a chip population: `stored_per_group` of its weights.
     pub nnz: Vec<Vec<u32>>,
-    /// Per projection: its weights as i16 mantissas (`fixed_delivery::narrow`), if they fit.
-    pub narrow: Vec<Option<(Vec<i16>, u32)>>,
+    /// Per projection: its weights in a narrower form (`fixed_delivery::Form`), if they fit.
+    pub forms: Vec<Option<Form>>,
 }
 
 /// The shared trajectories' outcome in one step, per channel group of a core.
@@ -143,14 +143,16 @@ impl ChipState for EventState {
                 }
             })
             .collect();
-        let narrow = (0..ctx.g.projs.len())
+        let vnni = super::dot4::available();
+        let forms = (0..ctx.g.projs.len())
             .map(|j| {
-                let on_chip = ctx.roles[ctx.g.projs[j].dst.index()] == Role::Chip;
+                let pr = &ctx.g.projs[j];
+                let on_chip = ctx.roles[pr.dst.index()] == Role::Chip;
                 let q = ctx.q.projs[j].as_ref().filter(|_| on_chip)?;
-                super::fixed_delivery::narrow(&q.weight)
+                Form::of(&q.weight, pr.c_in, pr.c_out, vnni)
             })
             .collect();
-        EventState { pops, nnz, narrow }
+        EventState { pops, nnz, forms }
     }
 
     fn update(&mut self, ctx: &Ctx<'_>, p: usize, at: &StepAt<'_>) -> Update {
@@ -161,8 +163,8 @@ impl ChipState for EventState {
     fn deliver(&mut self, ctx: &Ctx<'_>, j: usize, (sp, emit): &Emitted) -> Delivered {
         let d = ctx.g.projs[j].dst.index();
         let ps = self.pops[d].as_mut().expect("chip");
-        let narrow = self.narrow[j].as_ref();
-        super::fixed_delivery::deliver(ctx, j, sp, emit, &self.nnz[j], narrow, ps)
+        let form = self.forms[j].as_ref();
+        super::fixed_delivery::deliver(ctx, j, sp, emit, &self.nnz[j], form, ps)
     }
 
     fn voltages(&self, ctx: &Ctx<'_>, p: usize) -> Vec<i32> {

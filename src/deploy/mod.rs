@@ -8,8 +8,9 @@
 //! (routing and hops), `sim` (the fixed-point run with its delays: its
 //! driver; `fixed_pop` and `fixed_delivery` the event-driven state,
 //! `sim_reference` the per-neuron reference; `simd` the run-time SIMD
-//! dispatch of its integer loops), `timing` (simple and detailed latency), `report`, `sanafe` (export).
+//! dispatch of its integer loops, `dot4` its VNNI accumulation), `timing` (simple and detailed latency), `report`, `sanafe` (export).
 
+pub(crate) mod dot4;
 pub mod fixed_delivery;
 pub mod fixed_pop;
 pub mod frame;
