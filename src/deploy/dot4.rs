@@ -10,7 +10,13 @@
 //! are zero). `SiteQuads` lists, per spiking site, its spiking channels as
 //! (quad, four 0/1 bytes), skipping quads without a spike. `add` adds, for
 //! every such quad, the spike bytes dotted with the four weight rows, summed
-//! in i32 lanes, shifted once and added to the currents. Integer addition
+//! in i32 lanes, shifted once and added to the currents. The same
+//! instructions keep the synaptic-op tally of the target's block: beside the
+//! weights, each channel has the tally row `[1, zeros of group 0, zeros of
+//! group 1, ...]` (its stored zero weights per destination channel group), so
+//! the tally sums the spikes that reached the block and their zero weights
+//! per group; the group's synaptic ops are its size times the first minus
+//! the second (`Tally::ops`). Integer addition
 //! wraps and is associative, so the currents equal the rows added one by
 //! one (`fixed_delivery`'s i16/i32 path, the fallback and the reference of
 //! the unit test below). `available` says whether the CPU has the
@@ -22,16 +28,29 @@ use super::sim::SpikeList;
 pub(super) struct Quads {
     /// `[kernel offset][quad][c_out][4]`.
     w: Vec<i8>,
+    /// `[kernel offset][quad][tally lanes][4]`: the tally rows.
+    t: Vec<i8>,
     pub shift: u32,
     quads: usize,
     c_out: usize,
+    /// Tally lanes: 1 + channel groups, padded to 16.
+    pub lanes: usize,
+}
+
+/// How the destination's channels form groups (one group per core).
+#[derive(Clone, Copy)]
+pub(super) struct Groups {
+    pub groups: usize,
+    pub size: usize,
 }
 
 impl Quads {
     /// From `m` (`[kernel offset][c_in][c_out]` mantissas whose current is
-    /// `m << shift`); `None` when some mantissa does not fit a signed byte,
-    /// after moving every common factor of two into the shift.
-    pub fn new(m: &[i16], shift: u32, c_in: usize, c_out: usize) -> Option<Quads> {
+    /// `m << shift`), with the zero weights tallied per group `gr`; `None`
+    /// when some mantissa does not fit a signed byte (after moving every
+    /// common factor of two into the shift) or some row has more than 127
+    /// zero weights in one group.
+    pub fn new(m: &[i16], shift: u32, c_in: usize, c_out: usize, gr: Groups) -> Option<Quads> {
         let tz = m
             .iter()
             .filter(|&&x| x != 0)
@@ -39,29 +58,52 @@ impl Quads {
             .min()
             .unwrap_or(0);
         let quads = c_in.div_ceil(4);
+        let lanes = (1 + gr.groups).next_multiple_of(16);
         let offsets = m.len() / (c_in * c_out);
         let mut w = vec![0i8; offsets * quads * c_out * 4];
+        let mut t = vec![0i8; offsets * quads * lanes * 4];
         for k in 0..offsets {
             for ci in 0..c_in {
+                let (q, i) = (k * quads + ci / 4, ci % 4);
+                t[q * lanes * 4 + i] = 1;
                 for co in 0..c_out {
-                    let x = m[(k * c_in + ci) * c_out + co] >> tz;
-                    w[((k * quads + ci / 4) * c_out + co) * 4 + ci % 4] = i8::try_from(x).ok()?;
+                    let x = m[(k * c_in + ci) * c_out + co];
+                    w[(q * c_out + co) * 4 + i] = i8::try_from(x >> tz).ok()?;
+                    if x == 0 {
+                        let z = &mut t[(q * lanes + 1 + co / gr.size) * 4 + i];
+                        *z = z.checked_add(1)?;
+                    }
                 }
             }
         }
         Some(Quads {
             w,
+            t,
             shift: shift + tz,
             quads,
             c_out,
+            lanes,
         })
     }
 
-    /// The weights of kernel offset `k`.
+    /// The weights and tally rows of kernel offset `k`.
     #[inline(always)]
-    pub fn offset(&self, k: usize) -> &[i8] {
-        let n = self.quads * self.c_out * 4;
-        &self.w[k * n..(k + 1) * n]
+    pub fn offset(&self, k: usize) -> (&[i8], &[i8]) {
+        let (n, nt) = (self.quads * self.c_out * 4, self.quads * self.lanes * 4);
+        (&self.w[k * n..(k + 1) * n], &self.t[k * nt..(k + 1) * nt])
+    }
+}
+
+/// A block's tally (`lanes` i32): spikes reached, zero weights per group.
+pub(super) struct Tally;
+
+impl Tally {
+    /// The synaptic ops of group `grp` (of `gr`, `c_out` channels) from a
+    /// block's tally `t`.
+    #[inline(always)]
+    pub fn ops(t: &[i32], grp: usize, gr: Groups, c_out: usize) -> u64 {
+        let size = gr.size.min(c_out - grp * gr.size) as u64;
+        size * t[0] as u32 as u64 - t[1 + grp] as u32 as u64
     }
 }
 
@@ -96,11 +138,6 @@ impl SiteQuads {
     pub fn of(&self, t: usize) -> &[(u32, u32)] {
         &self.q[self.ptr[t] as usize..self.ptr[t + 1] as usize]
     }
-
-    /// Quads with at least one spike, over all sites.
-    pub fn len(&self) -> usize {
-        self.q.len()
-    }
 }
 
 /// Whether this CPU runs `add`.
@@ -116,16 +153,25 @@ pub(super) fn available() -> bool {
 }
 
 /// Adds the rows of `quads` from `wk` (one kernel offset of a `Quads` with
-/// `acc.len()` output channels), shifted by `shift`, to `acc`.
+/// `acc.len()` output channels), shifted by `shift`, to `acc`, and their
+/// tally rows `tk` to the block's tally `tally`.
 ///
 /// # Safety
 /// The CPU must have AVX-512F and AVX-512 VNNI (`available`).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx512vnni")]
-pub(super) unsafe fn add(acc: &mut [i32], wk: &[i8], quads: &[(u32, u32)], shift: u32) {
+pub(super) unsafe fn add(
+    acc: &mut [i32],
+    tally: &mut [i32],
+    (wk, tk): (&[i8], &[i8]),
+    quads: &[(u32, u32)],
+    shift: u32,
+) {
     use std::arch::x86_64::*;
     let c = acc.len();
+    let lanes = tally.len();
     debug_assert!(quads.iter().all(|q| (q.0 as usize + 1) * c * 4 <= wk.len()));
+    debug_assert!(quads.iter().all(|q| (q.0 as usize + 1) * lanes * 4 <= tk.len()));
     let sh = _mm_cvtsi32_si128(shift as i32);
     let (a, w) = (acc.as_mut_ptr(), wk.as_ptr());
     let mut lo = 0;
@@ -169,11 +215,25 @@ pub(super) unsafe fn add(acc: &mut [i32], wk: &[i8], quads: &[(u32, u32)], shift
         }
         lo += n;
     }
+    // The tally: whole registers (its lanes are a multiple of 16).
+    for lo in (0..lanes).step_by(16) {
+        // SAFETY: lanes lo .. lo + 16 lie inside tally, and inside every
+        // quad's tally row of tk.
+        unsafe {
+            let q = tally.as_mut_ptr().add(lo);
+            let mut r = _mm512_loadu_si512(q.cast());
+            for &(g, bits) in quads {
+                let x = _mm512_loadu_si512(tk.as_ptr().add((g as usize * lanes + lo) * 4).cast());
+                r = _mm512_dpbusd_epi32(r, _mm512_set1_epi32(bits as i32), x);
+            }
+            _mm512_storeu_si512(q.cast(), r);
+        }
+    }
 }
 
 /// Without x86 there is no VNNI; `available` is false and this is never called.
 #[cfg(not(target_arch = "x86_64"))]
-pub(super) unsafe fn add(_: &mut [i32], _: &[i8], _: &[(u32, u32)], _: u32) {
+pub(super) unsafe fn add(_: &mut [i32], _: &mut [i32], _: (&[i8], &[i8]), _: &[(u32, u32)], _: u32) {
     unreachable!("dot4::add without x86")
 }
 
@@ -182,21 +242,24 @@ mod tests {
     use super::*;
     use rand::{Rng, SeedableRng};
 
-    /// Random byte mantissas and spike sets: the VNNI sum equals the rows
-    /// added one by one, for channel counts with and without a partial
-    /// quad or a partial 16-lane tail, and currents near the i32 limits
-    /// (wrapping).
+    /// Random byte mantissas (some zero) and spike sets: the VNNI sum equals
+    /// the rows added one by one, and the tally's ops the stored synapses
+    /// counted one by one (`stored_per_group`), for channel counts with and
+    /// without a partial quad, a partial 16-lane tail or a partial last
+    /// group, and currents near the i32 limits (wrapping).
     #[test]
     fn quads_equal_rows_added_one_by_one() {
         if !available() {
             return;
         }
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
-        for &(c_in, c_out) in &[(1, 1), (3, 5), (8, 16), (13, 64), (64, 80), (130, 128)] {
+        let cases = [(1, 1, 1), (3, 5, 2), (8, 16, 16), (13, 64, 5), (64, 80, 32), (130, 128, 4)];
+        for &(c_in, c_out, size) in &cases {
+            let gr = Groups { groups: c_out.div_ceil(size), size };
             let m: Vec<i16> = (0..2 * c_in * c_out)
-                .map(|_| 2 * rng.gen_range(-128i16..128))
+                .map(|_| 2 * rng.gen_range(-128i16..128) * (rng.gen_range(0..5) != 0) as i16)
                 .collect();
-            let q = Quads::new(&m, 7, c_in, c_out).expect("even mantissas fit bytes");
+            let q = Quads::new(&m, 7, c_in, c_out, gr).expect("even mantissas fit bytes");
             assert_eq!(q.shift, 8);
             for trial in 0..20 {
                 let k = trial % 2;
@@ -207,20 +270,29 @@ mod tests {
                     .map(|i| if i % 2 == 0 { i32::MAX - 3 } else { i32::MIN + 2 } - i as i32)
                     .collect();
                 let mut got = want.clone();
+                let mut want_ops = vec![0u64; gr.groups];
                 for &ci in &chans {
                     for (co, a) in want.iter_mut().enumerate() {
-                        let x = m[(k * c_in + ci as usize) * c_out + co] as i32;
-                        *a = a.wrapping_add(x << 7);
+                        let x = m[(k * c_in + ci as usize) * c_out + co];
+                        *a = a.wrapping_add((x as i32) << 7);
+                        want_ops[co / size] += (x != 0) as u64;
                     }
                 }
                 let of = if sp.sites.is_empty() { &[][..] } else { quads.of(0) };
+                let mut tally = vec![0i32; q.lanes];
                 // SAFETY: available() was checked above.
-                unsafe { add(&mut got, q.offset(k), of, q.shift) };
+                unsafe { add(&mut got, &mut tally, q.offset(k), of, q.shift) };
                 assert_eq!(got, want, "c_in {c_in}, c_out {c_out}, spikes {chans:?}");
+                let ops: Vec<u64> = (0..gr.groups).map(|g| Tally::ops(&tally, g, gr, c_out)).collect();
+                assert_eq!(ops, want_ops, "c_in {c_in}, c_out {c_out}, spikes {chans:?}");
             }
         }
-        // A mantissa that needs 9 bits is refused.
-        assert!(Quads::new(&[255, 2], 0, 1, 2).is_none());
-        assert_eq!(Quads::new(&[-256, 2], 0, 1, 2).map(|q| q.shift), Some(1));
+        let one = Groups { groups: 1, size: 2 };
+        // A mantissa that needs 9 bits is refused, and so are 128 zeros in one group.
+        assert!(Quads::new(&[255, 2], 0, 1, 2, one).is_none());
+        assert_eq!(Quads::new(&[-256, 2], 0, 1, 2, one).map(|q| q.shift), Some(1));
+        let zeros = Groups { groups: 1, size: 128 };
+        assert!(Quads::new(&[0; 128], 0, 1, 128, zeros).is_none());
+        assert!(Quads::new(&[0; 127], 0, 1, 127, zeros).is_some());
     }
 }

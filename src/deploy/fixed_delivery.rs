@@ -21,7 +21,7 @@
 //! The additions are plain integer loops compiled for the widest SIMD the
 //! CPU has (`simd::dispatch`); the results do not depend on it.
 
-use super::dot4::{Quads, SiteQuads};
+use super::dot4::{Groups, Quads, SiteQuads, Tally};
 use super::fixed_pop::{Part, PopState};
 use super::lif_fixed::State;
 use super::mapping::PopMap;
@@ -54,12 +54,20 @@ pub(super) enum Form {
 }
 
 impl Form {
-    /// The narrowest form of the weights `w` (`[offset][c_in][c_out]`):
-    /// quads when `vnni` and every mantissa fits a byte, else i16
-    /// mantissas when they fit, else `None` (the i32 weights themselves).
-    pub fn of(w: &[i32], c_in: usize, c_out: usize, vnni: bool) -> Option<Form> {
+    /// The narrowest form of projection `pr`'s weights `w` into `dm`:
+    /// quads when `vnni`, every mantissa fits a byte and a block's tally
+    /// cannot overflow i32, else i16 mantissas when they fit, else `None`
+    /// (the i32 weights themselves).
+    pub fn of(w: &[i32], pr: &Projection, dm: &PopMap, vnni: bool) -> Option<Form> {
         let (m, shift) = narrow(w)?;
-        match vnni.then(|| Quads::new(&m, shift, c_in, c_out)).flatten() {
+        let gr = Groups {
+            groups: dm.channel_groups,
+            size: dm.channels_per_block,
+        };
+        // Spikes that can reach one block in one delivery.
+        let reach = dm.sites_per_block as u64 * pr.kernel.volume() as u64 * pr.c_in as u64;
+        let quads = vnni && reach < i32::MAX as u64;
+        match quads.then(|| Quads::new(&m, shift, pr.c_in, pr.c_out, gr)).flatten() {
             Some(q) => Some(Form::Quads(q)),
             None => Some(Form::Narrow(m, shift)),
         }
@@ -140,9 +148,13 @@ impl Row for i16 {
 
 /// Adds the weight rows of one spiking site's channels to one target's currents.
 pub(super) trait Adder: Sync {
+    /// Lanes of the block tally that `add` keeps (`dot4::Tally`); 0 when it
+    /// keeps none and the caller counts the synaptic ops channel by channel.
+    fn tally_lanes(&self) -> usize;
+
     /// `acc += ` the rows of kernel offset `k` for the channels `chans` of
-    /// the `t`-th spiking site.
-    fn add(&self, acc: &mut [i32], k: usize, t: usize, chans: &[u32]);
+    /// the `t`-th spiking site, and their tally into `tally`.
+    fn add(&self, acc: &mut [i32], tally: &mut [i32], k: usize, t: usize, chans: &[u32]);
 }
 
 /// Weight rows read one channel at a time (`[offset][c_in][c_out]`).
@@ -154,8 +166,12 @@ struct Rows<'a, W> {
 }
 
 impl<W: Row> Adder for Rows<'_, W> {
+    fn tally_lanes(&self) -> usize {
+        0
+    }
+
     #[inline(always)]
-    fn add(&self, acc: &mut [i32], k: usize, _t: usize, chans: &[u32]) {
+    fn add(&self, acc: &mut [i32], _tally: &mut [i32], k: usize, _t: usize, chans: &[u32]) {
         let wk = &self.w[k * self.block..(k + 1) * self.block];
         add_rows(acc, wk, self.shift, chans);
     }
@@ -168,10 +184,14 @@ struct QuadRows<'a> {
 }
 
 impl Adder for QuadRows<'_> {
+    fn tally_lanes(&self) -> usize {
+        self.q.lanes
+    }
+
     #[inline(always)]
-    fn add(&self, acc: &mut [i32], k: usize, t: usize, _chans: &[u32]) {
+    fn add(&self, acc: &mut [i32], tally: &mut [i32], k: usize, t: usize, _chans: &[u32]) {
         // SAFETY: a `Form::Quads` exists only when `dot4::available()`.
-        unsafe { super::dot4::add(acc, self.q.offset(k), self.sites.of(t), self.q.shift) }
+        unsafe { super::dot4::add(acc, tally, self.q.offset(k), self.sites.of(t), self.q.shift) }
     }
 }
 
@@ -205,6 +225,9 @@ fn accumulate_part<A: Adder>(x: Accumulate<'_, '_, A>) -> Vec<u64> {
     let [sz, sy, sx] = pr.kernel.size;
     let (gy, gx) = (pr.src_grid.y, pr.src_grid.x);
     let mut ops = vec![0u64; dm.blocks()];
+    // The adder's own tally of each site block, when it keeps one.
+    let lanes = w.tally_lanes();
+    let mut tally = vec![0i32; dm.site_blocks * lanes];
     let (r0, r1) = (part.lo / nx, part.hi / nx);
     for (slo, shi) in src_site_ranges(pr, r0, r1) {
         let mut i = sp.sites.partition_point(|&s| (s as usize) < slo);
@@ -254,8 +277,13 @@ fn accumulate_part<A: Adder>(x: Accumulate<'_, '_, A>) -> Vec<u64> {
                             }
                             part.touched[l] = true;
                             let chans = &sp.chans[sp.ptr[t] as usize..sp.ptr[t + 1] as usize];
-                            w.add(&mut part.a[l * c..(l + 1) * c], k, t, chans);
-                            let ob = &mut ops[(o / dm.sites_per_block) * groups..][..groups];
+                            let b = o / dm.sites_per_block;
+                            let tb = &mut tally[b * lanes..(b + 1) * lanes];
+                            w.add(&mut part.a[l * c..(l + 1) * c], tb, k, t, chans);
+                            if lanes > 0 {
+                                continue;
+                            }
+                            let ob = &mut ops[b * groups..][..groups];
                             for &ci in chans {
                                 let ci = ci as usize;
                                 for (n, &k) in
@@ -269,6 +297,17 @@ fn accumulate_part<A: Adder>(x: Accumulate<'_, '_, A>) -> Vec<u64> {
                 }
             }
             i = end;
+        }
+    }
+    if lanes > 0 {
+        let gr = Groups {
+            groups,
+            size: dm.channels_per_block,
+        };
+        for (b, t) in tally.chunks_exact(lanes).enumerate() {
+            for (grp, n) in ops[b * groups..(b + 1) * groups].iter_mut().enumerate() {
+                *n = Tally::ops(t, grp, gr, c);
+            }
         }
     }
     ops

@@ -149,7 +149,8 @@ impl ChipState for EventState {
                 let pr = &ctx.g.projs[j];
                 let on_chip = ctx.roles[pr.dst.index()] == Role::Chip;
                 let q = ctx.q.projs[j].as_ref().filter(|_| on_chip)?;
-                Form::of(&q.weight, pr.c_in, pr.c_out, vnni)
+                let dm = ctx.map.pops[pr.dst.index()].as_ref()?;
+                Form::of(&q.weight, pr, dm, vnni)
             })
             .collect();
         EventState { pops, nnz, forms }
