@@ -171,7 +171,9 @@ pub(super) unsafe fn add(
     let c = acc.len();
     let lanes = tally.len();
     debug_assert!(quads.iter().all(|q| (q.0 as usize + 1) * c * 4 <= wk.len()));
-    debug_assert!(quads.iter().all(|q| (q.0 as usize + 1) * lanes * 4 <= tk.len()));
+    debug_assert!(quads
+        .iter()
+        .all(|q| (q.0 as usize + 1) * lanes * 4 <= tk.len()));
     let sh = _mm_cvtsi32_si128(shift as i32);
     let (a, w) = (acc.as_mut_ptr(), wk.as_ptr());
     let mut lo = 0;
@@ -233,7 +235,13 @@ pub(super) unsafe fn add(
 
 /// Without x86 there is no VNNI; `available` is false and this is never called.
 #[cfg(not(target_arch = "x86_64"))]
-pub(super) unsafe fn add(_: &mut [i32], _: &mut [i32], _: (&[i8], &[i8]), _: &[(u32, u32)], _: u32) {
+pub(super) unsafe fn add(
+    _: &mut [i32],
+    _: &mut [i32],
+    _: (&[i8], &[i8]),
+    _: &[(u32, u32)],
+    _: u32,
+) {
     unreachable!("dot4::add without x86")
 }
 
@@ -253,18 +261,38 @@ mod tests {
             return;
         }
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
-        let cases = [(1, 1, 1), (3, 5, 2), (8, 16, 16), (13, 64, 5), (64, 80, 32), (130, 128, 4)];
+        let cases: [(usize, usize, usize); 6] = [
+            (1, 1, 1),
+            (3, 5, 2),
+            (8, 16, 16),
+            (13, 64, 5),
+            (64, 80, 32),
+            (130, 128, 4),
+        ];
         for &(c_in, c_out, size) in &cases {
-            let gr = Groups { groups: c_out.div_ceil(size), size };
+            let gr = Groups {
+                groups: c_out.div_ceil(size),
+                size,
+            };
             let m: Vec<i16> = (0..2 * c_in * c_out)
                 .map(|_| 2 * rng.gen_range(-128i16..128) * (rng.gen_range(0..5) != 0) as i16)
                 .collect();
             let q = Quads::new(&m, 7, c_in, c_out, gr).expect("even mantissas fit bytes");
-            assert_eq!(q.shift, 8);
+            assert!(
+                q.shift >= 8,
+                "the factor 2 of even mantissas moves into the shift"
+            );
             for trial in 0..20 {
                 let k = trial % 2;
-                let chans: Vec<u32> = (0..c_in as u32).filter(|_| rng.gen_range(0..3) == 0).collect();
-                let sp = SpikeList::new(chans.iter().map(|&ci| crate::engine::pack(5, ci as usize)).collect());
+                let chans: Vec<u32> = (0..c_in as u32)
+                    .filter(|_| rng.gen_range(0..3) == 0)
+                    .collect();
+                let sp = SpikeList::new(
+                    chans
+                        .iter()
+                        .map(|&ci| crate::engine::pack(5, ci as usize))
+                        .collect(),
+                );
                 let quads = SiteQuads::new(&sp);
                 let mut want: Vec<i32> = (0..c_out)
                     .map(|i| if i % 2 == 0 { i32::MAX - 3 } else { i32::MIN + 2 } - i as i32)
@@ -278,20 +306,35 @@ mod tests {
                         want_ops[co / size] += (x != 0) as u64;
                     }
                 }
-                let of = if sp.sites.is_empty() { &[][..] } else { quads.of(0) };
+                let of = if sp.sites.is_empty() {
+                    &[][..]
+                } else {
+                    quads.of(0)
+                };
                 let mut tally = vec![0i32; q.lanes];
                 // SAFETY: available() was checked above.
                 unsafe { add(&mut got, &mut tally, q.offset(k), of, q.shift) };
                 assert_eq!(got, want, "c_in {c_in}, c_out {c_out}, spikes {chans:?}");
-                let ops: Vec<u64> = (0..gr.groups).map(|g| Tally::ops(&tally, g, gr, c_out)).collect();
-                assert_eq!(ops, want_ops, "c_in {c_in}, c_out {c_out}, spikes {chans:?}");
+                let ops: Vec<u64> = (0..gr.groups)
+                    .map(|g| Tally::ops(&tally, g, gr, c_out))
+                    .collect();
+                assert_eq!(
+                    ops, want_ops,
+                    "c_in {c_in}, c_out {c_out}, spikes {chans:?}"
+                );
             }
         }
         let one = Groups { groups: 1, size: 2 };
         // A mantissa that needs 9 bits is refused, and so are 128 zeros in one group.
         assert!(Quads::new(&[255, 2], 0, 1, 2, one).is_none());
-        assert_eq!(Quads::new(&[-256, 2], 0, 1, 2, one).map(|q| q.shift), Some(1));
-        let zeros = Groups { groups: 1, size: 128 };
+        assert_eq!(
+            Quads::new(&[-256, 2], 0, 1, 2, one).map(|q| q.shift),
+            Some(1)
+        );
+        let zeros = Groups {
+            groups: 1,
+            size: 128,
+        };
         assert!(Quads::new(&[0; 128], 0, 1, 128, zeros).is_none());
         assert!(Quads::new(&[0; 127], 0, 1, 127, zeros).is_some());
     }

@@ -67,7 +67,10 @@ impl Form {
         // Spikes that can reach one block in one delivery.
         let reach = dm.sites_per_block as u64 * pr.kernel.volume() as u64 * pr.c_in as u64;
         let quads = vnni && reach < i32::MAX as u64;
-        match quads.then(|| Quads::new(&m, shift, pr.c_in, pr.c_out, gr)).flatten() {
+        match quads
+            .then(|| Quads::new(&m, shift, pr.c_in, pr.c_out, gr))
+            .flatten()
+        {
             Some(q) => Some(Form::Quads(q)),
             None => Some(Form::Narrow(m, shift)),
         }
@@ -94,12 +97,20 @@ pub(super) fn deliver(
             accumulate(ctx, pr, sp, &QuadRows { q, sites: &sites }, nnz, dm, dst)
         }
         Some(Form::Narrow(w, shift)) => {
-            let rows = Rows { w: &w[..], shift: *shift, block: pr.c_in * pr.c_out };
+            let rows = Rows {
+                w: &w[..],
+                shift: *shift,
+                block: pr.c_in * pr.c_out,
+            };
             accumulate(ctx, pr, sp, &rows, nnz, dm, dst)
         }
         None => {
             let w = &ctx.q.projs[j].as_ref().expect("quantised").weight;
-            let rows = Rows { w: &w[..], shift: 0, block: pr.c_in * pr.c_out };
+            let rows = Rows {
+                w: &w[..],
+                shift: 0,
+                block: pr.c_in * pr.c_out,
+            };
             accumulate(ctx, pr, sp, &rows, nnz, dm, dst)
         }
     };

@@ -37,7 +37,7 @@ use serde::Serialize;
 use super::hw::{CoreLimits, Hardware};
 use super::placement::Placement;
 use crate::error::{Error, Result, Setting};
-use crate::graph::SynapticGraph;
+use crate::graph::{Projection, SynapticGraph};
 
 /// Where a core sits: chip, tile within the chip, core within the tile.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize)]
@@ -476,9 +476,18 @@ fn block_usage(
         if !mapped[pr.src.index()] {
             continue;
         }
-        // Presynaptic sites reaching the block, with how many of its sites each
-        // reaches (counted in a per-thread scratch indexed by site, no sort).
-        let mut used_k = vec![false; pr.kernel.volume()];
+        if sharing {
+            let mut used_k = vec![false; pr.kernel.volume()];
+            u.input_axons += shared_reach(pr, s0, s1, &mut used_k);
+            let windows = (u.neurons as usize).div_ceil(c.compartment_window) as u64;
+            let k_used = used_k.iter().filter(|&&b| b).count();
+            u.synapse_bits +=
+                windows * (k_used * pr.c_in) as u64 * list_bits(c, cg as u64, index_bits);
+            continue;
+        }
+        // Without sharing: presynaptic sites reaching the block, with how many
+        // of its sites each reaches (counted in a per-thread scratch indexed
+        // by site, no sort).
         let reach: Vec<u64> = REACH.with_borrow_mut(|(count, seen)| {
             if count.len() < pr.src_grid.sites() {
                 count.resize(pr.src_grid.sites(), 0);
@@ -486,15 +495,14 @@ fn block_usage(
             seen.clear();
             for s in s0..s1 {
                 let [z, y, x] = pr.dst_grid.coords(s);
-                for &(iz, kz) in pr.inv[0].of(z) {
-                    for &(iy, ky) in pr.inv[1].of(y) {
-                        for &(ix, kx) in pr.inv[2].of(x) {
+                for &(iz, _) in pr.inv[0].of(z) {
+                    for &(iy, _) in pr.inv[1].of(y) {
+                        for &(ix, _) in pr.inv[2].of(x) {
                             let i = pr.src_grid.site(iz as usize, iy as usize, ix as usize);
                             if count[i] == 0 {
                                 seen.push(i);
                             }
                             count[i] += 1;
-                            used_k[pr.k_index(kz, ky, kx)] = true;
                         }
                     }
                 }
@@ -503,19 +511,11 @@ fn block_usage(
                 .map(|&i| std::mem::take(&mut count[i]) as u64)
                 .collect()
         });
-        if sharing {
-            u.input_axons += reach.len() as u64;
-            let windows = (u.neurons as usize).div_ceil(c.compartment_window) as u64;
-            let k_used = used_k.iter().filter(|&&b| b).count();
-            u.synapse_bits +=
-                windows * (k_used * pr.c_in) as u64 * list_bits(c, cg as u64, index_bits);
-        } else {
-            u.input_axons += (reach.len() * pr.c_in) as u64;
-            u.synapse_bits += reach
-                .iter()
-                .map(|&t| pr.c_in as u64 * list_bits(c, t * cg as u64, index_bits))
-                .sum::<u64>();
-        }
+        u.input_axons += (reach.len() * pr.c_in) as u64;
+        u.synapse_bits += reach
+            .iter()
+            .map(|&t| pr.c_in as u64 * list_bits(c, t * cg as u64, index_bits))
+            .sum::<u64>();
     }
     // One output axon per destination core of each of the block's sites.
     let nd = out[s1] - out[s0];
@@ -525,6 +525,49 @@ fn block_usage(
         nd * cg as u64
     };
     u
+}
+
+/// The distinct presynaptic sites of `pr` that reach destination sites
+/// `s0..s1`, with the kernel offsets they use marked in `used_k`. Row by
+/// row of the destination: a row's sites `xa..=xb` are reached from the
+/// source rows of its (z, y) through the union of their x sources, and
+/// every (kz, ky) of the row pairs with every kx of that union; the count
+/// is the union over the block's rows of each source row's x set.
+fn shared_reach(pr: &Projection, s0: usize, s1: usize, used_k: &mut [bool]) -> u64 {
+    let (nx, words) = (pr.dst_grid.x, pr.src_grid.x.div_ceil(64));
+    // Per source row reached: its x sources as a bitmap.
+    let mut rows: Vec<(usize, Vec<u64>)> = Vec::new();
+    let mut xs = vec![0u64; words];
+    let mut kx_used = vec![false; pr.kernel.size[2]];
+    let mut s = s0;
+    while s < s1 {
+        let [z, y, xa] = pr.dst_grid.coords(s);
+        let xb = (nx - 1).min(xa + (s1 - s) - 1);
+        xs.fill(0);
+        kx_used.fill(false);
+        for x in xa..=xb {
+            for &(ix, kx) in pr.inv[2].of(x) {
+                xs[ix as usize / 64] |= 1 << (ix % 64);
+                kx_used[kx as usize] = true;
+            }
+        }
+        for &(iz, kz) in pr.inv[0].of(z) {
+            for &(iy, ky) in pr.inv[1].of(y) {
+                let r = iz as usize * pr.src_grid.y + iy as usize;
+                match rows.iter_mut().find(|e| e.0 == r) {
+                    Some(e) => e.1.iter_mut().zip(&xs).for_each(|(a, b)| *a |= b),
+                    None => rows.push((r, xs.clone())),
+                }
+                for kx in (0..kx_used.len()).filter(|&kx| kx_used[kx]) {
+                    used_k[pr.k_index(kz, ky, kx as u32)] = true;
+                }
+            }
+        }
+        s += xb - xa + 1;
+    }
+    rows.iter()
+        .flat_map(|(_, b)| b.iter().map(|w| w.count_ones() as u64))
+        .sum()
 }
 
 /// Prefix sums over the sites of population `p` of their destination cores:
@@ -592,5 +635,56 @@ fn layer_report(name: &str, cores: usize, m: &PopMap, uses: &[Usage], caps: &Usa
         binding_limit: LIMITS[bind],
         max_utilisation: max_u,
         mean_utilisation: mean_u,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::{init, network::Network, topology::Topology};
+
+    /// `shared_reach` row by row equals the distinct sources and kernel
+    /// offsets counted site by site, on every projection of the micro model
+    /// (strided, transposed and BEV ones) and blocks that start and end
+    /// mid-row, span rows or are one site.
+    #[test]
+    fn shared_reach_equals_site_by_site() {
+        let toml = include_str!("../../models/spikingrtnh-micro.toml");
+        let topo = Topology::from_toml(toml, "spikingrtnh-micro.toml").expect("micro");
+        let net = Network::new(topo.clone(), &init::random_tensors(&topo, 3)).expect("network");
+        let g = SynapticGraph::compile(&net).expect("graph");
+        for pr in &g.projs {
+            let n = pr.dst_grid.sites();
+            for (s0, len) in [
+                (0, n),
+                (0, 1),
+                (n / 3, 7),
+                (5, pr.dst_grid.x + 3),
+                (n - 1, 1),
+            ] {
+                let s1 = (s0 + len).min(n);
+                let mut want_k = vec![false; pr.kernel.volume()];
+                let mut sites = std::collections::BTreeSet::new();
+                for s in s0..s1 {
+                    let [z, y, x] = pr.dst_grid.coords(s);
+                    for &(iz, kz) in pr.inv[0].of(z) {
+                        for &(iy, ky) in pr.inv[1].of(y) {
+                            for &(ix, kx) in pr.inv[2].of(x) {
+                                sites.insert(pr.src_grid.site(
+                                    iz as usize,
+                                    iy as usize,
+                                    ix as usize,
+                                ));
+                                want_k[pr.k_index(kz, ky, kx)] = true;
+                            }
+                        }
+                    }
+                }
+                let mut got_k = vec![false; pr.kernel.volume()];
+                let got = shared_reach(pr, s0, s1, &mut got_k);
+                assert_eq!(got, sites.len() as u64, "sites {s0}..{s1}");
+                assert_eq!(got_k, want_k, "kernel offsets of sites {s0}..{s1}");
+            }
+        }
     }
 }

@@ -602,7 +602,8 @@ fn drive<S: ChipState>(inputs: &Inputs<'_>, opts: SimOptions) -> Result<SimResul
             messages,
         });
     }
-    let (head, host_acs) = host_readouts(g, roles, &depth, &host_spikes, float_steps, chip_steps);
+    let steps_of = (float_steps, chip_steps);
+    let (head, host_acs) = host_readouts(g, roles, &depth, &host_spikes, steps_of, opts.threads);
     Ok(SimResult {
         steps,
         depth,
@@ -741,23 +742,25 @@ pub(super) fn merge_cores(
     (cores, msgs)
 }
 
-/// The host's readouts: float gather of the aligned spikes, time-averaged.
+/// The host's readouts: float gather of the aligned spikes, time-averaged;
+/// the readouts on `threads` threads (each sums in the canonical order).
 fn host_readouts(
     g: &SynapticGraph,
     roles: &[Role],
     depth: &[usize],
     spikes: &[Vec<Vec<u64>>],
-    float_steps: usize,
-    chip_steps: usize,
+    (float_steps, chip_steps): (usize, usize),
+    threads: usize,
 ) -> (HeadOutput, u64) {
-    let mut maps = Vec::new();
-    let (mut hy, mut hx) = (0, 0);
-    let mut acs = 0u64;
-    for (r, pop) in g.pops.iter().enumerate() {
-        if roles[r] != Role::HostReadout || pop.kind != PopKind::Readout {
-            continue;
-        }
+    let readouts: Vec<usize> = (0..g.pops.len())
+        .filter(|&r| roles[r] == Role::HostReadout && g.pops[r].kind == PopKind::Readout)
+        .collect();
+    let bounds = aligned_bounds(readouts.len(), 1, threads.max(1));
+    let ranges: Vec<&[usize]> = bounds.windows(2).map(|b| &readouts[b[0]..b[1]]).collect();
+    let one = |r: usize| -> (ReadoutMap, u64) {
+        let pop = &g.pops[r];
         let c = pop.channels;
+        let mut acs = 0u64;
         let mut sum = vec![0.0f32; pop.neurons()];
         for t in 0..float_steps {
             let mut acc = vec![0.0f32; pop.neurons()];
@@ -788,13 +791,22 @@ fn host_readouts(
                 *s += a + pop.bias[i % c];
             }
         }
-        hy = pop.grid.y;
-        hx = pop.grid.x;
-        maps.push(ReadoutMap {
+        let map = ReadoutMap {
             name: pop.name.clone(),
             channels: c,
             data: sum.iter().map(|v| v / float_steps as f32).collect(),
-        });
+        };
+        (map, acs)
+    };
+    let per_range = par_map(ranges, |rs| rs.iter().map(|&r| one(r)).collect::<Vec<_>>());
+    let (mut maps, mut acs) = (Vec::new(), 0u64);
+    for (m, a) in per_range.into_iter().flatten() {
+        maps.push(m);
+        acs += a;
     }
+    // The head's grid is the last readout's, as the maps are in population order.
+    let (hy, hx) = readouts
+        .last()
+        .map_or((0, 0), |&r| (g.pops[r].grid.y, g.pops[r].grid.x));
     (HeadOutput { y: hy, x: hx, maps }, acs)
 }
