@@ -230,7 +230,7 @@ impl Mapping {
             mapped[p] = true;
         }
         for &(p, a) in placed {
-            let out = destination_cores(g, &pops, &mapped, p);
+            let out = destination_cores(g, &pops, &mapped, p, 1);
             let u = block_usage(g, hw, &pops, &mapped, p, 0, sharing, &out);
             let e = per_core.entry(a).or_default();
             e.neurons += u.neurons;
@@ -275,10 +275,14 @@ impl Mapping {
         let caps = Usage::caps(&hw.core);
         let mut reports: Vec<Option<LayerMap>> = vec![None; g.pops.len()];
         // Destinations first: a block's output axons depend on its targets' blocks.
+        // Per population: `destination_cores`, which the report reuses (its
+        // destinations' shapes are fixed before it is partitioned).
+        let mut outs: Vec<Vec<u64>> = vec![Vec::new(); g.pops.len()];
         for p in (0..g.pops.len()).rev().filter(|&p| mapped[p]) {
             let pop = &g.pops[p];
             let nmax = hw.core.neurons;
-            let out = destination_cores(g, &pops, mapped, p);
+            outs[p] = destination_cores(g, &pops, mapped, p, threads);
+            let out = &outs[p];
             let mut best: Option<PopMap> = None;
             let mut failure: Option<(usize, u64, u64)> = None;
             let mut groups = 1;
@@ -319,7 +323,7 @@ impl Mapping {
                             let per_range = super::sim::par_map(ranges, |bs| {
                                 let mut worst = Usage::default();
                                 for &b in bs {
-                                    let u = block_usage(g, hw, trial, mapped, p, b, sharing, &out);
+                                    let u = block_usage(g, hw, trial, mapped, p, b, sharing, out);
                                     if let Some(x) = u.exceeds(&caps) {
                                         return Err(x);
                                     }
@@ -346,7 +350,8 @@ impl Mapping {
                             }
                             // Sampled blocks can miss the worst one: confirm on every block.
                             let mut spb = lo;
-                            if fits(spb, false).is_err() {
+                            let mut full = fits(spb, false);
+                            if full.is_err() {
                                 let (mut a, mut b) = (1, spb - 1);
                                 while a < b {
                                     let mid = (a + b).div_ceil(2);
@@ -357,8 +362,9 @@ impl Mapping {
                                     }
                                 }
                                 spb = a.max(1);
+                                full = fits(spb, false);
                             }
-                            match fits(spb, false) {
+                            match full {
                                 Ok(_) => {
                                     let cand = shape(spb);
                                     if best.as_ref().is_none_or(|b| cand.blocks() < b.blocks()) {
@@ -406,13 +412,13 @@ impl Mapping {
         let addrs = super::placement::place(g, &hw.mesh, &mut pops, placement);
         for p in 0..g.pops.len() {
             let Some(m) = pops[p].as_ref() else { continue };
-            let out = destination_cores(g, &pops, mapped, p);
+            let out = &outs[p];
             // Every block's use, on `threads` threads over block ranges (the same result).
             let bounds = super::sim::aligned_bounds(m.blocks(), 1, threads);
             let ranges: Vec<(usize, usize)> = bounds.windows(2).map(|w| (w[0], w[1])).collect();
             let uses: Vec<Usage> = super::sim::par_map(ranges, |(lo, hi)| {
                 (lo..hi)
-                    .map(|b| block_usage(g, hw, &pops, mapped, p, b, sharing, &out))
+                    .map(|b| block_usage(g, hw, &pops, mapped, p, b, sharing, out))
                     .collect::<Vec<_>>()
             })
             .concat();
@@ -580,10 +586,10 @@ fn destination_cores(
     pops: &[Option<PopMap>],
     mapped: &[bool],
     p: usize,
+    threads: usize,
 ) -> Vec<u64> {
     let sites = g.pops[p].grid.sites();
     let mut out = vec![0u64; sites + 1];
-    let mut sbs = Vec::new();
     for &j in &g.pops[p].outgoing {
         let pr = &g.projs[j];
         let dm = if mapped[pr.dst.index()] {
@@ -591,21 +597,26 @@ fn destination_cores(
         } else {
             None
         };
-        let runs = dm.map(|_| super::fixed_delivery::x_runs(pr));
-        for s in 0..sites {
-            out[s + 1] += match (dm, runs.as_ref()) {
-                (Some(dm), Some(runs)) => {
-                    super::fixed_delivery::target_site_blocks(
-                        pr,
-                        runs,
-                        s,
-                        dm.sites_per_block,
-                        &mut sbs,
-                    );
+        let Some(dm) = dm else {
+            out[1..].iter_mut().for_each(|n| *n += 1);
+            continue;
+        };
+        let runs = super::fixed_delivery::x_runs(pr);
+        // Site ranges on the threads; each site's count is its own.
+        let bounds = super::sim::aligned_bounds(sites, 1, threads);
+        let ranges: Vec<(usize, usize)> = bounds.windows(2).map(|w| (w[0], w[1])).collect();
+        let counts = super::sim::par_map(ranges, |(lo, hi)| {
+            let mut sbs = Vec::new();
+            (lo..hi)
+                .map(|s| {
+                    let spb = dm.sites_per_block;
+                    super::fixed_delivery::target_site_blocks(pr, &runs, s, spb, &mut sbs);
                     (sbs.len() * dm.channel_groups) as u64
-                }
-                _ => 1,
-            };
+                })
+                .collect::<Vec<_>>()
+        });
+        for (n, k) in out[1..].iter_mut().zip(counts.into_iter().flatten()) {
+            *n += k;
         }
     }
     for s in 0..sites {
