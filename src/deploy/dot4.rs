@@ -175,26 +175,64 @@ pub(super) unsafe fn add(
         .iter()
         .all(|q| (q.0 as usize + 1) * lanes * 4 <= tk.len()));
     let sh = _mm_cvtsi32_si128(shift as i32);
-    let (a, w) = (acc.as_mut_ptr(), wk.as_ptr());
-    let mut lo = 0;
-    // Four registers (64 lanes) per pass over the quads, then one at a time.
-    while lo + 64 <= c {
+    let (a, w, tp) = (acc.as_mut_ptr(), wk.as_ptr(), tally.as_mut_ptr());
+
+    /// One pass over the quads for the 64 lanes from `lo`, and, with
+    /// `TALLY`, the tally's 16 lanes in the same pass.
+    #[inline]
+    #[target_feature(enable = "avx512f,avx512vnni")]
+    unsafe fn pass64<const TALLY: bool>(
+        (a, tp): (*mut i32, *mut i32),
+        (w, tk): (*const i8, *const i8),
+        c: usize,
+        lo: usize,
+        quads: &[(u32, u32)],
+        sh: __m128i,
+    ) {
         let mut r = [_mm512_setzero_si512(); 4];
+        // SAFETY (all blocks): the caller's bounds, checked in `add`: quad
+        // g's rows for lanes lo..lo + 64 lie inside the weights, its first
+        // 16 tally lanes inside the tally rows, lanes lo..lo + 64 inside acc.
+        let mut t = if TALLY {
+            unsafe { _mm512_loadu_si512(tp.cast()) }
+        } else {
+            _mm512_setzero_si512()
+        };
         for &(g, bits) in quads {
             let s = _mm512_set1_epi32(bits as i32);
-            // SAFETY: quad g's rows for lanes lo..lo + 64 lie inside wk.
             let p = unsafe { w.add((g as usize * c + lo) * 4) };
             for (j, r) in r.iter_mut().enumerate() {
                 let x = unsafe { _mm512_loadu_si512(p.add(64 * j).cast()) };
                 *r = _mm512_dpbusd_epi32(*r, s, x);
             }
+            if TALLY {
+                let x = unsafe { _mm512_loadu_si512(tk.add(g as usize * 64).cast()) };
+                t = _mm512_dpbusd_epi32(t, s, x);
+            }
         }
         for (j, r) in r.iter().enumerate() {
-            // SAFETY: lanes lo + 16 j .. lo + 16 (j + 1) lie inside acc.
             unsafe {
                 let q = a.add(lo + 16 * j);
                 let sum = _mm512_add_epi32(_mm512_loadu_si512(q.cast()), _mm512_sll_epi32(*r, sh));
                 _mm512_storeu_si512(q.cast(), sum);
+            }
+        }
+        if TALLY {
+            unsafe { _mm512_storeu_si512(tp.cast(), t) };
+        }
+    }
+
+    // A tally of one register rides along the first 64-lane pass.
+    let fused = lanes == 16 && c >= 64;
+    let mut lo = 0;
+    // Four registers (64 lanes) per pass over the quads, then one at a time.
+    while lo + 64 <= c {
+        // SAFETY: lo + 64 <= c, and the bounds asserted above.
+        unsafe {
+            if fused && lo == 0 {
+                pass64::<true>((a, tp), (w, tk.as_ptr()), c, lo, quads, sh);
+            } else {
+                pass64::<false>((a, tp), (w, tk.as_ptr()), c, lo, quads, sh);
             }
         }
         lo += 64;
@@ -217,12 +255,15 @@ pub(super) unsafe fn add(
         }
         lo += n;
     }
+    if fused {
+        return;
+    }
     // The tally: whole registers (its lanes are a multiple of 16).
     for lo in (0..lanes).step_by(16) {
         // SAFETY: lanes lo .. lo + 16 lie inside tally, and inside every
         // quad's tally row of tk.
         unsafe {
-            let q = tally.as_mut_ptr().add(lo);
+            let q = tp.add(lo);
             let mut r = _mm512_loadu_si512(q.cast());
             for &(g, bits) in quads {
                 let x = _mm512_loadu_si512(tk.as_ptr().add((g as usize * lanes + lo) * 4).cast());
