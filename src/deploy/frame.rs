@@ -340,23 +340,42 @@ impl Deployment {
                 },
             });
         }
-        // Fidelity.
+        // Fidelity: every (layer, float step) compared on the threads, items
+        // interleaved over them; the integer counts add up in any order.
         let fixed = r.spikes.as_ref().expect("recorded");
-        let mut fl = Vec::new();
-        for (p, role) in self.roles.iter().enumerate() {
-            if *role != Role::Chip {
-                continue;
-            }
-            let (mut both, mut union, mut nf, mut nx) = (0u64, 0u64, 0u64, 0u64);
-            for t in 0..inputs.len() {
+        let chip: Vec<usize> = (0..g.pops.len())
+            .filter(|&p| self.roles[p] == Role::Chip)
+            .collect();
+        let items: Vec<(usize, usize)> = chip
+            .iter()
+            .enumerate()
+            .flat_map(|(i, _)| (0..inputs.len()).map(move |t| (i, t)))
+            .collect();
+        let threads = self.cfg.threads.clamp(1, items.len().max(1));
+        let per_thread = sim::par_map((0..threads).collect(), |k| {
+            // Per chip layer: common, union, float and fixed spikes.
+            let mut acc = vec![[0u64; 4]; chip.len()];
+            for &(i, t) in items.iter().skip(k).step_by(threads) {
+                let p = chip[i];
                 let a = &rec.per_pop[p][t];
                 let b = fixed[p].get(t + r.depth[p]).map_or(&[][..], |v| &v[..]);
                 let common = sorted_common(a, b);
-                both += common;
-                union += a.len() as u64 + b.len() as u64 - common;
-                nf += a.len() as u64;
-                nx += b.len() as u64;
+                let n = [
+                    common,
+                    a.len() as u64 + b.len() as u64 - common,
+                    a.len() as u64,
+                    b.len() as u64,
+                ];
+                acc[i].iter_mut().zip(n).for_each(|(x, y)| *x += y);
             }
+            acc
+        });
+        let mut fl = Vec::new();
+        for (i, &p) in chip.iter().enumerate() {
+            let [both, union, nf, nx] = per_thread.iter().fold([0u64; 4], |mut s, acc| {
+                s.iter_mut().zip(acc[i]).for_each(|(x, y)| *x += y);
+                s
+            });
             fl.push(LayerFidelity {
                 layer: g.pops[p].name.clone(),
                 float_spikes: nf,
