@@ -4,23 +4,24 @@
 //!
 //! Contract: `Quads::new` keeps a projection's stored weights as signed
 //! 8-bit mantissas with one shift (the quantised weights are `m << (6 +
-//! exp)`; with 8-bit weights `m` is even, so `m / 2` fits a byte), laid out
-//! per kernel offset as `[channel quad][c_out][4]`, the four channels of a
-//! quad interleaved per output channel (missing channels of the last quad
-//! are zero). `SiteQuads` lists, per spiking site, its spiking channels as
-//! (quad, four 0/1 bytes), skipping quads without a spike. `add` adds, for
-//! every such quad, the spike bytes dotted with the four weight rows, summed
-//! in i32 lanes, shifted once and added to the currents. The same
-//! instructions keep the synaptic-op tally of the target's block: beside the
-//! weights, each channel has the tally row `[1, zeros of group 0, zeros of
-//! group 1, ...]` (its stored zero weights per destination channel group), so
-//! the tally sums the spikes that reached the block and their zero weights
-//! per group; the group's synaptic ops are its size times the first minus
-//! the second (`Tally::ops`). Integer addition
-//! wraps and is associative, so the currents equal the rows added one by
-//! one (`fixed_delivery`'s i16/i32 path, the fallback and the reference of
-//! the unit test below). `available` says whether the CPU has the
-//! instructions; without them the run takes the fallback.
+//! exp)`; with 8-bit weights `m` is even, and `fixed_delivery::narrow`
+//! moves every common factor of two into the shift, so its mantissas fit a
+//! byte), laid out per kernel offset as `[channel quad][c_out][4]`: the
+//! four channels of a quad interleaved per output channel (missing channels
+//! of the last quad are zero). `SiteQuads` lists, per spiking site, its
+//! spiking channels as (quad, four 0/1 bytes), skipping quads without a
+//! spike. `add` adds, for every such quad, the spike bytes dotted with the
+//! four weight rows, summed in i32 lanes, shifted once and added to the
+//! currents. The same instructions keep the synaptic-op tally of the
+//! target's block: beside the weights, each channel has the tally row `[1,
+//! zeros of group 0, zeros of group 1, ...]` (its stored zero weights per
+//! destination channel group), so the tally sums the spikes that reached
+//! the block and their zero weights per group; a group's synaptic ops are
+//! its size times the first minus the second (`Tally::ops`). Integer
+//! addition wraps and is associative, so the currents equal the rows added
+//! one by one (`fixed_delivery`'s i16/i32 path, the fallback and the
+//! reference of the unit test below). `available` says whether the CPU has
+//! the instructions; without them the run takes the fallback.
 
 use super::sim::SpikeList;
 
@@ -46,17 +47,11 @@ pub(super) struct Groups {
 
 impl Quads {
     /// From `m` (`[kernel offset][c_in][c_out]` mantissas whose current is
-    /// `m << shift`), with the zero weights tallied per group `gr`; `None`
-    /// when some mantissa does not fit a signed byte (after moving every
-    /// common factor of two into the shift) or some row has more than 127
-    /// zero weights in one group.
+    /// `m << shift`, as `fixed_delivery::narrow` gives them: every common
+    /// factor of two is already in the shift), with the zero weights
+    /// tallied per group `gr`; `None` when some mantissa does not fit a
+    /// signed byte or some row has more than 127 zero weights in one group.
     pub fn new(m: &[i16], shift: u32, c_in: usize, c_out: usize, gr: Groups) -> Option<Quads> {
-        let tz = m
-            .iter()
-            .filter(|&&x| x != 0)
-            .map(|x| x.trailing_zeros())
-            .min()
-            .unwrap_or(0);
         let quads = c_in.div_ceil(4);
         let lanes = (1 + gr.groups).next_multiple_of(16);
         let offsets = m.len() / (c_in * c_out);
@@ -68,7 +63,7 @@ impl Quads {
                 t[q * lanes * 4 + i] = 1;
                 for co in 0..c_out {
                     let x = m[(k * c_in + ci) * c_out + co];
-                    w[(q * c_out + co) * 4 + i] = i8::try_from(x >> tz).ok()?;
+                    w[(q * c_out + co) * 4 + i] = i8::try_from(x).ok()?;
                     if x == 0 {
                         let z = &mut t[(q * lanes + 1 + co / gr.size) * 4 + i];
                         *z = z.checked_add(1)?;
@@ -79,7 +74,7 @@ impl Quads {
         Some(Quads {
             w,
             t,
-            shift: shift + tz,
+            shift,
             quads,
             c_out,
             lanes,
@@ -302,27 +297,20 @@ mod tests {
             return;
         }
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
-        let cases: [(usize, usize, usize); 6] = [
-            (1, 1, 1),
-            (3, 5, 2),
-            (8, 16, 16),
-            (13, 64, 5),
-            (64, 80, 32),
-            (130, 128, 4),
-        ];
-        for &(c_in, c_out, size) in &cases {
+        // Input channels, output channels and group sizes of the cases.
+        let c_ins: [usize; 6] = [1, 3, 8, 13, 64, 130];
+        let c_outs: [usize; 6] = [1, 5, 16, 64, 80, 128];
+        let sizes: [usize; 6] = [1, 2, 16, 5, 32, 4];
+        for ((c_in, c_out), size) in c_ins.into_iter().zip(c_outs).zip(sizes) {
             let gr = Groups {
                 groups: c_out.div_ceil(size),
                 size,
             };
             let m: Vec<i16> = (0..2 * c_in * c_out)
-                .map(|_| 2 * rng.gen_range(-128i16..128) * (rng.gen_range(0..5) != 0) as i16)
+                .map(|_| rng.gen_range(-128i16..128) * (rng.gen_range(0..5) != 0) as i16)
                 .collect();
-            let q = Quads::new(&m, 7, c_in, c_out, gr).expect("even mantissas fit bytes");
-            assert!(
-                q.shift >= 8,
-                "the factor 2 of even mantissas moves into the shift"
-            );
+            let q = Quads::new(&m, 7, c_in, c_out, gr).expect("byte mantissas");
+            assert_eq!(q.shift, 7);
             for trial in 0..20 {
                 let k = trial % 2;
                 let chans: Vec<u32> = (0..c_in as u32)
@@ -366,12 +354,10 @@ mod tests {
             }
         }
         let one = Groups { groups: 1, size: 2 };
-        // A mantissa that needs 9 bits is refused, and so are 128 zeros in one group.
-        assert!(Quads::new(&[255, 2], 0, 1, 2, one).is_none());
-        assert_eq!(
-            Quads::new(&[-256, 2], 0, 1, 2, one).map(|q| q.shift),
-            Some(1)
-        );
+        // A mantissa outside a signed byte is refused, and so are 128 zeros in one group.
+        assert!(Quads::new(&[128, 2], 0, 1, 2, one).is_none());
+        assert!(Quads::new(&[-129, 2], 0, 1, 2, one).is_none());
+        assert!(Quads::new(&[-128, 127], 3, 1, 2, one).is_some_and(|q| q.shift == 3));
         let zeros = Groups {
             groups: 1,
             size: 128,

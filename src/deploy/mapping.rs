@@ -409,7 +409,7 @@ impl Mapping {
                 ),
             ));
         }
-        let addrs = super::placement::place(g, &hw.mesh, &mut pops, placement);
+        let addrs = super::placement::place(g, &hw.mesh, &mut pops, placement, threads);
         for p in 0..g.pops.len() {
             let Some(m) = pops[p].as_ref() else { continue };
             let out = &outs[p];

@@ -111,6 +111,7 @@ pub fn place(
     mesh: &Mesh,
     pops: &mut [Option<PopMap>],
     rule: Placement,
+    threads: usize,
 ) -> Vec<CoreAddr> {
     let mut n = 0;
     for m in pops.iter_mut().flatten() {
@@ -121,7 +122,7 @@ pub fn place(
         Placement::LayerOrder => core_slots(mesh, rule, n),
         Placement::Spatial => spatial(g, mesh, pops, n),
         Placement::MinHops => {
-            let adj = traffic(g, pops, n);
+            let adj = traffic(g, pops, n, threads);
             let a = core_slots(mesh, Placement::LayerOrder, n);
             let b = spatial(g, mesh, pops, n);
             let start = if cost(mesh, &adj, &b) < cost(mesh, &adj, &a) {
@@ -165,10 +166,16 @@ fn spatial(g: &SynapticGraph, mesh: &Mesh, pops: &[Option<PopMap>], n: usize) ->
 
 /// Static traffic between blocks, both directions: `adj[a]` lists `(b, w)`,
 /// `w` the presynaptic neurons of `a` with a synapse in `b` (the messages
-/// from `a` to `b` if each of its neurons fired once).
-fn traffic(g: &SynapticGraph, pops: &[Option<PopMap>], n: usize) -> Vec<Vec<(u32, u64)>> {
+/// from `a` to `b` if each of its neurons fired once). The source site
+/// blocks of a projection are counted on `threads` threads; every list is
+/// sorted and merged below, so the order they are found in does not matter.
+fn traffic(
+    g: &SynapticGraph,
+    pops: &[Option<PopMap>],
+    n: usize,
+    threads: usize,
+) -> Vec<Vec<(u32, u64)>> {
     let mut adj: Vec<Vec<(u32, u64)>> = vec![Vec::new(); n];
-    let mut dests: Vec<usize> = Vec::new();
     for (p, m) in pops.iter().enumerate() {
         let Some(m) = m else { continue };
         for &j in &g.pops[p].outgoing {
@@ -177,36 +184,43 @@ fn traffic(g: &SynapticGraph, pops: &[Option<PopMap>], n: usize) -> Vec<Vec<(u32
                 continue;
             };
             let runs = super::fixed_delivery::x_runs(pr);
-            let mut acc: std::collections::BTreeMap<usize, u64> = Default::default();
             let sites = pr.src_grid.sites();
-            for s in 0..sites {
-                super::fixed_delivery::target_site_blocks(
-                    pr,
-                    &runs,
-                    s,
-                    dm.sites_per_block,
-                    &mut dests,
-                );
-                for &sb in &dests {
-                    *acc.entry(sb).or_default() += 1;
-                }
-                // Flush at the end of each site block of the source.
-                if s + 1 == sites || (s + 1) % m.sites_per_block == 0 {
-                    let sb_src = s / m.sites_per_block;
-                    for gs in 0..m.channel_groups {
-                        let c0 = gs * m.channels_per_block;
-                        let nch = ((c0 + m.channels_per_block).min(g.pops[p].channels) - c0) as u64;
-                        let a = m.first_block + sb_src * m.channel_groups + gs;
-                        for (&sb, &k) in &acc {
-                            for gd in 0..dm.channel_groups {
-                                let b = dm.first_block + sb * dm.channel_groups + gd;
-                                adj[a].push((b as u32, k * nch));
-                                adj[b].push((a as u32, k * nch));
+            // Ranges of whole source site blocks: each flushes its own.
+            let bounds = super::sim::aligned_bounds(sites, m.sites_per_block, threads);
+            let ranges: Vec<(usize, usize)> = bounds.windows(2).map(|w| (w[0], w[1])).collect();
+            let edges = super::sim::par_map(ranges, |(lo, hi)| {
+                let mut edges: Vec<(u32, u32, u64)> = Vec::new();
+                let mut dests: Vec<usize> = Vec::new();
+                let mut acc: std::collections::BTreeMap<usize, u64> = Default::default();
+                for s in lo..hi {
+                    let spb = dm.sites_per_block;
+                    super::fixed_delivery::target_site_blocks(pr, &runs, s, spb, &mut dests);
+                    for &sb in &dests {
+                        *acc.entry(sb).or_default() += 1;
+                    }
+                    // Flush at the end of each site block of the source.
+                    if s + 1 == sites || (s + 1) % m.sites_per_block == 0 {
+                        let sb_src = s / m.sites_per_block;
+                        for gs in 0..m.channel_groups {
+                            let c0 = gs * m.channels_per_block;
+                            let nch =
+                                ((c0 + m.channels_per_block).min(g.pops[p].channels) - c0) as u64;
+                            let a = m.first_block + sb_src * m.channel_groups + gs;
+                            for (&sb, &k) in &acc {
+                                for gd in 0..dm.channel_groups {
+                                    let b = dm.first_block + sb * dm.channel_groups + gd;
+                                    edges.push((a as u32, b as u32, k * nch));
+                                }
                             }
                         }
+                        acc.clear();
                     }
-                    acc.clear();
                 }
+                edges
+            });
+            for (a, b, w) in edges.into_iter().flatten() {
+                adj[a as usize].push((b, w));
+                adj[b as usize].push((a, w));
             }
         }
     }
