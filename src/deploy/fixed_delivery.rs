@@ -19,7 +19,10 @@
 //!   message's synaptic ops are counted target by target.
 //!
 //! The additions are plain integer loops compiled for the widest SIMD the
-//! CPU has (`simd::dispatch`); the results do not depend on it.
+//! CPU has (`simd::dispatch`). With AVX-512 VNNI and weights that fit
+//! bytes (`Form::Quads`), `dot4` adds four channels' rows per instruction
+//! and tallies the synaptic ops in the same pass. The results do not
+//! depend on the path taken.
 
 use super::dot4::{Groups, Quads, SiteQuads, Tally};
 use super::fixed_pop::{Part, PopState};
@@ -64,9 +67,20 @@ impl Form {
             groups: dm.channel_groups,
             size: dm.channels_per_block,
         };
-        // Spikes that can reach one block in one delivery.
-        let reach = dm.sites_per_block as u64 * pr.kernel.volume() as u64 * pr.c_in as u64;
-        let quads = vnni && reach < i32::MAX as u64;
+        // Spikes that can reach one block in one delivery (its sites times
+        // the largest fan-in of a site times c_in); each adds at most 127
+        // zero weights to a tally lane.
+        let dims = [pr.dst_grid.z, pr.dst_grid.y, pr.dst_grid.x];
+        let fan_in: u64 = (0..3)
+            .map(|a| {
+                (0..dims[a])
+                    .map(|i| pr.inv[a].of(i).len())
+                    .max()
+                    .unwrap_or(0) as u64
+            })
+            .product();
+        let reach = dm.sites_per_block as u64 * fan_in * pr.c_in as u64;
+        let quads = vnni && reach * 128 < i32::MAX as u64;
         match quads
             .then(|| Quads::new(&m, shift, pr.c_in, pr.c_out, gr))
             .flatten()
