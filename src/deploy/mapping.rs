@@ -37,7 +37,7 @@ use serde::Serialize;
 use super::hw::{CoreLimits, Hardware};
 use super::placement::Placement;
 use crate::error::{Error, Result, Setting};
-use crate::graph::SynapticGraph;
+use crate::graph::{Projection, SynapticGraph};
 
 /// Where a core sits: chip, tile within the chip, core within the tile.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize)]
@@ -230,7 +230,7 @@ impl Mapping {
             mapped[p] = true;
         }
         for &(p, a) in placed {
-            let out = destination_cores(g, &pops, &mapped, p);
+            let out = destination_cores(g, &pops, &mapped, p, 1);
             let u = block_usage(g, hw, &pops, &mapped, p, 0, sharing, &out);
             let e = per_core.entry(a).or_default();
             e.neurons += u.neurons;
@@ -275,10 +275,14 @@ impl Mapping {
         let caps = Usage::caps(&hw.core);
         let mut reports: Vec<Option<LayerMap>> = vec![None; g.pops.len()];
         // Destinations first: a block's output axons depend on its targets' blocks.
+        // Per population: `destination_cores`, which the report reuses (its
+        // destinations' shapes are fixed before it is partitioned).
+        let mut outs: Vec<Vec<u64>> = vec![Vec::new(); g.pops.len()];
         for p in (0..g.pops.len()).rev().filter(|&p| mapped[p]) {
             let pop = &g.pops[p];
             let nmax = hw.core.neurons;
-            let out = destination_cores(g, &pops, mapped, p);
+            outs[p] = destination_cores(g, &pops, mapped, p, threads);
+            let out = &outs[p];
             let mut best: Option<PopMap> = None;
             let mut failure: Option<(usize, u64, u64)> = None;
             let mut groups = 1;
@@ -319,7 +323,7 @@ impl Mapping {
                             let per_range = super::sim::par_map(ranges, |bs| {
                                 let mut worst = Usage::default();
                                 for &b in bs {
-                                    let u = block_usage(g, hw, trial, mapped, p, b, sharing, &out);
+                                    let u = block_usage(g, hw, trial, mapped, p, b, sharing, out);
                                     if let Some(x) = u.exceeds(&caps) {
                                         return Err(x);
                                     }
@@ -346,7 +350,8 @@ impl Mapping {
                             }
                             // Sampled blocks can miss the worst one: confirm on every block.
                             let mut spb = lo;
-                            if fits(spb, false).is_err() {
+                            let mut full = fits(spb, false);
+                            if full.is_err() {
                                 let (mut a, mut b) = (1, spb - 1);
                                 while a < b {
                                     let mid = (a + b).div_ceil(2);
@@ -357,8 +362,9 @@ impl Mapping {
                                     }
                                 }
                                 spb = a.max(1);
+                                full = fits(spb, false);
                             }
-                            match fits(spb, false) {
+                            match full {
                                 Ok(_) => {
                                     let cand = shape(spb);
                                     if best.as_ref().is_none_or(|b| cand.blocks() < b.blocks()) {
@@ -403,16 +409,16 @@ impl Mapping {
                 ),
             ));
         }
-        let addrs = super::placement::place(g, &hw.mesh, &mut pops, placement);
+        let addrs = super::placement::place(g, &hw.mesh, &mut pops, placement, threads);
         for p in 0..g.pops.len() {
             let Some(m) = pops[p].as_ref() else { continue };
-            let out = destination_cores(g, &pops, mapped, p);
+            let out = &outs[p];
             // Every block's use, on `threads` threads over block ranges (the same result).
             let bounds = super::sim::aligned_bounds(m.blocks(), 1, threads);
             let ranges: Vec<(usize, usize)> = bounds.windows(2).map(|w| (w[0], w[1])).collect();
             let uses: Vec<Usage> = super::sim::par_map(ranges, |(lo, hi)| {
                 (lo..hi)
-                    .map(|b| block_usage(g, hw, &pops, mapped, p, b, sharing, &out))
+                    .map(|b| block_usage(g, hw, &pops, mapped, p, b, sharing, out))
                     .collect::<Vec<_>>()
             })
             .concat();
@@ -476,9 +482,18 @@ fn block_usage(
         if !mapped[pr.src.index()] {
             continue;
         }
-        // Presynaptic sites reaching the block, with how many of its sites each
-        // reaches (counted in a per-thread scratch indexed by site, no sort).
-        let mut used_k = vec![false; pr.kernel.volume()];
+        if sharing {
+            let mut used_k = vec![false; pr.kernel.volume()];
+            u.input_axons += shared_reach(pr, s0, s1, &mut used_k);
+            let windows = (u.neurons as usize).div_ceil(c.compartment_window) as u64;
+            let k_used = used_k.iter().filter(|&&b| b).count();
+            u.synapse_bits +=
+                windows * (k_used * pr.c_in) as u64 * list_bits(c, cg as u64, index_bits);
+            continue;
+        }
+        // Without sharing: presynaptic sites reaching the block, with how many
+        // of its sites each reaches (counted in a per-thread scratch indexed
+        // by site, no sort).
         let reach: Vec<u64> = REACH.with_borrow_mut(|(count, seen)| {
             if count.len() < pr.src_grid.sites() {
                 count.resize(pr.src_grid.sites(), 0);
@@ -486,15 +501,14 @@ fn block_usage(
             seen.clear();
             for s in s0..s1 {
                 let [z, y, x] = pr.dst_grid.coords(s);
-                for &(iz, kz) in pr.inv[0].of(z) {
-                    for &(iy, ky) in pr.inv[1].of(y) {
-                        for &(ix, kx) in pr.inv[2].of(x) {
+                for &(iz, _) in pr.inv[0].of(z) {
+                    for &(iy, _) in pr.inv[1].of(y) {
+                        for &(ix, _) in pr.inv[2].of(x) {
                             let i = pr.src_grid.site(iz as usize, iy as usize, ix as usize);
                             if count[i] == 0 {
                                 seen.push(i);
                             }
                             count[i] += 1;
-                            used_k[pr.k_index(kz, ky, kx)] = true;
                         }
                     }
                 }
@@ -503,19 +517,11 @@ fn block_usage(
                 .map(|&i| std::mem::take(&mut count[i]) as u64)
                 .collect()
         });
-        if sharing {
-            u.input_axons += reach.len() as u64;
-            let windows = (u.neurons as usize).div_ceil(c.compartment_window) as u64;
-            let k_used = used_k.iter().filter(|&&b| b).count();
-            u.synapse_bits +=
-                windows * (k_used * pr.c_in) as u64 * list_bits(c, cg as u64, index_bits);
-        } else {
-            u.input_axons += (reach.len() * pr.c_in) as u64;
-            u.synapse_bits += reach
-                .iter()
-                .map(|&t| pr.c_in as u64 * list_bits(c, t * cg as u64, index_bits))
-                .sum::<u64>();
-        }
+        u.input_axons += (reach.len() * pr.c_in) as u64;
+        u.synapse_bits += reach
+            .iter()
+            .map(|&t| pr.c_in as u64 * list_bits(c, t * cg as u64, index_bits))
+            .sum::<u64>();
     }
     // One output axon per destination core of each of the block's sites.
     let nd = out[s1] - out[s0];
@@ -525,6 +531,49 @@ fn block_usage(
         nd * cg as u64
     };
     u
+}
+
+/// The distinct presynaptic sites of `pr` that reach destination sites
+/// `s0..s1`, with the kernel offsets they use marked in `used_k`. Row by
+/// row of the destination: a row's sites `xa..=xb` are reached from the
+/// source rows of its (z, y) through the union of their x sources, and
+/// every (kz, ky) of the row pairs with every kx of that union; the count
+/// is the union over the block's rows of each source row's x set.
+fn shared_reach(pr: &Projection, s0: usize, s1: usize, used_k: &mut [bool]) -> u64 {
+    let (nx, words) = (pr.dst_grid.x, pr.src_grid.x.div_ceil(64));
+    // Per source row reached: its x sources as a bitmap.
+    let mut rows: Vec<(usize, Vec<u64>)> = Vec::new();
+    let mut xs = vec![0u64; words];
+    let mut kx_used = vec![false; pr.kernel.size[2]];
+    let mut s = s0;
+    while s < s1 {
+        let [z, y, xa] = pr.dst_grid.coords(s);
+        let xb = (nx - 1).min(xa + (s1 - s) - 1);
+        xs.fill(0);
+        kx_used.fill(false);
+        for x in xa..=xb {
+            for &(ix, kx) in pr.inv[2].of(x) {
+                xs[ix as usize / 64] |= 1 << (ix % 64);
+                kx_used[kx as usize] = true;
+            }
+        }
+        for &(iz, kz) in pr.inv[0].of(z) {
+            for &(iy, ky) in pr.inv[1].of(y) {
+                let r = iz as usize * pr.src_grid.y + iy as usize;
+                match rows.iter_mut().find(|e| e.0 == r) {
+                    Some(e) => e.1.iter_mut().zip(&xs).for_each(|(a, b)| *a |= b),
+                    None => rows.push((r, xs.clone())),
+                }
+                for kx in (0..kx_used.len()).filter(|&kx| kx_used[kx]) {
+                    used_k[pr.k_index(kz, ky, kx as u32)] = true;
+                }
+            }
+        }
+        s += xb - xa + 1;
+    }
+    rows.iter()
+        .flat_map(|(_, b)| b.iter().map(|w| w.count_ones() as u64))
+        .sum()
 }
 
 /// Prefix sums over the sites of population `p` of their destination cores:
@@ -537,10 +586,10 @@ fn destination_cores(
     pops: &[Option<PopMap>],
     mapped: &[bool],
     p: usize,
+    threads: usize,
 ) -> Vec<u64> {
     let sites = g.pops[p].grid.sites();
     let mut out = vec![0u64; sites + 1];
-    let mut sbs = Vec::new();
     for &j in &g.pops[p].outgoing {
         let pr = &g.projs[j];
         let dm = if mapped[pr.dst.index()] {
@@ -548,21 +597,26 @@ fn destination_cores(
         } else {
             None
         };
-        let runs = dm.map(|_| super::fixed_delivery::x_runs(pr));
-        for s in 0..sites {
-            out[s + 1] += match (dm, runs.as_ref()) {
-                (Some(dm), Some(runs)) => {
-                    super::fixed_delivery::target_site_blocks(
-                        pr,
-                        runs,
-                        s,
-                        dm.sites_per_block,
-                        &mut sbs,
-                    );
+        let Some(dm) = dm else {
+            out[1..].iter_mut().for_each(|n| *n += 1);
+            continue;
+        };
+        let runs = super::fixed_delivery::x_runs(pr);
+        // Site ranges on the threads; each site's count is its own.
+        let bounds = super::sim::aligned_bounds(sites, 1, threads);
+        let ranges: Vec<(usize, usize)> = bounds.windows(2).map(|w| (w[0], w[1])).collect();
+        let counts = super::sim::par_map(ranges, |(lo, hi)| {
+            let mut sbs = Vec::new();
+            (lo..hi)
+                .map(|s| {
+                    let spb = dm.sites_per_block;
+                    super::fixed_delivery::target_site_blocks(pr, &runs, s, spb, &mut sbs);
                     (sbs.len() * dm.channel_groups) as u64
-                }
-                _ => 1,
-            };
+                })
+                .collect::<Vec<_>>()
+        });
+        for (n, k) in out[1..].iter_mut().zip(counts.into_iter().flatten()) {
+            *n += k;
         }
     }
     for s in 0..sites {
@@ -592,5 +646,56 @@ fn layer_report(name: &str, cores: usize, m: &PopMap, uses: &[Usage], caps: &Usa
         binding_limit: LIMITS[bind],
         max_utilisation: max_u,
         mean_utilisation: mean_u,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::{init, network::Network, topology::Topology};
+
+    /// `shared_reach` row by row equals the distinct sources and kernel
+    /// offsets counted site by site, on every projection of the micro model
+    /// (strided, transposed and BEV ones) and blocks that start and end
+    /// mid-row, span rows or are one site.
+    #[test]
+    fn shared_reach_equals_site_by_site() {
+        let toml = include_str!("../../models/spikingrtnh-micro.toml");
+        let topo = Topology::from_toml(toml, "spikingrtnh-micro.toml").expect("micro");
+        let net = Network::new(topo.clone(), &init::random_tensors(&topo, 3)).expect("network");
+        let g = SynapticGraph::compile(&net).expect("graph");
+        for pr in &g.projs {
+            let n = pr.dst_grid.sites();
+            for (s0, len) in [
+                (0, n),
+                (0, 1),
+                (n / 3, 7),
+                (5, pr.dst_grid.x + 3),
+                (n - 1, 1),
+            ] {
+                let s1 = (s0 + len).min(n);
+                let mut want_k = vec![false; pr.kernel.volume()];
+                let mut sites = std::collections::BTreeSet::new();
+                for s in s0..s1 {
+                    let [z, y, x] = pr.dst_grid.coords(s);
+                    for &(iz, kz) in pr.inv[0].of(z) {
+                        for &(iy, ky) in pr.inv[1].of(y) {
+                            for &(ix, kx) in pr.inv[2].of(x) {
+                                sites.insert(pr.src_grid.site(
+                                    iz as usize,
+                                    iy as usize,
+                                    ix as usize,
+                                ));
+                                want_k[pr.k_index(kz, ky, kx)] = true;
+                            }
+                        }
+                    }
+                }
+                let mut got_k = vec![false; pr.kernel.volume()];
+                let got = shared_reach(pr, s0, s1, &mut got_k);
+                assert_eq!(got, sites.len() as u64, "sites {s0}..{s1}");
+                assert_eq!(got_k, want_k, "kernel offsets of sites {s0}..{s1}");
+            }
+        }
     }
 }
