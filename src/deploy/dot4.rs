@@ -152,7 +152,9 @@ pub(super) fn available() -> bool {
 /// tally rows `tk` to the block's tally `tally`.
 ///
 /// # Safety
-/// The CPU must have AVX-512F and AVX-512 VNNI (`available`).
+/// The CPU must have AVX-512F and AVX-512 VNNI (`available`). The quads'
+/// bounds are checked here (a panic, not a wild read, if a caller breaks
+/// them): each quad's weight and tally rows must lie inside `wk` and `tk`.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx512vnni")]
 pub(super) unsafe fn add(
@@ -165,10 +167,12 @@ pub(super) unsafe fn add(
     use std::arch::x86_64::*;
     let c = acc.len();
     let lanes = tally.len();
-    debug_assert!(quads.iter().all(|q| (q.0 as usize + 1) * c * 4 <= wk.len()));
-    debug_assert!(quads
+    // One compare per quad against several 64-byte loads: cheap enough to
+    // keep in release builds, so the raw-pointer loads below stay in bounds.
+    assert!(quads
         .iter()
-        .all(|q| (q.0 as usize + 1) * lanes * 4 <= tk.len()));
+        .all(|q| (q.0 as usize + 1) * c * 4 <= wk.len()
+            && (q.0 as usize + 1) * lanes * 4 <= tk.len()));
     let sh = _mm_cvtsi32_si128(shift as i32);
     let (a, w, tp) = (acc.as_mut_ptr(), wk.as_ptr(), tally.as_mut_ptr());
 
@@ -185,7 +189,7 @@ pub(super) unsafe fn add(
         sh: __m128i,
     ) {
         let mut r = [_mm512_setzero_si512(); 4];
-        // SAFETY (all blocks): the caller's bounds, checked in `add`: quad
+        // SAFETY (all blocks): the bounds asserted in `add`: quad
         // g's rows for lanes lo..lo + 64 lie inside the weights, its first
         // 16 tally lanes inside the tally rows, lanes lo..lo + 64 inside acc.
         let mut t = if TALLY {
