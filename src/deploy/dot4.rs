@@ -104,6 +104,7 @@ impl Tally {
 
 /// The spiking channels of every spiking site of a `SpikeList`, as (quad,
 /// spike bytes): byte `i` of the word is 1 when channel `4 quad + i` spiked.
+#[derive(Debug, Clone)]
 pub(super) struct SiteQuads {
     ptr: Vec<u32>,
     q: Vec<(u32, u32)>,

@@ -107,25 +107,18 @@ pub(super) fn deliver(
     let dm = ctx.map.pops[pr.dst.index()].as_ref().expect("mapped");
     let ops = match form {
         Some(Form::Quads(q)) => {
-            let sites = SiteQuads::new(sp);
-            accumulate(ctx, pr, sp, &QuadRows { q, sites: &sites }, nnz, dm, dst)
-        }
-        Some(Form::Narrow(w, shift)) => {
-            let rows = Rows {
-                w: &w[..],
-                shift: *shift,
-                block: pr.c_in * pr.c_out,
+            let rows = QuadRows {
+                q,
+                sites: sp.quads(),
             };
             accumulate(ctx, pr, sp, &rows, nnz, dm, dst)
+        }
+        Some(Form::Narrow(w, shift)) => {
+            accumulate(ctx, pr, sp, &Rows::of(w, *shift, pr), nnz, dm, dst)
         }
         None => {
             let w = &ctx.q.projs[j].as_ref().expect("quantised").weight;
-            let rows = Rows {
-                w: &w[..],
-                shift: 0,
-                block: pr.c_in * pr.c_out,
-            };
-            accumulate(ctx, pr, sp, &rows, nnz, dm, dst)
+            accumulate(ctx, pr, sp, &Rows::of(w, 0, pr), nnz, dm, dst)
         }
     };
     let (mut cores, msgs) = messages(ctx, pr, sp, emit, nnz, dm);
@@ -188,6 +181,17 @@ struct Rows<'a, W> {
     shift: u32,
     /// Weights per kernel offset.
     block: usize,
+}
+
+impl<'a, W> Rows<'a, W> {
+    /// Projection `pr`'s stored weights `w`, whose currents are `w << shift`.
+    fn of(w: &'a [W], shift: u32, pr: &Projection) -> Self {
+        Rows {
+            w,
+            shift,
+            block: pr.c_in * pr.c_out,
+        }
+    }
 }
 
 impl<W: Row> Adder for Rows<'_, W> {

@@ -213,6 +213,9 @@ pub struct SpikeList {
     /// `chans[ptr[i]..ptr[i + 1]]` are the spiking channels of `sites[i]`.
     pub ptr: Vec<u32>,
     pub chans: Vec<u32>,
+    /// The same spikes as channel quads (`dot4`), built at the first
+    /// delivery that asks and shared by the population's other projections.
+    quads: std::sync::OnceLock<super::dot4::SiteQuads>,
 }
 
 impl SpikeList {
@@ -234,7 +237,13 @@ impl SpikeList {
             sites,
             ptr,
             chans,
+            quads: std::sync::OnceLock::new(),
         }
+    }
+
+    /// The spiking channels of every spiking site as quads (`dot4`).
+    pub(super) fn quads(&self) -> &super::dot4::SiteQuads {
+        self.quads.get_or_init(|| super::dot4::SiteQuads::new(self))
     }
 
     /// The spiking channels of site `s` (empty if it did not spike).
