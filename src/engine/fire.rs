@@ -13,7 +13,8 @@
 //! then walked; at firing rates of 10-30% a branch per neuron mispredicts
 //! often. Why a variant per instruction set: compiled for the baseline
 //! x86-64 (SSE2) the mask is built two lanes at a time through shuffles,
-//! while AVX-512 compares 16 lanes into a mask register in one instruction.
+//! while AVX-512 compares 16 lanes into a mask register in one instruction
+//! and AVX2 compares 8 and moves their signs into a general register.
 
 use crate::neuron::{LifParams, ResetMode};
 
@@ -84,6 +85,7 @@ fn portable(p: &LifParams, u: &mut [f32], x: Input<'_>, out: &mut Vec<u32>) {
     body(p, u, x, out)
 }
 
+isa_variant!(avx2, "avx2", body, (p: &LifParams, u: &mut [f32], x: Input<'_>, out: &mut Vec<u32>));
 isa_variant!(avx512, "avx512f", body, (p: &LifParams, u: &mut [f32], x: Input<'_>, out: &mut Vec<u32>));
 
 /// The widest variant this CPU runs.
@@ -93,8 +95,26 @@ pub fn select() -> FireFn {
         if std::is_x86_feature_detected!("avx512f") {
             return avx512;
         }
+        if std::is_x86_feature_detected!("avx2") {
+            return avx2;
+        }
     }
     portable
+}
+
+/// Every variant this CPU runs, portable first (for tests).
+pub fn variants() -> Vec<(&'static str, FireFn)> {
+    let mut v: Vec<(&'static str, FireFn)> = vec![("portable", portable)];
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::is_x86_feature_detected!("avx2") {
+            v.push(("avx2", avx2));
+        }
+        if std::is_x86_feature_detected!("avx512f") {
+            v.push(("avx512", avx512));
+        }
+    }
+    v
 }
 
 #[cfg(test)]
@@ -145,7 +165,7 @@ mod tests {
                         !want.is_empty() && want.len() < c || c < 16,
                         "c = {c}: a mixed case"
                     );
-                    for f in [select(), portable as FireFn] {
+                    for (name, f) in variants() {
                         let mut got_u = u0.clone();
                         let mut got = vec![7u32];
                         let x = Input {
@@ -155,9 +175,9 @@ mod tests {
                         };
                         f(&p, &mut got_u, x, &mut got);
                         assert_eq!(got[0], 7, "appends to what is there");
-                        assert_eq!(got[1..], want[..], "c = {c}, {reset:?}");
+                        assert_eq!(got[1..], want[..], "{name}, c = {c}, {reset:?}");
                         let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
-                        assert_eq!(bits(&got_u), bits(&want_u), "c = {c}, {reset:?}");
+                        assert_eq!(bits(&got_u), bits(&want_u), "{name}, c = {c}, {reset:?}");
                     }
                 }
             }

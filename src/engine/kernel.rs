@@ -10,11 +10,12 @@
 //! channel, in the order given: the canonical order when the caller lists
 //! presynaptic sites in raster order.
 //!
-//! Why a gather: the accumulators of one lane block (64 lanes) are loaded
-//! once, stay in registers over every source, and are stored once, so the
-//! inner loop is one weight load and one add per lane group. Each lane sees
-//! the same sequence of IEEE f32 operations whatever the vector width, so
-//! the result does not depend on the CPU.
+//! Why a gather: the accumulators of one lane block (up to 256 lanes on
+//! AVX-512, 128 on AVX2: the register file) are loaded once, stay in
+//! registers over every source, and are stored once, so the inner loop is
+//! one weight load and one add per lane group. Each lane sees the same
+//! sequence of IEEE f32 operations whatever the vector width or block
+//! size, so the result does not depend on the CPU.
 
 /// One presynaptic site's contribution, through one kernel offset.
 #[derive(Debug, Clone, Copy)]
@@ -63,6 +64,27 @@ fn prefetch<const B: usize>(w: &[f32], at: usize) {
     }
     #[cfg(not(target_arch = "x86_64"))]
     let _ = (w, at);
+}
+
+/// Asks the cache for the `B` floats from `p`, one request per 64-byte
+/// line, without a bounds check (the AVX2 build's [`prefetch`]).
+#[inline(always)]
+fn prefetch_at<const B: usize>(p: *const f32) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
+        for line in (0..B).step_by(16) {
+            // SAFETY: a prefetch reads nothing into the program and does
+            // not fault on any address; `wrapping_add` makes no claim that
+            // the address is inside an allocation.
+            #[allow(unused_unsafe)]
+            unsafe {
+                _mm_prefetch::<_MM_HINT_T0>(p.wrapping_add(line).cast::<i8>())
+            };
+        }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = p;
 }
 
 /// Prefetches, for a wide lane block, the weight row [`PREFETCH_AHEAD`]
@@ -135,7 +157,79 @@ fn portable(acc: &mut [f32], c: usize, srcs: &[Source<'_>]) {
     body(acc, c, srcs)
 }
 
-isa_variant!(avx2, "avx2", body, (acc: &mut [f32], c: usize, srcs: &[Source<'_>]));
+/// Adds binary sources only (every `vals` is `None`) to lanes
+/// `[lo, lo + B)`, keeping them in registers: the AVX2 build's block.
+///
+/// Why a separate block: with the real-valued loop in the same function the
+/// register allocator keeps room for its broadcast and product, and at 128
+/// lanes (16 ymm registers, all of them) it then spills an accumulator
+/// in the binary loop too. Why one compare per channel: `ch < rows` bounds
+/// the whole row, where slicing `w[at..at + B]` compared twice and
+/// recomputed the address.
+#[inline(always)]
+fn block_binary<const B: usize>(acc: &mut [f32], c: usize, lo: usize, srcs: &[Source<'_>]) {
+    assert!(lo + B <= c && c > 0, "lane block inside the row");
+    let mut r = [0f32; B];
+    r.copy_from_slice(&acc[lo..lo + B]);
+    for s in srcs {
+        let w = s.w;
+        let rows = w.len() / c;
+        let base = w.as_ptr();
+        let far = B >= PREFETCH_LANES && w.len() > PREFETCH_BLOCK;
+        for (i, &ch) in s.chans.iter().enumerate() {
+            if far {
+                if let Some(&next) = s.chans.get(i + PREFETCH_AHEAD) {
+                    // No bounds check: a prefetch of any address is only
+                    // a hint and never faults.
+                    prefetch_at::<B>(base.wrapping_add(next as usize * c + lo));
+                }
+            }
+            let ch = ch as usize;
+            // A message without arguments, so the loop stores nothing.
+            assert!(ch < rows, "a channel outside the weight block");
+            // SAFETY: `ch < rows` and `lo + B <= c`, so the row's lanes
+            // `ch * c + lo .. ch * c + lo + B` end at most at `rows * c`,
+            // inside `w`; `[f32; B]` has the alignment of `f32`.
+            let row = unsafe { &*base.add(ch * c + lo).cast::<[f32; B]>() };
+            for l in 0..B {
+                r[l] += row[l];
+            }
+        }
+    }
+    acc[lo..lo + B].copy_from_slice(&r);
+}
+
+/// [`block_binary`]'s lane blocks of `B` lanes from `*lo` while they fit.
+#[inline(always)]
+fn blocks_binary<const B: usize>(acc: &mut [f32], c: usize, lo: &mut usize, srcs: &[Source<'_>]) {
+    while *lo + B <= c {
+        block_binary::<B>(acc, c, *lo, srcs);
+        *lo += B;
+    }
+}
+
+/// The AVX2 build: blocks of at most 128 lanes (16 ymm registers; a
+/// 256-lane block spilled half of its 32 accumulators to the stack on every
+/// channel), and binary sources through [`block_binary`].
+#[inline(always)]
+fn body_avx2(acc: &mut [f32], c: usize, srcs: &[Source<'_>]) {
+    let mut lo = 0;
+    if srcs.iter().all(|s| s.vals.is_none()) {
+        blocks_binary::<128>(acc, c, &mut lo, srcs);
+        blocks_binary::<64>(acc, c, &mut lo, srcs);
+        blocks_binary::<16>(acc, c, &mut lo, srcs);
+        blocks_binary::<4>(acc, c, &mut lo, srcs);
+        blocks_binary::<1>(acc, c, &mut lo, srcs);
+    } else {
+        blocks::<128>(acc, c, &mut lo, srcs);
+        blocks::<64>(acc, c, &mut lo, srcs);
+        blocks::<16>(acc, c, &mut lo, srcs);
+        blocks::<4>(acc, c, &mut lo, srcs);
+        blocks::<1>(acc, c, &mut lo, srcs);
+    }
+}
+
+isa_variant!(avx2, "avx2", body_avx2, (acc: &mut [f32], c: usize, srcs: &[Source<'_>]));
 isa_variant!(avx512, "avx512f", body, (acc: &mut [f32], c: usize, srcs: &[Source<'_>]));
 
 /// The widest variant this CPU runs.
@@ -155,6 +249,22 @@ pub fn select() -> GatherFn {
 /// The portable variant (for tests that compare variants).
 pub fn portable_fn() -> GatherFn {
     portable
+}
+
+/// Every variant this CPU runs, portable first (for tests and benches
+/// that compare them).
+pub fn variants() -> Vec<(&'static str, GatherFn)> {
+    let mut v: Vec<(&'static str, GatherFn)> = vec![("portable", portable)];
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::is_x86_feature_detected!("avx2") {
+            v.push(("avx2", avx2));
+        }
+        if std::is_x86_feature_detected!("avx512f") {
+            v.push(("avx512", avx512));
+        }
+    }
+    v
 }
 
 #[cfg(test)]
@@ -177,13 +287,32 @@ mod tests {
     }
 
     #[test]
+    fn a_channel_outside_the_weight_block_panics_in_every_variant() {
+        // The AVX2 build reads rows through a pointer after one compare per
+        // channel; that compare must catch what slicing would.
+        let w = vec![1f32; 3 * 64];
+        for (name, f) in variants() {
+            let got = std::panic::catch_unwind(|| {
+                let mut acc = vec![0f32; 64];
+                let srcs = [Source {
+                    w: &w,
+                    chans: &[0, 3],
+                    vals: None,
+                }];
+                f(&mut acc, 64, &srcs);
+            });
+            assert!(got.is_err(), "{name}: channel 3 of 3 was read");
+        }
+    }
+
+    #[test]
     fn every_variant_equals_the_reference_bit_for_bit() {
         let mut seed = 1u64;
         let mut rnd = || {
             seed = crate::neuron::splitmix64(seed);
             (seed >> 40) as f32 / (1u64 << 24) as f32 - 0.5
         };
-        for c in [1usize, 3, 4, 15, 16, 17, 64, 70, 131, 256] {
+        for c in [1usize, 3, 4, 15, 16, 17, 64, 70, 131, 200, 256, 320] {
             // Wide blocks large enough to take the prefetching path too.
             let c_in = if c >= 128 { 70 } else { 5 };
             let last = c_in as u32 - 1;
@@ -210,11 +339,17 @@ mod tests {
             let init: Vec<f32> = (0..c).map(|_| rnd()).collect();
             let mut want = init.clone();
             reference(&mut want, c, &srcs);
-            for f in [select(), portable_fn()] {
+            for (name, f) in variants() {
                 let mut got = init.clone();
                 f(&mut got, c, &srcs);
                 let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
-                assert_eq!(bits(&got), bits(&want), "c = {c}");
+                assert_eq!(bits(&got), bits(&want), "{name}, c = {c}");
+                // Binary sources only: the AVX2 build's other block.
+                let mut got = init.clone();
+                f(&mut got, c, &[srcs[0], srcs[2], srcs[0]]);
+                let mut want_bin = init.clone();
+                reference(&mut want_bin, c, &[srcs[0], srcs[2], srcs[0]]);
+                assert_eq!(bits(&got), bits(&want_bin), "{name} binary, c = {c}");
             }
         }
     }
