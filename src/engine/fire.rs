@@ -13,8 +13,9 @@
 //! then walked; at firing rates of 10-30% a branch per neuron mispredicts
 //! often. Why a variant per instruction set: compiled for the baseline
 //! x86-64 (SSE2) the mask is built two lanes at a time through shuffles,
-//! while AVX-512 compares 16 lanes into a mask register in one instruction
-//! and AVX2 compares 8 and moves their signs into a general register.
+//! while AVX-512 compares 16 lanes into a mask register in one instruction;
+//! the AVX2 build is written in intrinsics, 8 lanes and one `vmovmskps` at
+//! a time (see `avx2_body`).
 
 use crate::neuron::{LifParams, ResetMode};
 
@@ -85,7 +86,78 @@ fn portable(p: &LifParams, u: &mut [f32], x: Input<'_>, out: &mut Vec<u32>) {
     body(p, u, x, out)
 }
 
-isa_variant!(avx2, "avx2", body, (p: &LifParams, u: &mut [f32], x: Input<'_>, out: &mut Vec<u32>));
+/// The AVX2 build: 8 neurons at a time in explicit intrinsics, the spike
+/// mask taken by `vmovmskps`. Why not `body` compiled for AVX2 (as for
+/// AVX-512): LLVM then built the 64-bit mask by widening every compare
+/// lane to 64 bits and shifting it into place, about twice the
+/// instructions of the step itself (4.3% of a 1-thread wide-frame profile).
+/// The operations are those of `LifParams::step_reset`, lane by lane: two
+/// separate multiplies and adds (no FMA), an ordered `>` (false on NaN),
+/// the reset selected by the compare.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn avx2_body(p: &LifParams, u: &mut [f32], x: Input<'_>, out: &mut Vec<u32>) {
+    use std::arch::x86_64::*;
+    let c = u.len();
+    assert!(
+        x.acc.len() == c && x.bias.len() == c && x.scale.is_none_or(|s| s.len() == c),
+        "one site's slices have c entries"
+    );
+    let decay = _mm256_set1_ps(p.decay);
+    let th = _mm256_set1_ps(p.threshold);
+    let subtract = p.reset == ResetMode::Subtract;
+    let load = |v: &[f32], at: usize| {
+        // SAFETY: every caller passes `at + 8 <= c`, and every slice read
+        // here has `c` entries (asserted above).
+        unsafe { _mm256_loadu_ps(v.as_ptr().add(at)) }
+    };
+    let mut base = 0;
+    while base + 8 <= c {
+        let a = load(x.acc, base);
+        let cur = match x.scale {
+            None => _mm256_add_ps(a, load(x.bias, base)),
+            Some(sc) => _mm256_add_ps(_mm256_mul_ps(a, load(sc, base)), load(x.bias, base)),
+        };
+        let v = _mm256_add_ps(_mm256_mul_ps(decay, load(u, base)), cur);
+        let fired = _mm256_cmp_ps::<_CMP_GT_OQ>(v, th);
+        let after = if subtract {
+            _mm256_sub_ps(v, th)
+        } else {
+            _mm256_setzero_ps()
+        };
+        // SAFETY: `base + 8 <= c = u.len()`.
+        unsafe { _mm256_storeu_ps(u.as_mut_ptr().add(base), _mm256_blendv_ps(v, after, fired)) };
+        let mut mask = _mm256_movemask_ps(fired) as u32;
+        while mask != 0 {
+            out.push(base as u32 + mask.trailing_zeros());
+            mask &= mask - 1;
+        }
+        base += 8;
+    }
+    // The last `c % 8` neurons through the portable block.
+    if base < c {
+        let tail = Input {
+            acc: &x.acc[base..],
+            bias: &x.bias[base..],
+            scale: x.scale.map(|s| &s[base..]),
+        };
+        let mut mask = match p.reset {
+            ResetMode::Zero => block(p, ResetMode::Zero, &mut u[base..], tail),
+            ResetMode::Subtract => block(p, ResetMode::Subtract, &mut u[base..], tail),
+        };
+        while mask != 0 {
+            out.push(base as u32 + mask.trailing_zeros());
+            mask &= mask - 1;
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+fn avx2(p: &LifParams, u: &mut [f32], x: Input<'_>, out: &mut Vec<u32>) {
+    // SAFETY: selected only after `is_x86_feature_detected!("avx2")`.
+    unsafe { avx2_body(p, u, x, out) }
+}
+
 isa_variant!(avx512, "avx512f", body, (p: &LifParams, u: &mut [f32], x: Input<'_>, out: &mut Vec<u32>));
 
 /// The widest variant this CPU runs.
@@ -121,6 +193,65 @@ pub fn variants() -> Vec<(&'static str, FireFn)> {
 mod tests {
     use super::*;
     use crate::neuron::InitMode;
+
+    #[test]
+    fn every_variant_steps_edge_values_like_lif_params() {
+        // At the threshold, just around it, signed zeros, infinities, NaN,
+        // subnormals: the compare and the reset must treat them as `step`.
+        let th = 0.5f32;
+        let edge = [
+            th,
+            f32::from_bits(th.to_bits() + 1),
+            f32::from_bits(th.to_bits() - 1),
+            0.0,
+            -0.0,
+            f32::INFINITY,
+            f32::NEG_INFINITY,
+            f32::NAN,
+            f32::MIN_POSITIVE / 4.0,
+            -1.0,
+            2.0,
+        ];
+        let n = edge.len();
+        // Every (u0, acc) pair, in an order that fills whole 8-lane groups.
+        let u0: Vec<f32> = (0..n * n).map(|i| edge[i / n]).collect();
+        let acc: Vec<f32> = (0..n * n).map(|i| edge[i % n]).collect();
+        let bias = vec![0.0f32; n * n];
+        let scale = vec![1.5f32; n * n];
+        for reset in [ResetMode::Zero, ResetMode::Subtract] {
+            let p = LifParams {
+                decay: 0.25,
+                threshold: th,
+                reset,
+                init: InitMode::Zero,
+                init_high: 0.5,
+                init_seed: 0,
+            };
+            for sc in [None, Some(&scale[..])] {
+                let mut want_u = u0.clone();
+                let mut want = Vec::new();
+                for k in 0..n * n {
+                    let x = sc.map_or(acc[k] + bias[k], |s| acc[k] * s[k] + bias[k]);
+                    if p.step(&mut want_u[k], x) {
+                        want.push(k as u32);
+                    }
+                }
+                for (name, f) in variants() {
+                    let mut got_u = u0.clone();
+                    let mut got = Vec::new();
+                    let x = Input {
+                        acc: &acc,
+                        bias: &bias,
+                        scale: sc,
+                    };
+                    f(&p, &mut got_u, x, &mut got);
+                    assert_eq!(got, want, "{name}, {reset:?}");
+                    let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+                    assert_eq!(bits(&got_u), bits(&want_u), "{name}, {reset:?}");
+                }
+            }
+        }
+    }
 
     #[test]
     fn every_variant_steps_like_lif_params_bit_for_bit() {
