@@ -111,44 +111,53 @@ fn avx2_body(p: &LifParams, u: &mut [f32], x: Input<'_>, out: &mut Vec<u32>) {
         // here has `c` entries (asserted above).
         unsafe { _mm256_loadu_ps(v.as_ptr().add(at)) }
     };
+    // As in `body`: the masks of a block of 64 are built first, with no
+    // branch on a value, and only then are the spikes walked. Walking each
+    // group of 8 at once put a mispredicted branch between the groups'
+    // loads, and the LIF step took 7.0% of a 1-thread wide-frame profile
+    // instead of 4.3%.
     let mut base = 0;
-    while base + 8 <= c {
-        let a = load(x.acc, base);
-        let cur = match x.scale {
-            None => _mm256_add_ps(a, load(x.bias, base)),
-            Some(sc) => _mm256_add_ps(_mm256_mul_ps(a, load(sc, base)), load(x.bias, base)),
-        };
-        let v = _mm256_add_ps(_mm256_mul_ps(decay, load(u, base)), cur);
-        let fired = _mm256_cmp_ps::<_CMP_GT_OQ>(v, th);
-        let after = if subtract {
-            _mm256_sub_ps(v, th)
-        } else {
-            _mm256_setzero_ps()
-        };
-        // SAFETY: `base + 8 <= c = u.len()`.
-        unsafe { _mm256_storeu_ps(u.as_mut_ptr().add(base), _mm256_blendv_ps(v, after, fired)) };
-        let mut mask = _mm256_movemask_ps(fired) as u32;
+    while base < c {
+        let end = (base + 64).min(c);
+        let mut mask = 0u64;
+        let mut at = base;
+        while at + 8 <= end {
+            let a = load(x.acc, at);
+            let cur = match x.scale {
+                None => _mm256_add_ps(a, load(x.bias, at)),
+                Some(sc) => _mm256_add_ps(_mm256_mul_ps(a, load(sc, at)), load(x.bias, at)),
+            };
+            let v = _mm256_add_ps(_mm256_mul_ps(decay, load(u, at)), cur);
+            let fired = _mm256_cmp_ps::<_CMP_GT_OQ>(v, th);
+            let after = if subtract {
+                _mm256_sub_ps(v, th)
+            } else {
+                _mm256_setzero_ps()
+            };
+            // SAFETY: `at + 8 <= c = u.len()`.
+            unsafe { _mm256_storeu_ps(u.as_mut_ptr().add(at), _mm256_blendv_ps(v, after, fired)) };
+            mask |= (_mm256_movemask_ps(fired) as u32 as u64) << (at - base);
+            at += 8;
+        }
+        // The last `c % 8` neurons through the portable block.
+        if at < end {
+            let r = at..end;
+            let tail = Input {
+                acc: &x.acc[r.clone()],
+                bias: &x.bias[r.clone()],
+                scale: x.scale.map(|s| &s[r.clone()]),
+            };
+            let m = match p.reset {
+                ResetMode::Zero => block(p, ResetMode::Zero, &mut u[r], tail),
+                ResetMode::Subtract => block(p, ResetMode::Subtract, &mut u[r], tail),
+            };
+            mask |= m << (at - base);
+        }
         while mask != 0 {
             out.push(base as u32 + mask.trailing_zeros());
             mask &= mask - 1;
         }
-        base += 8;
-    }
-    // The last `c % 8` neurons through the portable block.
-    if base < c {
-        let tail = Input {
-            acc: &x.acc[base..],
-            bias: &x.bias[base..],
-            scale: x.scale.map(|s| &s[base..]),
-        };
-        let mut mask = match p.reset {
-            ResetMode::Zero => block(p, ResetMode::Zero, &mut u[base..], tail),
-            ResetMode::Subtract => block(p, ResetMode::Subtract, &mut u[base..], tail),
-        };
-        while mask != 0 {
-            out.push(base as u32 + mask.trailing_zeros());
-            mask &= mask - 1;
-        }
+        base = end;
     }
 }
 
