@@ -21,13 +21,15 @@
 //! The additions are plain integer loops compiled for the widest SIMD the
 //! CPU has (`simd::dispatch`). With AVX-512 VNNI and weights that fit
 //! bytes (`Form::Quads`), `dot4` adds four channels' rows per instruction
-//! and tallies the synaptic ops in the same pass. The results do not
-//! depend on the path taken.
+//! and tallies the synaptic ops in the same pass; with AVX2 but no VNNI
+//! (`Form::Pairs`), `pairs` does the same two channels per instruction.
+//! The results do not depend on the path taken.
 
 use super::dot4::{Groups, Quads, SiteQuads, Tally};
 use super::fixed_pop::{Part, PopState};
 use super::lif_fixed::State;
 use super::mapping::PopMap;
+use super::pairs::{Pairs, SitePairs};
 use super::sim::{aligned_bounds, merge_cores, par_map, Counts, Ctx, Message, SpikeList};
 use crate::engine::delivery::src_site_ranges;
 use crate::engine::unpack;
@@ -48,20 +50,46 @@ pub(super) fn stored_per_group(w: &[i32], rows: usize, c_out: usize, dm: &PopMap
         .collect()
 }
 
+/// Which byte-mantissa accumulation this CPU runs, if any.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(super) enum Bytes {
+    /// AVX-512 VNNI: four channels per instruction (`dot4`).
+    Quads,
+    /// AVX2 without VNNI: two channels per instruction (`pairs`).
+    Pairs,
+    /// Neither: i16 or i32 weights read channel by channel.
+    None,
+}
+
+impl Bytes {
+    /// The fastest this CPU has.
+    pub fn available() -> Bytes {
+        if super::dot4::available() {
+            Bytes::Quads
+        } else if super::pairs::available() {
+            Bytes::Pairs
+        } else {
+            Bytes::None
+        }
+    }
+}
+
 /// How the accumulation reads a projection's stored weights.
 pub(super) enum Form {
     /// Byte mantissas, four input channels per VNNI instruction (`dot4`).
     Quads(Quads),
+    /// Byte mantissas, two input channels per AVX2 instruction (`pairs`).
+    Pairs(Pairs),
     /// i16 mantissas with one shift (`narrow`).
     Narrow(Vec<i16>, u32),
 }
 
 impl Form {
     /// The narrowest form of projection `pr`'s weights `w` into `dm`:
-    /// quads when `vnni`, every mantissa fits a byte and a block's tally
-    /// cannot overflow i32, else i16 mantissas when they fit, else `None`
-    /// (the i32 weights themselves).
-    pub fn of(w: &[i32], pr: &Projection, dm: &PopMap, vnni: bool) -> Option<Form> {
+    /// byte mantissas (in the layout of `bytes`) when every mantissa fits a
+    /// byte and a block's tally cannot overflow i32, else i16 mantissas
+    /// when they fit, else `None` (the i32 weights themselves).
+    pub fn of(w: &[i32], pr: &Projection, dm: &PopMap, bytes: Bytes) -> Option<Form> {
         let (m, shift) = narrow(w)?;
         let gr = Groups {
             groups: dm.channel_groups,
@@ -80,14 +108,14 @@ impl Form {
             })
             .product();
         let reach = dm.sites_per_block as u64 * fan_in * pr.c_in as u64;
-        let quads = vnni && reach * 128 < i32::MAX as u64;
-        match quads
-            .then(|| Quads::new(&m, shift, pr.c_in, pr.c_out, gr))
-            .flatten()
-        {
-            Some(q) => Some(Form::Quads(q)),
-            None => Some(Form::Narrow(m, shift)),
-        }
+        let fits = reach * 128 < i32::MAX as u64;
+        let form = match bytes {
+            _ if !fits => None,
+            Bytes::Quads => Quads::new(&m, shift, pr.c_in, pr.c_out, gr).map(Form::Quads),
+            Bytes::Pairs => Pairs::new(&m, shift, pr.c_in, pr.c_out, gr).map(Form::Pairs),
+            Bytes::None => None,
+        };
+        Some(form.unwrap_or(Form::Narrow(m, shift)))
     }
 }
 
@@ -110,6 +138,13 @@ pub(super) fn deliver(
             let rows = QuadRows {
                 q,
                 sites: sp.quads(),
+            };
+            accumulate(ctx, pr, sp, &rows, nnz, dm, dst)
+        }
+        Some(Form::Pairs(p)) => {
+            let rows = PairRows {
+                p,
+                sites: sp.pairs(),
             };
             accumulate(ctx, pr, sp, &rows, nnz, dm, dst)
         }
@@ -221,6 +256,24 @@ impl Adder for QuadRows<'_> {
     fn add(&self, acc: &mut [i32], tally: &mut [i32], k: usize, t: usize, _chans: &[u32]) {
         // SAFETY: a `Form::Quads` exists only when `dot4::available()`.
         unsafe { super::dot4::add(acc, tally, self.q.offset(k), self.sites.of(t), self.q.shift) }
+    }
+}
+
+/// Weight rows read two channels at a time (`pairs`).
+struct PairRows<'a> {
+    p: &'a Pairs,
+    sites: &'a SitePairs,
+}
+
+impl Adder for PairRows<'_> {
+    fn tally_lanes(&self) -> usize {
+        self.p.lanes
+    }
+
+    #[inline(always)]
+    fn add(&self, acc: &mut [i32], tally: &mut [i32], k: usize, t: usize, _chans: &[u32]) {
+        // SAFETY: a `Form::Pairs` exists only when `pairs::available()`.
+        unsafe { super::pairs::add(acc, tally, self.p.offset(k), self.sites.of(t), self.p.shift) }
     }
 }
 

@@ -21,7 +21,7 @@
 //! soma's order: site by site, channel by channel within a core) are integer
 //! picoseconds, as in the reference.
 
-use super::fixed_delivery::{stored_per_group, Form};
+use super::fixed_delivery::{stored_per_group, Bytes, Form};
 use super::lif_fixed::{Lanes, State, NONZERO, SATURATED, SPIKED, WRAPPED};
 use super::sim::{
     aligned_bounds, par_map, ChipState, Counts, Ctx, Delivered, Emitted, Role, Soma, SpikeList,
@@ -143,14 +143,14 @@ impl ChipState for EventState {
                 }
             })
             .collect();
-        let vnni = super::dot4::available();
+        let bytes = Bytes::available();
         let forms = (0..ctx.g.projs.len())
             .map(|j| {
                 let pr = &ctx.g.projs[j];
                 let on_chip = ctx.roles[pr.dst.index()] == Role::Chip;
                 let q = ctx.q.projs[j].as_ref().filter(|_| on_chip)?;
                 let dm = ctx.map.pops[pr.dst.index()].as_ref()?;
-                Form::of(&q.weight, pr, dm, vnni)
+                Form::of(&q.weight, pr, dm, bytes)
             })
             .collect();
         EventState { pops, nnz, forms }

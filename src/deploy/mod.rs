@@ -8,7 +8,8 @@
 //! (routing and hops), `sim` (the fixed-point run with its delays: its
 //! driver; `fixed_pop` and `fixed_delivery` the event-driven state,
 //! `sim_reference` the per-neuron reference; `simd` the run-time SIMD
-//! dispatch of its integer loops, `dot4` its VNNI accumulation), `timing` (simple and detailed latency), `report`, `sanafe` (export).
+//! dispatch of its integer loops, `dot4` its VNNI accumulation,
+//! `pairs` its AVX2 byte accumulation without VNNI), `timing` (simple and detailed latency), `report`, `sanafe` (export).
 
 pub(crate) mod dot4;
 pub mod fixed_delivery;
@@ -19,6 +20,7 @@ pub mod hw;
 pub mod lif_fixed;
 pub mod mapping;
 pub mod noc;
+pub(crate) mod pairs;
 pub mod placement;
 pub mod quant;
 pub mod report;

@@ -216,6 +216,8 @@ pub struct SpikeList {
     /// The same spikes as channel quads (`dot4`), built at the first
     /// delivery that asks and shared by the population's other projections.
     quads: std::sync::OnceLock<super::dot4::SiteQuads>,
+    /// The same as channel pairs (`pairs`), shared in the same way.
+    pairs: std::sync::OnceLock<super::pairs::SitePairs>,
 }
 
 impl SpikeList {
@@ -238,12 +240,19 @@ impl SpikeList {
             ptr,
             chans,
             quads: std::sync::OnceLock::new(),
+            pairs: std::sync::OnceLock::new(),
         }
     }
 
     /// The spiking channels of every spiking site as quads (`dot4`).
     pub(super) fn quads(&self) -> &super::dot4::SiteQuads {
         self.quads.get_or_init(|| super::dot4::SiteQuads::new(self))
+    }
+
+    /// The spiking channels of every spiking site as pairs (`pairs`).
+    pub(super) fn pairs(&self) -> &super::pairs::SitePairs {
+        self.pairs
+            .get_or_init(|| super::pairs::SitePairs::new(self))
     }
 
     /// The spiking channels of site `s` (empty if it did not spike).
