@@ -7,7 +7,7 @@ use std::time::Instant;
 use anyhow::{bail, Context};
 
 use spikingrtnh::data::points::read_points;
-use spikingrtnh::deploy::frame::{DeployConfig, Deployment};
+use spikingrtnh::deploy::frame::{float_run, DeployConfig, Deployment};
 use spikingrtnh::deploy::hw::Hardware;
 use spikingrtnh::deploy::placement::Placement;
 use spikingrtnh::deploy::quant::ScaleRule;
@@ -154,29 +154,41 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let plan = Plan::load(&a.files.model, &a.files.weights, false)?;
     let cfg = a.deploy.config(&a.hw, a.timing.into(), threads)?;
     let t0 = Instant::now();
-    let dep = Deployment::new(&plan.graph, cfg).with_context(|| {
+    // The float run does not depend on the deployment: it runs beside the
+    // quantisation and mapping, whose serial parts would leave a core idle.
+    // The deployment's error, if any, still comes first.
+    let (dep, float) = std::thread::scope(|s| {
+        let float = s.spawn(|| -> anyhow::Result<_> {
+            let points = read_points(&a.files.points)?;
+            let opts = FrameOptions {
+                steps: a.steps,
+                ratio: a.ratio,
+                engine: EngineKind::Event,
+                run: RunOptions {
+                    threads,
+                    record_spikes: true,
+                    ..RunOptions::default()
+                },
+            };
+            let inputs = plan.inputs(&points, &opts, &a.files.points.display().to_string())?;
+            let float = float_run(&plan.graph, &inputs, threads)?;
+            Ok((inputs, float))
+        });
+        let dep = Deployment::new(&plan.graph, cfg);
+        let t_map = t0.elapsed().as_secs_f64();
+        let float = float.join().expect("the float run panicked");
+        (dep.map(|d| (d, t_map)), float)
+    });
+    let (dep, t_map) = dep.with_context(|| {
         format!(
             "deploying {} on {}",
             a.files.model.display(),
             a.hw.display()
         )
     })?;
-    let t_map = t0.elapsed().as_secs_f64();
-    let points = read_points(&a.files.points)?;
-    let opts = FrameOptions {
-        steps: a.steps,
-        ratio: a.ratio,
-        engine: EngineKind::Event,
-        run: RunOptions {
-            threads,
-            record_spikes: true,
-            ..RunOptions::default()
-        },
-    };
-    let inputs = plan.inputs(&points, &opts, &a.files.points.display().to_string())?;
-    let t1 = Instant::now();
-    let run = dep.run(&plan.graph, &inputs)?;
-    let t_run = t1.elapsed().as_secs_f64();
+    let (inputs, float) = float?;
+    let run = dep.run_after(&plan.graph, &inputs, float)?;
+    let t_run = t0.elapsed().as_secs_f64();
     let decoder = plan.decoder()?;
     let thr = decoder.spec().eval_score_threshold;
     let dets = Detections {
@@ -186,7 +198,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let report = DeployReport::new(&dep, &run, &a.hw, Some(dets));
     print!("{}", report.table());
     println!(
-        "wall time: mapping {t_map:.2} s, float run + fixed-point run {t_run:.2} s ({threads} threads)"
+        "wall time: mapping {t_map:.2} s beside the float run, all with the fixed-point run {t_run:.2} s ({threads} threads)"
     );
     if let Some(p) = &a.report {
         report.write(p)?;

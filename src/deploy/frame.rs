@@ -173,6 +173,21 @@ pub struct FrameRun {
     pub fidelity: Fidelity,
 }
 
+/// The float event engine's run of `inputs` that a deployment compares
+/// against (spikes recorded: they also drive the host sources).
+pub fn float_run(g: &SynapticGraph, inputs: &[VoxelFrame], threads: usize) -> Result<RunResult> {
+    engine::run(
+        g,
+        inputs,
+        EngineKind::Event,
+        RunOptions {
+            threads,
+            record_spikes: true,
+            ..RunOptions::default()
+        },
+    )
+}
+
 impl Deployment {
     /// Roles, quantisation and mapping of `g`.
     pub fn new(g: &SynapticGraph, cfg: DeployConfig) -> Result<Self> {
@@ -210,17 +225,20 @@ impl Deployment {
 
     /// Runs one frame.
     pub fn run(&self, g: &SynapticGraph, inputs: &[VoxelFrame]) -> Result<FrameRun> {
+        let float = float_run(g, inputs, self.cfg.threads)?;
+        self.run_after(g, inputs, float)
+    }
+
+    /// Runs one frame whose float run (`float_run` of the same `g`, `inputs`)
+    /// is `float`. It does not depend on the deployment, so a caller may run
+    /// it beside `Deployment::new`.
+    pub fn run_after(
+        &self,
+        g: &SynapticGraph,
+        inputs: &[VoxelFrame],
+        float: RunResult,
+    ) -> Result<FrameRun> {
         let hw = &self.cfg.hw;
-        let float = engine::run(
-            g,
-            inputs,
-            EngineKind::Event,
-            RunOptions {
-                threads: self.cfg.threads,
-                record_spikes: true,
-                ..RunOptions::default()
-            },
-        )?;
         let rec = float.spikes.as_ref().expect("recorded");
         let sources: Vec<Source> = (0..g.pops.len())
             .filter(|&p| self.roles[p] == Role::Source)
