@@ -193,7 +193,7 @@ pub(super) unsafe fn add(
     // The pairs ascend, so the last one bounds them all: one compare per
     // call keeps the raw-pointer loads below in bounds in release builds
     // (a compare per pair cost a tenth of this function's time).
-    assert!(c <= cp && lanes % 16 == 0);
+    assert!(c <= cp && lanes.is_multiple_of(16));
     if let Some(&(g, _)) = pairs.last() {
         let g = g as usize + 1;
         assert!(g * cp * 2 <= off.w.len() && g * lanes * 2 <= off.t.len());
