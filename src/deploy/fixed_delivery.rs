@@ -342,7 +342,8 @@ fn accumulate_part<A: Adder>(x: Accumulate<'_, '_, A>) -> Vec<u64> {
                         let k = pr.k_index(kz, ky, kx);
                         let nk = &nnz[k * pr.c_in * groups..(k + 1) * pr.c_in * groups];
                         for t in i..end {
-                            let ix = sp.sites[t] as usize % gx;
+                            // sites[i..end] lie in src_row: a subtraction, not a division.
+                            let ix = sp.sites[t] as usize - src_row * gx;
                             let ox = pr.direct[2][ix * sx + kx as usize];
                             if ox == u32::MAX {
                                 continue;
