@@ -36,6 +36,21 @@ use crate::graph::Projection;
 /// body is compiled inside the kernels built for the vector extensions.)
 macro_rules! for_each_source {
     ($p:expr, $marked:expr, |$s:ident, $links:ident| $body:block) => {{
+        let mut $links: Vec<(usize, usize)> = Vec::new();
+        for_each_source!($p, $marked, |$s, zy, lx| {
+            $links.clear();
+            for &(kb, ob) in zy {
+                for &(ox, kxx) in lx {
+                    $links.push((kb + kxx as usize, ob + ox as usize));
+                }
+            }
+            $body
+        })
+    }};
+    // The same with the links left in two factors: `$zy` the (z, y) part
+    // as (flat kernel base, destination row base) and `$lx` the x axis's
+    // forward links, so that a body can walk the links without a list.
+    ($p:expr, $marked:expr, |$s:ident, $zy:ident, $lx:ident| $body:block) => {{
         let p: &Projection = $p;
         let marked: &[bool] = $marked;
         let [sz, sy, sx] = p.src_grid.dims();
@@ -43,7 +58,6 @@ macro_rules! for_each_source {
         let [_, ky, kx] = p.kernel.size;
         assert!(marked.len() >= sz * sy * sx);
         let mut zy: Vec<(usize, usize)> = Vec::new();
-        let mut $links: Vec<(usize, usize)> = Vec::new();
         for z in 0..sz {
             for y in 0..sy {
                 let base = (z * sy + y) * sx;
@@ -64,13 +78,8 @@ macro_rules! for_each_source {
                     if !marked[$s] {
                         continue;
                     }
-                    $links.clear();
-                    let lx = p.fwd[2].of(x);
-                    for &(kb, ob) in &zy {
-                        for &(ox, kxx) in lx {
-                            $links.push((kb + kxx as usize, ob + ox as usize));
-                        }
-                    }
+                    let $zy: &[(usize, usize)] = &zy;
+                    let $lx = p.fwd[2].of(x);
                     $body
                 }
             }
@@ -176,23 +185,97 @@ mod x86 {
         }
     }
 
-    /// `out[c] += sum of the lanes of acc[c]`.
+    /// `out[c] += sum of the lanes of acc[c]`: the `N8` vectors of a
+    /// channel added in order, then the lanes by the tree
+    /// `((l0 + l4) + (l2 + l6)) + ((l1 + l5) + (l3 + l7))`. Eight channels
+    /// at a time are summed together (`hsum8`, the same additions on
+    /// transposed vectors), the rest one by one (`hsum1`).
     #[inline]
     #[target_feature(enable = "avx2,fma")]
     pub unsafe fn dot_finish<const CI: usize, const N8: usize>(
         acc: &[[__m256; N8]; CI],
         out: &mut [f32],
     ) {
-        for (c, a) in acc.iter().enumerate() {
-            let mut v = a[0];
-            for x in &a[1..] {
-                v = _mm256_add_ps(v, *x);
+        let out = &mut out[..CI];
+        let mut c = 0;
+        while c + 8 <= CI {
+            let mut v = [_mm256_setzero_ps(); 8];
+            for (i, x) in v.iter_mut().enumerate() {
+                *x = row_sum(&acc[c + i]);
             }
-            let h = _mm_add_ps(_mm256_castps256_ps128(v), _mm256_extractf128_ps(v, 1));
-            let h = _mm_add_ps(h, _mm_movehl_ps(h, h));
-            let h = _mm_add_ss(h, _mm_shuffle_ps(h, h, 1));
-            out[c] += _mm_cvtss_f32(h);
+            let o = out[c..c + 8].as_mut_ptr();
+            // SAFETY: `out[c..c + 8]` holds eight values.
+            _mm256_storeu_ps(o, _mm256_add_ps(_mm256_loadu_ps(o), hsum8(v)));
+            c += 8;
         }
+        while c < CI {
+            out[c] += hsum1(row_sum(&acc[c]));
+            c += 1;
+        }
+    }
+
+    /// `a[0] + a[1] + ...`, in order. (Functions rather than closures here,
+    /// so that they are compiled with AVX2 too.)
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn row_sum<const N8: usize>(a: &[__m256; N8]) -> __m256 {
+        let mut v = a[0];
+        for x in &a[1..] {
+            v = _mm256_add_ps(v, *x);
+        }
+        v
+    }
+
+    /// `[a's l0..l3 + l4..l7 | b's]`.
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn halves(a: __m256, b: __m256) -> __m256 {
+        _mm256_add_ps(
+            _mm256_permute2f128_ps(a, b, 0x20),
+            _mm256_permute2f128_ps(a, b, 0x31),
+        )
+    }
+
+    /// Per 128-bit half: `[a0 + a2, a1 + a3, b0 + b2, b1 + b3]`.
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn pairs(a: __m256, b: __m256) -> __m256 {
+        _mm256_add_ps(
+            _mm256_shuffle_ps(a, b, 0b01_00_01_00),
+            _mm256_shuffle_ps(a, b, 0b11_10_11_10),
+        )
+    }
+
+    /// The lane sum of `v` by the tree of `dot_finish`.
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    pub unsafe fn hsum1(v: __m256) -> f32 {
+        let h = _mm_add_ps(_mm256_castps256_ps128(v), _mm256_extractf128_ps(v, 1));
+        let h = _mm_add_ps(h, _mm_movehl_ps(h, h));
+        let h = _mm_add_ss(h, _mm_shuffle_ps(h, h, 1));
+        _mm_cvtss_f32(h)
+    }
+
+    /// Lane `c` = `hsum1(v[c])`, the same additions (IEEE addition is
+    /// commutative, so only the pairing matters) on vectors that hold
+    /// several channels' partial sums, about a third of the instructions
+    /// of eight `hsum1`.
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    pub unsafe fn hsum8(v: [__m256; 8]) -> __m256 {
+        // s = l0..l3 + l4..l7: [s of channel 0 | s of channel 1], ...
+        let (p01, p23) = (halves(v[0], v[1]), halves(v[2], v[3]));
+        let (p45, p67) = (halves(v[4], v[5]), halves(v[6], v[7]));
+        // t0 = s0 + s2, t1 = s1 + s3: per 128-bit half [t0, t1 of channel
+        // 0, t0, t1 of channel 2 | the same of 1 and 3].
+        let (q0, q4) = (pairs(p01, p23), pairs(p45, p67));
+        // t0 + t1: channels [0, 2, 4, 6 | 1, 3, 5, 7].
+        let r = _mm256_add_ps(
+            _mm256_shuffle_ps(q0, q4, 0b10_00_10_00),
+            _mm256_shuffle_ps(q0, q4, 0b11_01_11_01),
+        );
+        let (lo, hi) = (_mm256_castps256_ps128(r), _mm256_extractf128_ps(r, 1));
+        _mm256_set_m128(_mm_unpackhi_ps(lo, hi), _mm_unpacklo_ps(lo, hi))
     }
 }
 
@@ -356,22 +439,28 @@ unsafe fn gather_input_body<const CI: usize, const N8: usize>(
     let co = 8 * N8;
     assert!(g.len() >= g_live.len() * co && w.len().is_multiple_of(CI * co));
     let taps = w.len() / (CI * co);
-    for_each_source!(p, need, |s, ls| {
+    for_each_source!(p, need, |s, zy, lx| {
         let mut acc = [[_mm256_setzero_ps(); N8]; CI];
         let mut any = false;
-        for &(k, o) in &ls {
-            if !g_live[o] {
-                continue;
+        // The links in table order, walked in their two factors rather
+        // than copied into a list first (that copy was a fifth of this
+        // kernel's time).
+        for &(kb, ob) in zy {
+            for &(ox, kxx) in lx {
+                let (k, o) = (kb + kxx as usize, ob + ox as usize);
+                if !g_live[o] {
+                    continue;
+                }
+                assert!(k < taps);
+                any = true;
+                // SAFETY: `k < taps` and `o < g_live.len()` bound both reads
+                // (asserted above).
+                x86::dot_step::<CI, N8>(
+                    &mut acc,
+                    w.as_ptr().add(k * CI * co),
+                    g.as_ptr().add(o * co),
+                );
             }
-            assert!(k < taps);
-            any = true;
-            // SAFETY: `k < taps` and `o < g_live.len()` bound both reads
-            // (asserted above).
-            x86::dot_step::<CI, N8>(
-                &mut acc,
-                w.as_ptr().add(k * CI * co),
-                g.as_ptr().add(o * co),
-            );
         }
         if any {
             x86::dot_finish::<CI, N8>(&acc, &mut dx[s * CI..(s + 1) * CI]);
@@ -532,4 +621,88 @@ fn simd() -> bool {
     }
     #[cfg(not(target_arch = "x86_64"))]
     false
+}
+
+#[cfg(all(test, target_arch = "x86_64"))]
+mod tests {
+    use super::x86;
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+    use std::arch::x86_64::*;
+
+    /// Random lanes with cancellations, signed zeros, subnormals and values
+    /// far apart in magnitude, so that a changed pairing shows in the bits.
+    fn lanes(r: &mut ChaCha8Rng) -> [f32; 8] {
+        std::array::from_fn(|_| match r.gen_range(0..8) {
+            0 => 0.0,
+            1 => -0.0,
+            2 => f32::from_bits(r.gen_range(1..0x0080_0000)),
+            3 => r.gen_range(-1.0f32..1.0) * 1e30,
+            4 => 1.0 + f32::EPSILON * r.gen_range(0..4) as f32,
+            _ => r.gen_range(-4.0f32..4.0),
+        })
+    }
+
+    #[test]
+    fn transposed_lane_sums_equal_one_channel_at_a_time_bit_for_bit() {
+        if !(std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma")) {
+            return;
+        }
+        let mut r = ChaCha8Rng::seed_from_u64(11);
+        for _ in 0..2000 {
+            let l: [[f32; 8]; 8] = std::array::from_fn(|_| lanes(&mut r));
+            let want: Vec<u32> = l
+                .iter()
+                .map(|v| {
+                    (((v[0] + v[4]) + (v[2] + v[6])) + ((v[1] + v[5]) + (v[3] + v[7]))).to_bits()
+                })
+                .collect();
+            // SAFETY: the CPU has AVX2 and FMA (checked above).
+            let (one, eight) = unsafe {
+                let v: [__m256; 8] = std::array::from_fn(|i| _mm256_loadu_ps(l[i].as_ptr()));
+                let one: Vec<u32> = v.iter().map(|&x| x86::hsum1(x).to_bits()).collect();
+                let mut e = [0.0f32; 8];
+                _mm256_storeu_ps(e.as_mut_ptr(), x86::hsum8(v));
+                (one, e.map(f32::to_bits).to_vec())
+            };
+            assert_eq!(one, want);
+            assert_eq!(eight, want);
+        }
+    }
+
+    #[test]
+    fn dot_finish_adds_each_channels_sum_to_its_output() {
+        if !(std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma")) {
+            return;
+        }
+        let mut r = ChaCha8Rng::seed_from_u64(12);
+        for _ in 0..200 {
+            let l: Vec<[f32; 8]> = (0..16 * 2).map(|_| lanes(&mut r)).collect();
+            let base: Vec<f32> = (0..16).map(|_| lanes(&mut r)[0]).collect();
+            let tree =
+                |v: &[f32; 8]| ((v[0] + v[4]) + (v[2] + v[6])) + ((v[1] + v[5]) + (v[3] + v[7]));
+            // SAFETY: the CPU has AVX2 and FMA (checked above).
+            unsafe {
+                let ld = |i: usize| _mm256_loadu_ps(l[i].as_ptr());
+                // 16 channels of two vectors (8 x 16's layout, doubled) and 4 of one.
+                let acc16: [[__m256; 2]; 16] = std::array::from_fn(|c| [ld(2 * c), ld(2 * c + 1)]);
+                let mut out = base.clone();
+                x86::dot_finish::<16, 2>(&acc16, &mut out);
+                for c in 0..16 {
+                    let s: [f32; 8] = std::array::from_fn(|j| l[2 * c][j] + l[2 * c + 1][j]);
+                    assert_eq!(
+                        out[c].to_bits(),
+                        (base[c] + tree(&s)).to_bits(),
+                        "channel {c}"
+                    );
+                }
+                let acc4: [[__m256; 1]; 4] = std::array::from_fn(|c| [ld(c)]);
+                let mut out = base[..4].to_vec();
+                x86::dot_finish::<4, 1>(&acc4, &mut out);
+                for c in 0..4 {
+                    assert_eq!(out[c].to_bits(), (base[c] + tree(&l[c])).to_bits());
+                }
+            }
+        }
+    }
 }

@@ -10,7 +10,9 @@
 //! A fixed row length lets the compiler keep a row's per-channel sums in
 //! vector registers and unroll the per-channel loops, which it cannot do
 //! for a length read at run time; the build's baseline (SSE2) would
-//! otherwise hold two f64 or four f32 lanes per instruction. The bodies are
+//! otherwise hold two f64 or four f32 lanes per instruction. CPUs with AVX2
+//! and FMA but no AVX-512 (AMD Zen 2 and 3, many Intel client parts) get a
+//! third variant compiled for AVX2 and FMA. The bodies are
 //! plain loops with no re-association, so every value is computed by the
 //! same additions in the same order on every path: the results are
 //! identical bit for bit, whichever variant runs.
@@ -39,6 +41,17 @@ pub fn wide() -> bool {
     false
 }
 
+/// Whether the CPU has the extensions of the AVX2 variant.
+#[inline]
+pub fn avx2() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    false
+}
+
 /// `$vis fn $name(c: usize, args...) -> R`, running `$body::<C>(c, args...)`
 /// (which must be `#[inline(always)]`) with the channel count as a constant
 /// and the widest vector extensions present (module header).
@@ -55,12 +68,24 @@ macro_rules! channel_pass {
             ) -> $r {
                 $body::<C $($(, $g)*)?>($c $(, $a)*)
             }
+            #[cfg(target_arch = "x86_64")]
+            #[target_feature(enable = "avx2,fma")]
+            unsafe fn avx2_variant<const C: usize $($(, $g: $bound)*)?>(
+                $c: usize $(, $a: $t)*
+            ) -> $r {
+                $body::<C $($(, $g)*)?>($c $(, $a)*)
+            }
             macro_rules! go {
                 ($n:literal) => {{
                     #[cfg(target_arch = "x86_64")]
                     if $crate::train::lanes::wide() {
                         // SAFETY: the CPU has every extension enabled above.
                         return unsafe { wide_variant::<$n $($(, $g)*)?>($c $(, $a)*) };
+                    }
+                    #[cfg(target_arch = "x86_64")]
+                    if $crate::train::lanes::avx2() {
+                        // SAFETY: the CPU has every extension enabled above.
+                        return unsafe { avx2_variant::<$n $($(, $g)*)?>($c $(, $a)*) };
                     }
                     $body::<$n $($(, $g)*)?>($c $(, $a)*)
                 }};
