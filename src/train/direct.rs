@@ -297,15 +297,16 @@ impl Pushes {
         }
     }
 
-    /// Fills the lists for source `s` with `links` (flat kernel index,
-    /// destination site); false when the row has no non-zero.
+    /// Fills the lists for source `s` with the links in their two factors
+    /// (`for_each_source`'s `zy` and `lx`), in table order; false when the
+    /// row has no non-zero.
     #[inline(always)]
     fn load(
         &mut self,
         p: &Projection,
         x: &[f32],
         s: usize,
-        links: &[(usize, usize)],
+        (zy, lx): (&[(usize, usize)], &[(u32, u32)]),
         dst_len: usize,
     ) -> bool {
         let (ci, co) = (p.c_in, p.c_out);
@@ -319,9 +320,12 @@ impl Pushes {
             return false;
         }
         self.links.clear();
-        for &(k, o) in links {
-            assert!((o + 1) * co <= dst_len, "a link leaves the destination map");
-            self.links.push((k * ci * co, o * co));
+        for &(kb, ob) in zy {
+            for &(ox, kxx) in lx {
+                let (k, o) = (kb + kxx as usize, ob + ox as usize);
+                assert!((o + 1) * co <= dst_len, "a link leaves the destination map");
+                self.links.push((k * ci * co, o * co));
+            }
         }
         true
     }
@@ -341,8 +345,8 @@ fn scatter_forward_body<const CO: usize>(
     let taps_len = p.kernel.size.iter().product::<usize>() * p.c_in * co;
     assert!(w.len() >= taps_len && x.len() >= active.len() * p.c_in);
     let mut q = Pushes::new();
-    for_each_source!(p, active, |s, links| {
-        if !q.load(p, x, s, &links, acc.len()) {
+    for_each_source!(p, active, |s, zy, lx| {
+        if !q.load(p, x, s, (zy, lx), acc.len()) {
             continue;
         }
         for &(kk, oo) in &q.links {
@@ -375,8 +379,8 @@ fn scatter_weight_body<const CO: usize>(
 ) {
     let co = if CO > 0 { CO } else { p.c_out };
     let mut q = Pushes::new();
-    for_each_source!(p, active, |s, links| {
-        if !q.load(p, x, s, &links, g.len()) {
+    for_each_source!(p, active, |s, zy, lx| {
+        if !q.load(p, x, s, (zy, lx), g.len()) {
             continue;
         }
         for &(kk, oo) in &q.links {
