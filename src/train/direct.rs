@@ -306,7 +306,8 @@ impl Pushes {
         p: &Projection,
         x: &[f32],
         s: usize,
-        (zy, lx): (&[(usize, usize)], &[(u32, u32)]),
+        zy: &[(usize, usize)],
+        lx: &[(u32, u32)],
         dst_len: usize,
     ) -> bool {
         let (ci, co) = (p.c_in, p.c_out);
@@ -346,7 +347,7 @@ fn scatter_forward_body<const CO: usize>(
     assert!(w.len() >= taps_len && x.len() >= active.len() * p.c_in);
     let mut q = Pushes::new();
     for_each_source!(p, active, |s, zy, lx| {
-        if !q.load(p, x, s, (zy, lx), acc.len()) {
+        if !q.load(p, x, s, zy, lx, acc.len()) {
             continue;
         }
         for &(kk, oo) in &q.links {
@@ -380,7 +381,7 @@ fn scatter_weight_body<const CO: usize>(
     let co = if CO > 0 { CO } else { p.c_out };
     let mut q = Pushes::new();
     for_each_source!(p, active, |s, zy, lx| {
-        if !q.load(p, x, s, (zy, lx), g.len()) {
+        if !q.load(p, x, s, zy, lx, g.len()) {
             continue;
         }
         for &(kk, oo) in &q.links {
