@@ -53,24 +53,7 @@ impl Quads {
     /// signed byte or some row has more than 127 zero weights in one group.
     pub fn new(m: &[i16], shift: u32, c_in: usize, c_out: usize, gr: Groups) -> Option<Quads> {
         let quads = c_in.div_ceil(4);
-        let lanes = (1 + gr.groups).next_multiple_of(16);
-        let offsets = m.len() / (c_in * c_out);
-        let mut w = vec![0i8; offsets * quads * c_out * 4];
-        let mut t = vec![0i8; offsets * quads * lanes * 4];
-        for k in 0..offsets {
-            for ci in 0..c_in {
-                let (q, i) = (k * quads + ci / 4, ci % 4);
-                t[q * lanes * 4 + i] = 1;
-                for co in 0..c_out {
-                    let x = m[(k * c_in + ci) * c_out + co];
-                    w[(q * c_out + co) * 4 + i] = i8::try_from(x).ok()?;
-                    if x == 0 {
-                        let z = &mut t[(q * lanes + 1 + co / gr.size) * 4 + i];
-                        *z = z.checked_add(1)?;
-                    }
-                }
-            }
-        }
+        let (w, t, lanes) = interleave(m, c_in, c_out, c_out, 4, gr)?;
         Some(Quads {
             w,
             t,
@@ -87,6 +70,43 @@ impl Quads {
         let (n, nt) = (self.quads * self.c_out * 4, self.quads * self.lanes * 4);
         (&self.w[k * n..(k + 1) * n], &self.t[k * nt..(k + 1) * nt])
     }
+}
+
+/// Byte mantissas interleaved `width` input channels at a time, shared by
+/// the VNNI quads (`width` 4) and the AVX2 pairs (`width` 2): weight `w[(g *
+/// stride + co) * width + i]` is channel `width g + i`'s mantissa for output
+/// `co` (outputs `c_out..stride` stay zero), and each group `g` has a tally
+/// row of `lanes` lanes of `width` bytes: 1 per channel, then its zero
+/// weights per destination group of `gr`. `None` when a mantissa does not
+/// fit a signed byte or a row has more than 127 zero weights in one group.
+pub(super) fn interleave(
+    m: &[i16],
+    c_in: usize,
+    c_out: usize,
+    stride: usize,
+    width: usize,
+    gr: Groups,
+) -> Option<(Vec<i8>, Vec<i8>, usize)> {
+    let per = c_in.div_ceil(width);
+    let lanes = (1 + gr.groups).next_multiple_of(16);
+    let offsets = m.len() / (c_in * c_out);
+    let mut w = vec![0i8; offsets * per * stride * width];
+    let mut t = vec![0i8; offsets * per * lanes * width];
+    for k in 0..offsets {
+        for ci in 0..c_in {
+            let (g, i) = (k * per + ci / width, ci % width);
+            t[g * lanes * width + i] = 1;
+            for co in 0..c_out {
+                let x = m[(k * c_in + ci) * c_out + co];
+                w[(g * stride + co) * width + i] = i8::try_from(x).ok()?;
+                if x == 0 {
+                    let z = &mut t[(g * lanes + 1 + co / gr.size) * width + i];
+                    *z = z.checked_add(1)?;
+                }
+            }
+        }
+    }
+    Some((w, t, lanes))
 }
 
 /// A block's tally (`lanes` i32): spikes reached, zero weights per group.
@@ -288,6 +308,7 @@ pub(super) unsafe fn add(
 
 #[cfg(test)]
 mod tests {
+    use super::super::byte_rows_check::{check_refusals, rows_added_one_by_one};
     use super::*;
     use rand::{Rng, SeedableRng};
 
@@ -328,18 +349,8 @@ mod tests {
                         .collect(),
                 );
                 let quads = SiteQuads::new(&sp);
-                let mut want: Vec<i32> = (0..c_out)
-                    .map(|i| if i % 2 == 0 { i32::MAX - 3 } else { i32::MIN + 2 } - i as i32)
-                    .collect();
-                let mut got = want.clone();
-                let mut want_ops = vec![0u64; gr.groups];
-                for &ci in &chans {
-                    for (co, a) in want.iter_mut().enumerate() {
-                        let x = m[(k * c_in + ci as usize) * c_out + co];
-                        *a = a.wrapping_add((x as i32) << 7);
-                        want_ops[co / size] += (x != 0) as u64;
-                    }
-                }
+                let (mut got, want, want_ops) =
+                    rows_added_one_by_one(&m, k, c_in, c_out, size, &chans);
                 let of = if sp.sites.is_empty() {
                     &[][..]
                 } else {
@@ -358,16 +369,8 @@ mod tests {
                 );
             }
         }
-        let one = Groups { groups: 1, size: 2 };
-        // A mantissa outside a signed byte is refused, and so are 128 zeros in one group.
-        assert!(Quads::new(&[128, 2], 0, 1, 2, one).is_none());
-        assert!(Quads::new(&[-129, 2], 0, 1, 2, one).is_none());
-        assert!(Quads::new(&[-128, 127], 3, 1, 2, one).is_some_and(|q| q.shift == 3));
-        let zeros = Groups {
-            groups: 1,
-            size: 128,
-        };
-        assert!(Quads::new(&[0; 128], 0, 1, 128, zeros).is_none());
-        assert!(Quads::new(&[0; 127], 0, 1, 127, zeros).is_some());
+        check_refusals(|m, shift, c_in, c_out, gr| {
+            Quads::new(m, shift, c_in, c_out, gr).map(|q| q.shift)
+        });
     }
 }

@@ -11,6 +11,8 @@
 //! dispatch of its integer loops, `dot4` its VNNI accumulation,
 //! `pairs` its AVX2 byte accumulation without VNNI), `timing` (simple and detailed latency), `report`, `sanafe` (export).
 
+#[cfg(test)]
+mod byte_rows_check;
 pub(crate) mod dot4;
 pub mod fixed_delivery;
 pub mod fixed_pop;

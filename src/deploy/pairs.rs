@@ -24,7 +24,7 @@
 //! reference of the unit test below). `available` says whether the CPU has
 //! AVX2; without it the run takes the fallback.
 
-use super::dot4::Groups;
+use super::dot4::{interleave, Groups};
 use super::sim::SpikeList;
 
 /// Pairs summed in i16 lanes before they are widened into i32: each pair
@@ -61,24 +61,7 @@ impl Pairs {
     pub fn new(m: &[i16], shift: u32, c_in: usize, c_out: usize, gr: Groups) -> Option<Pairs> {
         let pairs = c_in.div_ceil(2);
         let c_pad = c_out.next_multiple_of(16);
-        let lanes = (1 + gr.groups).next_multiple_of(16);
-        let offsets = m.len() / (c_in * c_out);
-        let mut w = vec![0i8; offsets * pairs * c_pad * 2];
-        let mut t = vec![0i8; offsets * pairs * lanes * 2];
-        for k in 0..offsets {
-            for ci in 0..c_in {
-                let (p, i) = (k * pairs + ci / 2, ci % 2);
-                t[p * lanes * 2 + i] = 1;
-                for co in 0..c_out {
-                    let x = m[(k * c_in + ci) * c_out + co];
-                    w[(p * c_pad + co) * 2 + i] = i8::try_from(x).ok()?;
-                    if x == 0 {
-                        let z = &mut t[(p * lanes + 1 + co / gr.size) * 2 + i];
-                        *z = z.checked_add(1)?;
-                    }
-                }
-            }
-        }
+        let (w, t, lanes) = interleave(m, c_in, c_out, c_pad, 2, gr)?;
         Some(Pairs {
             w,
             t,
@@ -339,6 +322,7 @@ pub(super) unsafe fn add(_: &mut [i32], _: &mut [i32], _: Offset<'_>, _: Site<'_
 
 #[cfg(test)]
 mod tests {
+    use super::super::byte_rows_check::{check_refusals, rows_added_one_by_one};
     use super::super::dot4::Tally;
     use super::*;
     use rand::{Rng, SeedableRng};
@@ -392,18 +376,8 @@ mod tests {
                         .collect(),
                 );
                 let sites = SitePairs::new(&sp);
-                let mut want: Vec<i32> = (0..c_out)
-                    .map(|i| if i % 2 == 0 { i32::MAX - 3 } else { i32::MIN + 2 } - i as i32)
-                    .collect();
-                let mut got = want.clone();
-                let mut want_ops = vec![0u64; gr.groups];
-                for &ci in &chans {
-                    for (co, a) in want.iter_mut().enumerate() {
-                        let x = m[(k * c_in + ci as usize) * c_out + co];
-                        *a = a.wrapping_add((x as i32) << 7);
-                        want_ops[co / size] += (x != 0) as u64;
-                    }
-                }
+                let (mut got, want, want_ops) =
+                    rows_added_one_by_one(&m, k, c_in, c_out, size, &chans);
                 let of = if sp.sites.is_empty() {
                     Site::empty()
                 } else {
@@ -422,17 +396,9 @@ mod tests {
                 );
             }
         }
-        let one = Groups { groups: 1, size: 2 };
-        // A mantissa outside a signed byte is refused, and so are 128 zeros in one group.
-        assert!(Pairs::new(&[128, 2], 0, 1, 2, one).is_none());
-        assert!(Pairs::new(&[-129, 2], 0, 1, 2, one).is_none());
-        assert!(Pairs::new(&[-128, 127], 3, 1, 2, one).is_some_and(|p| p.shift == 3));
-        let zeros = Groups {
-            groups: 1,
-            size: 128,
-        };
-        assert!(Pairs::new(&[0; 128], 0, 1, 128, zeros).is_none());
-        assert!(Pairs::new(&[0; 127], 0, 1, 127, zeros).is_some());
+        check_refusals(|m, shift, c_in, c_out, gr| {
+            Pairs::new(m, shift, c_in, c_out, gr).map(|p| p.shift)
+        });
     }
 
     /// The worst case of the flush bound: 300 channels all spiking with

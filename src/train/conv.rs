@@ -194,51 +194,6 @@ impl GatherPlan {
         c: usize,
         row: &mut [f32],
     ) -> bool {
-        #[cfg(target_arch = "x86_64")]
-        if super::lanes::avx2() {
-            // SAFETY: the CPU has AVX2 (and FMA, unused here).
-            return unsafe {
-                self.gather_avx2(class, tables, dst_dims, src_dims, site, src, live, c, row)
-            };
-        }
-        self.gather_any(class, tables, dst_dims, src_dims, site, src, live, c, row)
-    }
-
-    /// `gather_any` compiled for AVX2: a row of eight channels is one
-    /// 32-byte move instead of two 16-byte ones of the baseline target.
-    #[allow(clippy::too_many_arguments)]
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2,fma")]
-    unsafe fn gather_avx2(
-        &self,
-        class: &Class,
-        tables: &[AxisTable; 3],
-        dst_dims: [usize; 3],
-        src_dims: [usize; 3],
-        site: usize,
-        src: &[f32],
-        live: &[bool],
-        c: usize,
-        row: &mut [f32],
-    ) -> bool {
-        self.gather_any(class, tables, dst_dims, src_dims, site, src, live, c, row)
-    }
-
-    /// `gather` for any CPU (a copy: every variant gives the same row).
-    #[allow(clippy::too_many_arguments)]
-    #[inline(always)]
-    fn gather_any(
-        &self,
-        class: &Class,
-        tables: &[AxisTable; 3],
-        dst_dims: [usize; 3],
-        src_dims: [usize; 3],
-        site: usize,
-        src: &[f32],
-        live: &[bool],
-        c: usize,
-        row: &mut [f32],
-    ) -> bool {
         match c {
             4 => self.gather_c::<4>(class, tables, dst_dims, src_dims, site, src, live, c, row),
             8 => self.gather_c::<8>(class, tables, dst_dims, src_dims, site, src, live, c, row),
