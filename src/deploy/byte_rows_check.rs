@@ -1,6 +1,6 @@
 //! Test support shared by the byte-mantissa accumulations (`dot4`, `pairs`):
-//! the plain reference they are compared with, and the checks of what their
-//! constructors refuse.
+//! the plain reference they are compared with, the random cases that drive
+//! both, and the checks of what their constructors refuse.
 //!
 //! Shape contract: `m` is a projection's mantissas `[offset][c_in][c_out]`;
 //! `chans` the spiking presynaptic channels of one site, ascending; `size`
@@ -51,4 +51,65 @@ pub(super) fn check_refusals(new: impl Fn(&[i16], u32, usize, usize, Groups) -> 
     };
     assert!(new(&[0; 128], 0, 1, 128, zeros).is_none());
     assert!(new(&[0; 127], 0, 1, 127, zeros).is_some());
+}
+
+/// Random byte mantissas: a quarter zero, an eighth each at -128 and 127,
+/// the rest uniform over a signed byte.
+fn mantissa(rng: &mut rand_chacha::ChaCha8Rng) -> i16 {
+    use rand::Rng;
+    match rng.gen_range(0..8) {
+        0 | 1 => 0,
+        2 => -128,
+        3 => 127,
+        _ => rng.gen_range(-128i16..128),
+    }
+}
+
+/// Compares a byte form with [`rows_added_one_by_one`] on random cases:
+/// for each `(c_in, c_out, group size)` of `cases`, mantissas of two kernel
+/// offsets (shift 7) are built into a form by `build`, and then `trials`
+/// spike sets (every channel, none, or a random third) of one site go
+/// through `run`, which adds offset `k`'s rows into the currents it is
+/// given and returns the synaptic ops per group from its tally. Currents
+/// and ops must equal the reference's.
+pub(super) fn check_against_rows<F>(
+    seed: u64,
+    cases: &[(usize, usize, usize)],
+    trials: usize,
+    build: impl Fn(&[i16], usize, usize, Groups) -> F,
+    run: impl Fn(&F, usize, &super::sim::SpikeList, &mut [i32], Groups, usize) -> Vec<u64>,
+) {
+    use rand::{Rng, SeedableRng};
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    for &(c_in, c_out, size) in cases {
+        let gr = Groups {
+            groups: c_out.div_ceil(size),
+            size,
+        };
+        let m: Vec<i16> = (0..2 * c_in * c_out).map(|_| mantissa(&mut rng)).collect();
+        let form = build(&m, c_in, c_out, gr);
+        for trial in 0..trials {
+            let k = trial % 2;
+            let chans: Vec<u32> = (0..c_in as u32)
+                .filter(|_| match trial % 4 {
+                    0 => true,
+                    1 => false,
+                    _ => rng.gen_range(0..3) == 0,
+                })
+                .collect();
+            let sp = super::sim::SpikeList::new(
+                chans
+                    .iter()
+                    .map(|&ci| crate::engine::pack(5, ci as usize))
+                    .collect(),
+            );
+            let (mut got, want, want_ops) = rows_added_one_by_one(&m, k, c_in, c_out, size, &chans);
+            let ops = run(&form, k, &sp, &mut got, gr, c_out);
+            assert_eq!(got, want, "c_in {c_in}, c_out {c_out}, spikes {chans:?}");
+            assert_eq!(
+                ops, want_ops,
+                "c_in {c_in}, c_out {c_out}, spikes {chans:?}"
+            );
+        }
+    }
 }

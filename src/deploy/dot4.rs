@@ -308,11 +308,11 @@ pub(super) unsafe fn add(
 
 #[cfg(test)]
 mod tests {
-    use super::super::byte_rows_check::{check_refusals, rows_added_one_by_one};
+    use super::super::byte_rows_check::{check_against_rows, check_refusals};
     use super::*;
-    use rand::{Rng, SeedableRng};
 
-    /// Random byte mantissas (some zero) and spike sets: the VNNI sum equals
+    /// Random byte mantissas (some zero, some at -128 and 127) and spike
+    /// sets (every channel, none, a third): the VNNI sum equals
     /// the rows added one by one, and the tally's ops the stored synapses
     /// counted one by one (`stored_per_group`), for channel counts with and
     /// without a partial quad, a partial 16-lane tail or a partial last
@@ -322,53 +322,34 @@ mod tests {
         if !available() {
             return;
         }
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
         // Input channels, output channels and group sizes of the cases.
-        let c_ins: [usize; 6] = [1, 3, 8, 13, 64, 130];
-        let c_outs: [usize; 6] = [1, 5, 16, 64, 80, 128];
-        let sizes: [usize; 6] = [1, 2, 16, 5, 32, 4];
-        for ((c_in, c_out), size) in c_ins.into_iter().zip(c_outs).zip(sizes) {
-            let gr = Groups {
-                groups: c_out.div_ceil(size),
-                size,
-            };
-            let m: Vec<i16> = (0..2 * c_in * c_out)
-                .map(|_| rng.gen_range(-128i16..128) * (rng.gen_range(0..5) != 0) as i16)
-                .collect();
-            let q = Quads::new(&m, 7, c_in, c_out, gr).expect("byte mantissas");
+        let cases = [
+            (1, 1, 1),
+            (3, 5, 2),
+            (8, 16, 16),
+            (13, 64, 5),
+            (64, 80, 32),
+            (130, 128, 4),
+        ];
+        let build = |m: &[i16], c_in, c_out, gr| {
+            let q = Quads::new(m, 7, c_in, c_out, gr).expect("byte mantissas");
             assert_eq!(q.shift, 7);
-            for trial in 0..20 {
-                let k = trial % 2;
-                let chans: Vec<u32> = (0..c_in as u32)
-                    .filter(|_| rng.gen_range(0..3) == 0)
-                    .collect();
-                let sp = SpikeList::new(
-                    chans
-                        .iter()
-                        .map(|&ci| crate::engine::pack(5, ci as usize))
-                        .collect(),
-                );
-                let quads = SiteQuads::new(&sp);
-                let (mut got, want, want_ops) =
-                    rows_added_one_by_one(&m, k, c_in, c_out, size, &chans);
-                let of = if sp.sites.is_empty() {
-                    &[][..]
-                } else {
-                    quads.of(0)
-                };
-                let mut tally = vec![0i32; q.lanes];
-                // SAFETY: available() was checked above.
-                unsafe { add(&mut got, &mut tally, q.offset(k), of, q.shift) };
-                assert_eq!(got, want, "c_in {c_in}, c_out {c_out}, spikes {chans:?}");
-                let ops: Vec<u64> = (0..gr.groups)
-                    .map(|g| Tally::ops(&tally, g, gr, c_out))
-                    .collect();
-                assert_eq!(
-                    ops, want_ops,
-                    "c_in {c_in}, c_out {c_out}, spikes {chans:?}"
-                );
-            }
-        }
+            q
+        };
+        check_against_rows(11, &cases, 20, build, |q, k, sp, got, gr, c_out| {
+            let quads = SiteQuads::new(sp);
+            let of = if sp.sites.is_empty() {
+                &[][..]
+            } else {
+                quads.of(0)
+            };
+            let mut tally = vec![0i32; q.lanes];
+            // SAFETY: available() was checked above.
+            unsafe { add(got, &mut tally, q.offset(k), of, q.shift) };
+            (0..gr.groups)
+                .map(|g| Tally::ops(&tally, g, gr, c_out))
+                .collect()
+        });
         check_refusals(|m, shift, c_in, c_out, gr| {
             Quads::new(m, shift, c_in, c_out, gr).map(|q| q.shift)
         });

@@ -322,10 +322,9 @@ pub(super) unsafe fn add(_: &mut [i32], _: &mut [i32], _: Offset<'_>, _: Site<'_
 
 #[cfg(test)]
 mod tests {
-    use super::super::byte_rows_check::{check_refusals, rows_added_one_by_one};
+    use super::super::byte_rows_check::{check_against_rows, check_refusals};
     use super::super::dot4::Tally;
     use super::*;
-    use rand::{Rng, SeedableRng};
 
     /// Random byte mantissas (some zero, some at -128 and 127) and spike
     /// sets: the pair sums equal the rows added one by one, and the tally's
@@ -339,63 +338,36 @@ mod tests {
         if !available() {
             return;
         }
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(12);
         // Input channels, output channels and group sizes of the cases.
-        let c_ins: [usize; 8] = [1, 3, 8, 13, 64, 130, 256, 300];
-        let c_outs: [usize; 8] = [1, 5, 16, 64, 80, 128, 256, 200];
-        let sizes: [usize; 8] = [1, 2, 16, 5, 32, 4, 64, 8];
-        for ((c_in, c_out), size) in c_ins.into_iter().zip(c_outs).zip(sizes) {
-            let gr = Groups {
-                groups: c_out.div_ceil(size),
-                size,
-            };
-            let m: Vec<i16> = (0..2 * c_in * c_out)
-                .map(|_| match rng.gen_range(0..8) {
-                    0 | 1 => 0,
-                    2 => -128,
-                    3 => 127,
-                    _ => rng.gen_range(-128i16..128),
-                })
-                .collect();
-            let p = Pairs::new(&m, 7, c_in, c_out, gr).expect("byte mantissas");
+        let cases = [
+            (1, 1, 1),
+            (3, 5, 2),
+            (8, 16, 16),
+            (13, 64, 5),
+            (64, 80, 32),
+            (130, 128, 4),
+            (256, 256, 64),
+            (300, 200, 8),
+        ];
+        let build = |m: &[i16], c_in, c_out, gr| {
+            let p = Pairs::new(m, 7, c_in, c_out, gr).expect("byte mantissas");
             assert_eq!(p.shift, 7);
-            for trial in 0..24 {
-                let k = trial % 2;
-                // Every channel, none, or a random third of them.
-                let chans: Vec<u32> = (0..c_in as u32)
-                    .filter(|_| match trial % 4 {
-                        0 => true,
-                        1 => false,
-                        _ => rng.gen_range(0..3) == 0,
-                    })
-                    .collect();
-                let sp = SpikeList::new(
-                    chans
-                        .iter()
-                        .map(|&ci| crate::engine::pack(5, ci as usize))
-                        .collect(),
-                );
-                let sites = SitePairs::new(&sp);
-                let (mut got, want, want_ops) =
-                    rows_added_one_by_one(&m, k, c_in, c_out, size, &chans);
-                let of = if sp.sites.is_empty() {
-                    Site::empty()
-                } else {
-                    sites.of(0)
-                };
-                let mut tally = vec![0i32; p.lanes];
-                // SAFETY: available() was checked above.
-                unsafe { add(&mut got, &mut tally, p.offset(k), of, p.shift) };
-                assert_eq!(got, want, "c_in {c_in}, c_out {c_out}, spikes {chans:?}");
-                let ops: Vec<u64> = (0..gr.groups)
-                    .map(|g| Tally::ops(&tally, g, gr, c_out))
-                    .collect();
-                assert_eq!(
-                    ops, want_ops,
-                    "c_in {c_in}, c_out {c_out}, spikes {chans:?}"
-                );
-            }
-        }
+            p
+        };
+        check_against_rows(12, &cases, 24, build, |p, k, sp, got, gr, c_out| {
+            let sites = SitePairs::new(sp);
+            let of = if sp.sites.is_empty() {
+                Site::empty()
+            } else {
+                sites.of(0)
+            };
+            let mut tally = vec![0i32; p.lanes];
+            // SAFETY: available() was checked above.
+            unsafe { add(got, &mut tally, p.offset(k), of, p.shift) };
+            (0..gr.groups)
+                .map(|g| Tally::ops(&tally, g, gr, c_out))
+                .collect()
+        });
         check_refusals(|m, shift, c_in, c_out, gr| {
             Pairs::new(m, shift, c_in, c_out, gr).map(|p| p.shift)
         });
