@@ -11,8 +11,9 @@
 //!
 //! Each bench's throughput is its synaptic events (ACs, counted by one run
 //! before timing), so criterion prints synaptic events per second; the
-//! share of the compute limit (ACs / (threads x 32 adds per cycle x clock))
-//! is printed beside it.
+//! share of the compute limit (ACs / (threads x f32 adds per cycle x clock),
+//! with two vector adds a cycle: 32 f32 adds with AVX-512, 16 with AVX2, 8
+//! otherwise) is printed beside it.
 //!
 //! Run: `cargo bench --bench engine` (medians are in target/criterion).
 
@@ -53,6 +54,21 @@ fn clock_hz() -> Option<f64> {
         .map(|m| m * 1e6)
 }
 
+/// F32 adds per cycle and core at two vector adds a cycle, for the widest
+/// vectors the engine's kernel uses on this CPU.
+fn adds_per_cycle() -> f64 {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::is_x86_feature_detected!("avx512f") {
+            return 32.0;
+        }
+        if std::is_x86_feature_detected!("avx2") {
+            return 16.0;
+        }
+    }
+    8.0
+}
+
 /// Counts the ACs of one run, sets them as the group's throughput and
 /// prints the compute limit they imply.
 fn events(
@@ -64,8 +80,9 @@ fn events(
     let ac = run().ledger.total().get(OpKind::SynapticAc);
     g.throughput(Throughput::Elements(ac.max(1)));
     if let Some(hz) = clock_hz() {
-        let limit = ac as f64 / (threads as f64 * 32.0 * hz);
-        eprintln!("{name}: {ac} synaptic ACs; compute limit {limit:.4} s on {threads} threads (share = limit / time)");
+        let per = adds_per_cycle();
+        let limit = ac as f64 / (threads as f64 * per * hz);
+        eprintln!("{name}: {ac} synaptic ACs; compute limit {limit:.4} s on {threads} threads at {per} f32 adds per cycle (share = limit / time)");
     }
 }
 

@@ -7,10 +7,11 @@
 # (user + sys), peak RSS, synaptic ACs, synaptic events per second of engine
 # wall time, and the share of the compute limit:
 #
-#   compute limit = ACs / (threads x 32 f32 adds per cycle x clock)
+#   compute limit = ACs / (threads x f32 adds per cycle x clock)
 #
-# (two AVX-512 adds of 16 lanes per cycle per core, the clock from
-# /proc/cpuinfo), i.e. the time the ACs alone would take at peak.
+# (two vector adds per cycle per core: 32 f32 adds with AVX-512, 16 with
+# AVX2, 8 otherwise; the clock from /proc/cpuinfo), i.e. the time the ACs
+# alone would take at peak.
 #
 # With TORCH=/path/to/python (a Python with torch, safetensors and numpy),
 # tools/torch_dense.py also runs the same network densely in PyTorch on the
@@ -29,6 +30,9 @@ mkdir -p "$out"
 [ -d "$out/frame" ] || $bin synth --out "$out/frame" --frames 1 --seed 7 --density 0.03 > /dev/null
 points=$(find "$out/frame/rdr_sparse" -name '*.npy' | head -1)
 mhz=$(awk -F: '/^cpu MHz/ {print $2; exit}' /proc/cpuinfo | tr -d ' ')
+lanes=8
+grep -qw avx2 /proc/cpuinfo && lanes=16
+grep -qw avx512f /proc/cpuinfo && lanes=32
 echo "machine: $(lscpu | sed -n 's/^Model name: *//p'), $(nproc) cores at ${mhz} MHz; load $(cut -d' ' -f1-3 /proc/loadavg); threads $threads; frame $points"
 run() {
     local label=$1; shift
@@ -40,8 +44,8 @@ run() {
         wall=$(sed -n 's/^wall time \([0-9.]*\) s$/\1/p' "$out/run.txt")
         read -r user sys rss < "$out/time.txt"
         awk -v l="$label" -v i="$i" -v w="$wall" -v u="$user" -v s="$sys" -v r="$rss" -v ac="$ac" \
-            -v th="$threads" -v mhz="$mhz" -v load="$(cut -d' ' -f1 /proc/loadavg)" 'BEGIN {
-            limit = ac / (th * 32 * mhz * 1e6);
+            -v th="$threads" -v mhz="$mhz" -v lanes="$lanes" -v load="$(cut -d' ' -f1 /proc/loadavg)" 'BEGIN {
+            limit = ac / (th * lanes * mhz * 1e6);
             printf "%s run %d: engine %.3f s wall, process %.2f s CPU (user+sys), peak %.0f MB, synaptic AC %.0f, %.1f G events/s of wall (%.1f G per CPU-second), %.1f%% of the compute limit (%.3f s), load %s\n",
                 l, i, w, u + s, r / 1024, ac, ac / w / 1e9, ac / (u + s) / 1e9, 100 * limit / w, limit, load }'
     done
