@@ -132,20 +132,7 @@ pub(super) struct SiteQuads {
 
 impl SiteQuads {
     pub fn new(sp: &SpikeList) -> SiteQuads {
-        let mut ptr = Vec::with_capacity(sp.sites.len() + 1);
-        let mut q: Vec<(u32, u32)> = Vec::with_capacity(sp.chans.len());
-        ptr.push(0);
-        for i in 0..sp.sites.len() {
-            let start = q.len();
-            for &ci in &sp.chans[sp.ptr[i] as usize..sp.ptr[i + 1] as usize] {
-                let bit = 1u32 << (8 * (ci % 4));
-                match q[start..].last_mut() {
-                    Some(e) if e.0 == ci / 4 => e.1 |= bit,
-                    _ => q.push((ci / 4, bit)),
-                }
-            }
-            ptr.push(q.len() as u32);
-        }
+        let (ptr, q) = group_channels(sp, 4);
         SiteQuads { ptr, q }
     }
 
@@ -154,6 +141,34 @@ impl SiteQuads {
     pub fn of(&self, t: usize) -> &[(u32, u32)] {
         &self.q[self.ptr[t] as usize..self.ptr[t + 1] as usize]
     }
+}
+
+/// Every spiking site's channels of `sp` grouped `width` at a time, shared
+/// by the quads (`width` 4) and the pairs (`width` 2): `(group, spike
+/// bytes)` with byte `i` 1 when channel `width group + i` spiked, strictly
+/// ascending within a site, and the offsets of each site's groups.
+pub(super) fn group_channels(sp: &SpikeList, width: u32) -> (Vec<u32>, Vec<(u32, u32)>) {
+    let mut ptr = Vec::with_capacity(sp.sites.len() + 1);
+    let mut g: Vec<(u32, u32)> = Vec::with_capacity(sp.chans.len());
+    ptr.push(0);
+    for i in 0..sp.sites.len() {
+        let start = g.len();
+        for &ci in &sp.chans[sp.ptr[i] as usize..sp.ptr[i + 1] as usize] {
+            let bit = 1u32 << (8 * (ci % width));
+            match g[start..].last_mut() {
+                Some(e) if e.0 == ci / width => e.1 |= bit,
+                // `pairs::add` checks only a site's last pair against its
+                // bounds, which needs the groups ascending.
+                Some(e) => {
+                    assert!(e.0 < ci / width, "spiking channels not ascending");
+                    g.push((ci / width, bit));
+                }
+                None => g.push((ci / width, bit)),
+            }
+        }
+        ptr.push(g.len() as u32);
+    }
+    (ptr, g)
 }
 
 /// Whether this CPU runs `add`.

@@ -24,7 +24,7 @@
 //! reference of the unit test below). `available` says whether the CPU has
 //! AVX2; without it the run takes the fallback.
 
-use super::dot4::{interleave, Groups};
+use super::dot4::{group_channels, interleave, Groups};
 use super::sim::SpikeList;
 
 /// Pairs summed in i16 lanes before they are widened into i32: each pair
@@ -108,26 +108,7 @@ impl Site<'_> {
 
 impl SitePairs {
     pub fn new(sp: &SpikeList) -> SitePairs {
-        let mut ptr = Vec::with_capacity(sp.sites.len() + 1);
-        let mut p: Vec<(u32, u32)> = Vec::with_capacity(sp.chans.len());
-        ptr.push(0);
-        for i in 0..sp.sites.len() {
-            let start = p.len();
-            for &ci in &sp.chans[sp.ptr[i] as usize..sp.ptr[i + 1] as usize] {
-                let bit = 1u32 << (8 * (ci % 2));
-                match p[start..].last_mut() {
-                    Some(e) if e.0 == ci / 2 => e.1 |= bit,
-                    // `add` checks only a site's last pair against its
-                    // bounds, which needs the pairs ascending.
-                    Some(e) => {
-                        assert!(e.0 < ci / 2, "spiking channels not ascending");
-                        p.push((ci / 2, bit));
-                    }
-                    None => p.push((ci / 2, bit)),
-                }
-            }
-            ptr.push(p.len() as u32);
-        }
+        let (ptr, p) = group_channels(sp, 2);
         SitePairs { ptr, p }
     }
 

@@ -246,11 +246,6 @@ pub fn select() -> GatherFn {
     portable
 }
 
-/// The portable variant (for tests that compare variants).
-pub fn portable_fn() -> GatherFn {
-    portable
-}
-
 /// Every variant this CPU runs, portable first (for tests and benches
 /// that compare them).
 pub fn variants() -> Vec<(&'static str, GatherFn)> {
