@@ -1,10 +1,15 @@
 //! The event-driven state of the on-chip populations and their update.
 //!
-//! Contract: a site is *tracked* from the first step a spike reaches it
+//! Contract: a site is *tracked* from a step in which a spike reaches it
 //! (through any synapse, zero weights included); only tracked sites hold
 //! their neurons' current and voltage. Every untracked neuron of a channel
-//! has had no input since the run began, so all of them equal one shared
-//! bias-only trajectory per channel, updated once per step. Per step:
+//! equals one shared bias-only trajectory per channel, updated once per
+//! step, and has no pending input: either it has had no input since the run
+//! began, or its site was *released*. A tracked site is released (untracked
+//! from the next step on) when, after its update, every one of its neurons
+//! has the u and v of its channel's shared trajectory; its input current is
+//! then zero (the update consumed it), and any input delivered later tracks
+//! it again. Per step:
 //!
 //! * a tracked neuron is updated alone, as `sim_reference` updates it; it
 //!   counts as updated when v, u, its input current or its bias is non-zero,
@@ -15,11 +20,13 @@
 //!   or not, spike or not). When a shared trajectory fires, every untracked
 //!   neuron of that channel emits a real spike.
 //!
-//! A site that becomes tracked starts from the shared state of each of its
-//! channels, so tracking changes no neuron's trajectory: spikes, potentials
-//! and counts equal the per-neuron reference exactly. Emission times (the
-//! soma's order: site by site, channel by channel within a core) are integer
-//! picoseconds, as in the reference.
+//! A site that becomes tracked (for the first time or again) starts from the
+//! shared state of each of its channels, and a released site's neurons are
+//! exactly on the shared trajectory with no input, so neither tracking nor
+//! release changes any neuron's trajectory: spikes, potentials and counts
+//! equal the per-neuron reference exactly. Emission times (the soma's order:
+//! site by site, channel by channel within a core) are integer picoseconds,
+//! as in the reference.
 
 use super::fixed_delivery::{stored_per_group, Bytes, Form};
 use super::lif_fixed::{Lanes, State, NONZERO, SATURATED, SPIKED, WRAPPED};
@@ -32,7 +39,8 @@ use crate::engine::pack;
 /// The neurons of one on-chip population.
 pub(super) struct PopState {
     pub c: usize,
-    /// Per site: has its own state (received a spike at least once).
+    /// Per site: holds its own state (reached by a spike since it was last
+    /// released, or since the run began).
     pub tracked: Vec<bool>,
     /// Per site: received a spike in the current step's delivery.
     pub touched: Vec<bool>,
@@ -271,8 +279,12 @@ fn update_pop(
         None => Vec::new(),
     };
     let c = ps.c;
-    let (_, parts) = ps.parts(&bounds);
+    let (shared, parts) = ps.parts(&bounds);
+    // The shared state after this step, channel-major as a site's lanes.
+    let su: Vec<i32> = shared.iter().map(|s| s.u).collect();
+    let sv: Vec<i32> = shared.iter().map(|s| s.v).collect();
     let (sh, bias, bias32) = (&sh, &bias[..], &bias32[..]);
+    let (su, sv) = (&su[..], &sv[..]);
     let work = |part: Part<'_>| {
         super::simd::dispatch(UpdatePart {
             ctx,
@@ -281,6 +293,8 @@ fn update_pop(
             prev,
             base_ps,
             sh,
+            su,
+            sv,
             lanes,
             bias,
             bias32,
@@ -298,6 +312,9 @@ struct UpdatePart<'a, 'b> {
     prev: &'a [Option<SpikeList>],
     base_ps: &'a [u64],
     sh: &'a SharedStep,
+    /// Per channel: the shared u and v after this step.
+    su: &'a [i32],
+    sv: &'a [i32],
     /// The i32 step, when exact; else the scalar step on every lane.
     lanes: Option<Lanes>,
     bias: &'a [i64],
@@ -365,6 +382,13 @@ fn update_part(x: UpdatePart<'_, '_>) -> Update {
         match x.lanes {
             Some(k) => k.step(u, v, a, x.bias32, &mut flags),
             None => qp.lif.step_flags(u, v, a, x.bias, &mut flags),
+        }
+        // Back on the shared trajectory (the step left `a` zero, and input
+        // delivered after this update re-tracks the site from the shared state):
+        // untracked from the next step on, counted by arithmetic.
+        if u[..] == x.su[..] && v[..] == x.sv[..] {
+            tr[l] = false;
+            soma.released += 1;
         }
         // A zero current with a zero state may still come from inputs that cancel.
         if std::mem::take(&mut to[l]) {

@@ -24,9 +24,10 @@
 //! synaptic ops belong to the step that sends them.
 //!
 //! Two implementations of the chip's state follow this contract: `fixed_pop`
-//! and `fixed_delivery` (the run, event-driven: only sites that ever received
-//! input hold state, the others share one trajectory per channel, and the
-//! counts of the shared neurons are added per core by arithmetic), and
+//! and `fixed_delivery` (the run, event-driven: only sites that received
+//! input and have not yet returned to the shared state hold state, the
+//! others share one trajectory per channel, and the counts of the shared
+//! neurons are added per core by arithmetic), and
 //! `sim_reference` (every neuron updated one by one, every synapse visited
 //! per spike; the tests' reference). Both count every mapped neuron's update
 //! each step and give identical spikes, potentials and counts.
@@ -200,6 +201,9 @@ pub struct SimResult {
     /// Neuron updates whose current wrapped / whose voltage saturated.
     pub current_wraps: u64,
     pub voltage_saturations: u64,
+    /// Times a tracked site went back to its channels' shared trajectories
+    /// (`fixed_pop`; always 0 in the per-neuron reference). Changes no count.
+    pub released_sites: u64,
     pub float_steps: usize,
 }
 
@@ -308,6 +312,8 @@ pub(super) struct Soma {
     pub emit: Vec<u64>,
     pub wraps: u64,
     pub sats: u64,
+    /// Tracked sites that went back to the shared trajectories.
+    pub released: u64,
 }
 
 impl Soma {
@@ -356,6 +362,7 @@ pub(super) struct Update {
     pub cores: Vec<(usize, Counts, u64)>,
     pub wraps: u64,
     pub sats: u64,
+    pub released: u64,
 }
 
 impl Update {
@@ -378,6 +385,7 @@ impl Update {
             cores,
             wraps: soma.wraps,
             sats: soma.sats,
+            released: soma.released,
         }
     }
 
@@ -388,6 +396,7 @@ impl Update {
             cores: Vec::new(),
             wraps: 0,
             sats: 0,
+            released: 0,
         };
         for r in parts {
             out.spikes.extend(r.spikes);
@@ -395,6 +404,7 @@ impl Update {
             out.cores.extend(r.cores);
             out.wraps += r.wraps;
             out.sats += r.sats;
+            out.released += r.released;
         }
         out
     }
@@ -526,7 +536,7 @@ fn drive<S: ChipState>(inputs: &Inputs<'_>, opts: SimOptions) -> Result<SimResul
         .collect();
     let mut host_spikes: Vec<Vec<Vec<u64>>> = vec![vec![Vec::new(); chip_steps]; np];
     let mut steps = Vec::with_capacity(chip_steps);
-    let (mut wraps, mut sats) = (0u64, 0u64);
+    let (mut wraps, mut sats, mut released) = (0u64, 0u64, 0u64);
     let mut prev: Vec<Option<SpikeList>> = vec![None; np];
     for tau in 0..chip_steps {
         let mut per_core = vec![Counts::default(); ncores];
@@ -571,6 +581,7 @@ fn drive<S: ChipState>(inputs: &Inputs<'_>, opts: SimOptions) -> Result<SimResul
                     }
                     wraps += up.wraps;
                     sats += up.sats;
+                    released += up.released;
                     if let Some(r) = rec_v.as_mut() {
                         r[p][tau] = state.voltages(&ctx, p);
                     }
@@ -631,6 +642,7 @@ fn drive<S: ChipState>(inputs: &Inputs<'_>, opts: SimOptions) -> Result<SimResul
         host_acs,
         current_wraps: wraps,
         voltage_saturations: sats,
+        released_sites: released,
         float_steps,
     })
 }

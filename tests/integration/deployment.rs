@@ -279,6 +279,70 @@ fn lava_spikes_and_potentials_exactly() {
     }
 }
 
+/// One site of two channels, no bias, fed at float steps 0 and 10: its
+/// voltages by hand (du clears u, dv keeps a quarter, truncating), its one
+/// spike, and its two returns to the shared (resting) trajectory, each after
+/// the step whose voltages reach 0 again. The per-neuron reference agrees.
+#[test]
+fn a_quiet_site_is_released_and_tracked_again() {
+    let g = dense_chain(
+        &[2, 2],
+        &[vec![
+            vec![100.0 / 256.0, 200.0 / 256.0],
+            vec![0.0, 50.0 / 256.0],
+        ]],
+        &[vec![0.0, 0.0]],
+    );
+    let hw = hw("loihi1.toml");
+    let opts = QuantOptions {
+        default: Some(ScaleRule::Manual(8)),
+        per_layer: vec![],
+        lava_truncation: true,
+    };
+    let q = quant::quantize(&g, &hw, &[false, true], &opts).expect("quantise");
+    let map = Mapping::manual(&g, &hw, &[(0, addr(0, 0)), (1, addr(0, 0))], false).expect("map");
+    let mut spikes = vec![Vec::new(); 11];
+    spikes[0] = vec![pack(0, 0)];
+    spikes[10] = vec![pack(0, 1)];
+    let sources = [Source { pop: 0, spikes }];
+    let roles = [Role::Source, Role::Chip];
+    let run = |per_neuron| {
+        let o = SimOptions {
+            threads: 1,
+            chip_steps: Some(20),
+            record_spikes: true,
+            record_potentials: true,
+            per_neuron,
+            ..SimOptions::default()
+        };
+        sim::run(&g, &hw, &q, &map, &roles, &sources, 11, o).expect("run")
+    };
+    let (got, want) = (run(false), run(true));
+    // Weights 100 and 200 (x 2^6) into channel 0, 50 into channel 1.
+    let v0 = [0, 6400, 1600, 400, 100, 25, 6, 1, 0, 0, 0, 0, 0];
+    let v1 = [
+        0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 3200, 800, 200, 50, 12, 3, 0, 0, 0,
+    ];
+    let pots = &got.potentials.as_ref().expect("recorded")[1];
+    for (t, v) in pots.iter().enumerate() {
+        let ch0 = v0.get(t).copied().unwrap_or(0);
+        assert_eq!(v, &vec![ch0, v1[t]], "step {t}");
+    }
+    // 200 x 2^6 = 12800 > 128 << 6: channel 0 fires at chip step 11 (and resets).
+    let sp = &got.spikes.as_ref().expect("recorded")[1];
+    for (t, s) in sp.iter().enumerate() {
+        let want_s = if t == 11 { vec![pack(0, 0)] } else { vec![] };
+        assert_eq!(s, &want_s, "spikes at step {t}");
+    }
+    // Released after step 8 (both channels back at 0) and after step 17.
+    assert_eq!(got.released_sites, 2);
+    assert_eq!(got.spikes, want.spikes);
+    assert_eq!(got.potentials, want.potentials);
+    for (a, b) in got.steps.iter().zip(&want.steps) {
+        assert_eq!(a.per_core, b.per_core);
+    }
+}
+
 fn rel(a: f64, b: f64) -> f64 {
     if a == b {
         0.0
@@ -532,6 +596,39 @@ mod exact {
         Topology::from_toml(MICRO, "spikingrtnh-micro.toml").expect("micro")
     }
 
+    /// Every figure of the event-driven run `got` equals the reference's (`want`).
+    fn assert_same_run(got: &sim::SimResult, want: &sim::SimResult, label: &str) {
+        assert_eq!(got.spikes, want.spikes, "{label}: spikes");
+        assert_eq!(got.potentials, want.potentials, "{label}: potentials");
+        assert_eq!(got.steps.len(), want.steps.len());
+        for (t, (a, b)) in got.steps.iter().zip(&want.steps).enumerate() {
+            assert_eq!(a.per_core, b.per_core, "{label}, step {t}: per-core counts");
+            assert_eq!(a.total, b.total);
+            let (mut ma, mut mb) = (a.messages.clone(), b.messages.clone());
+            ma.sort();
+            mb.sort();
+            assert_eq!(ma, mb, "{label}, step {t}: messages");
+        }
+        assert_eq!(
+            (got.current_wraps, got.voltage_saturations, got.host_acs),
+            (want.current_wraps, want.voltage_saturations, want.host_acs),
+            "{label}: wraps, saturations, host ACs"
+        );
+        assert_eq!(got.head, want.head, "{label}: head");
+        assert_eq!(want.released_sites, 0, "the reference tracks every neuron");
+    }
+
+    fn sim_opts(threads: usize, per_neuron: bool, chip_steps: Option<usize>) -> SimOptions {
+        SimOptions {
+            threads,
+            chip_steps,
+            record_spikes: true,
+            record_potentials: true,
+            record_messages: true,
+            per_neuron,
+        }
+    }
+
     #[test]
     fn event_driven_run_equals_the_per_neuron_reference() {
         let (g, inputs, cfg) = varied_micro();
@@ -545,19 +642,11 @@ mod exact {
                 spikes: fl.per_pop[p].clone(),
             })
             .collect();
-        let opts = |threads, per_neuron| SimOptions {
-            threads,
-            chip_steps: None,
-            record_spikes: true,
-            record_potentials: true,
-            record_messages: true,
-            per_neuron,
-        };
         let run_sim = |o: SimOptions| {
             let (q, m) = (&dep.quant, &dep.mapping);
             sim::run(&g, &cfg.hw, q, m, &dep.roles, &sources, inputs.len(), o)
         };
-        let want = run_sim(opts(1, true)).expect("reference");
+        let want = run_sim(sim_opts(1, true, None)).expect("reference");
         let spikes: u64 = want.steps.iter().map(|s| s.total.spikes).sum();
         let inactive: u64 = want
             .steps
@@ -573,30 +662,104 @@ mod exact {
             "channel groups"
         );
         for threads in [1, 3] {
-            let got = run_sim(opts(threads, false)).expect("event-driven");
-            assert_eq!(got.spikes, want.spikes, "{threads} threads: spikes");
-            assert_eq!(
-                got.potentials, want.potentials,
-                "{threads} threads: potentials"
-            );
-            assert_eq!(got.steps.len(), want.steps.len());
-            for (t, (a, b)) in got.steps.iter().zip(&want.steps).enumerate() {
-                assert_eq!(
-                    a.per_core, b.per_core,
-                    "{threads} threads, step {t}: per-core counts"
-                );
-                assert_eq!(a.total, b.total);
-                let (mut ma, mut mb) = (a.messages.clone(), b.messages.clone());
-                ma.sort();
-                mb.sort();
-                assert_eq!(ma, mb, "{threads} threads, step {t}: messages");
-            }
-            assert_eq!(
-                (got.current_wraps, got.voltage_saturations, got.host_acs),
-                (want.current_wraps, want.voltage_saturations, want.host_acs)
-            );
-            assert_eq!(got.head, want.head);
+            let got = run_sim(sim_opts(threads, false, None)).expect("event-driven");
+            assert_same_run(&got, &want, &format!("{threads} threads"));
         }
+    }
+
+    /// Random networks (the varied micro model with random weight scales
+    /// and biases) driven by random source spikes in bursts with silent
+    /// gaps, run well past the last input: tracked sites go quiet, return to
+    /// the shared trajectories and are reached again. The event-driven run
+    /// still equals the per-neuron reference in every figure; every seed
+    /// releases sites, and most release more often than there are sites (so
+    /// some are released, re-tracked and released again).
+    #[test]
+    fn quiet_sites_released_and_reached_again_equal_the_reference() {
+        use rand::{Rng, SeedableRng};
+        let (g0, _, cfg) = varied_micro();
+        let mut twice = 0;
+        for seed in 0..6u64 {
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+            let mut g = g0.clone();
+            for p in &mut g.projs {
+                let k: f32 = rng.gen_range(0.5..2.0);
+                p.weight.iter_mut().for_each(|w| *w *= k);
+            }
+            for p in g
+                .pops
+                .iter_mut()
+                .filter(|p| matches!(p.kind, PopKind::Lif(_)))
+            {
+                for b in &mut p.bias {
+                    *b = match rng.gen_range(0..4) {
+                        0 => 0.0,
+                        1 => rng.gen_range(0.3..0.6),
+                        _ => rng.gen_range(-0.3..0.3),
+                    };
+                }
+            }
+            let dep = Deployment::new(&g, cfg.clone()).expect("deploy");
+            // Bursts of 1-3 steps separated by 4-10 silent steps.
+            let float_steps = 24;
+            let mut on = vec![false; float_steps];
+            let mut t = rng.gen_range(0..2);
+            while t < float_steps {
+                let len = rng.gen_range(1..=3);
+                on[t..(t + len).min(float_steps)].fill(true);
+                t += len + rng.gen_range(4..=10);
+            }
+            let density: f64 = rng.gen_range(0.05..0.4);
+            let sources: Vec<Source> = (0..g.pops.len())
+                .filter(|&p| dep.roles[p] == Role::Source)
+                .map(|p| {
+                    let pop = &g.pops[p];
+                    let spikes = (0..float_steps)
+                        .map(|t| {
+                            let mut v = Vec::new();
+                            for s in 0..pop.grid.sites() {
+                                for c in 0..pop.channels {
+                                    if on[t] && rng.gen_bool(density) {
+                                        v.push(pack(s, c));
+                                    }
+                                }
+                            }
+                            v
+                        })
+                        .collect();
+                    Source { pop: p, spikes }
+                })
+                .collect();
+            let chip_sites: u64 = (0..g.pops.len())
+                .filter(|&p| dep.roles[p] == Role::Chip)
+                .map(|p| g.pops[p].grid.sites() as u64)
+                .sum();
+            let run_sim = |o: SimOptions| {
+                let (q, m) = (&dep.quant, &dep.mapping);
+                sim::run(&g, &cfg.hw, q, m, &dep.roles, &sources, float_steps, o)
+            };
+            let steps = Some(float_steps + 16);
+            let want = run_sim(sim_opts(1, true, steps)).expect("reference");
+            let spikes: u64 = want.steps.iter().map(|s| s.total.spikes).sum();
+            assert!(spikes > 100, "seed {seed}: {spikes} spikes");
+            for threads in [1, 3] {
+                let got = run_sim(sim_opts(threads, false, steps)).expect("event-driven");
+                let label = format!("seed {seed}, {threads} threads");
+                assert_same_run(&got, &want, &label);
+                assert!(got.released_sites > 0, "{label}: no site released");
+                eprintln!(
+                    "{label}: {} releases of {chip_sites} sites",
+                    got.released_sites
+                );
+                if threads == 1 && got.released_sites > chip_sites {
+                    twice += 1;
+                }
+            }
+        }
+        assert!(
+            twice >= 4,
+            "only {twice} of 6 seeds released some site twice"
+        );
     }
 
     #[test]
