@@ -176,6 +176,11 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         });
         let dep = Deployment::new(&plan.graph, cfg);
         let t_map = t0.elapsed().as_secs_f64();
+        // The chip run's state, allocated with its pages written while the
+        // float run still runs (else the chip run faults them in itself).
+        if let Ok(d) = &dep {
+            d.prepared.warm(&plan.graph, &d.roles);
+        }
         let float = float.join().expect("the float run panicked");
         (dep.map(|d| (d, t_map)), float)
     });
@@ -216,6 +221,11 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             d.display()
         );
     }
+    // The process exits next, and the kernel takes back the chip state and
+    // both runs (about 1.9 GB on the wide frame) at exit in one go; freeing
+    // them here would unmap them range by range first. Nothing in them needs
+    // a destructor (no file, lock or thread).
+    std::mem::forget((run, dep));
     Ok(())
 }
 

@@ -30,11 +30,14 @@
 
 use super::fixed_delivery::{stored_per_group, Bytes, Form};
 use super::lif_fixed::{Lanes, State, NONZERO, SATURATED, SPIKED, WRAPPED};
+use super::mapping::{Mapping, PopMap};
+use super::quant::Quantized;
 use super::sim::{
     aligned_bounds, par_map, ChipState, Counts, Ctx, Delivered, Emitted, Role, Soma, SpikeList,
     StepAt, Update,
 };
 use crate::engine::pack;
+use crate::graph::SynapticGraph;
 
 /// The neurons of one on-chip population.
 pub(super) struct PopState {
@@ -65,7 +68,58 @@ pub(super) struct Part<'a> {
     pub a: &'a mut [i32],
 }
 
+/// `n` zeros whose every page has been written once. A calloc'd page first
+/// *read* maps the shared zero page, and the first write after it takes a
+/// second, copy-on-write fault that also flushes the other CPUs' TLBs; the
+/// accumulation reads `a_in` (and `tracked`) before writing them.
+fn written_zeros<T: Copy + Default>(n: usize) -> Vec<T> {
+    let mut v = vec![T::default(); n];
+    let per_page = (4096 / std::mem::size_of::<T>().max(1)).max(1);
+    for x in v.iter_mut().step_by(per_page) {
+        // Opaque, so the store of an equal value is not dropped.
+        *x = std::hint::black_box(T::default());
+    }
+    v
+}
+
 impl PopState {
+    /// The state of `pop` before its first step: every site untracked,
+    /// every current zero. `u` and `v` are written only where a site gets
+    /// tracked (its first touch is that write), unless `write_all`.
+    fn new(pop: &crate::graph::Population, write_all: bool) -> PopState {
+        let (s, n) = (pop.grid.sites(), pop.neurons());
+        let lazy = |n: usize| {
+            if write_all {
+                written_zeros(n)
+            } else {
+                vec![0; n]
+            }
+        };
+        PopState {
+            c: pop.channels,
+            tracked: written_zeros(s),
+            touched: written_zeros(s),
+            u: lazy(n),
+            v: lazy(n),
+            a_in: written_zeros(n),
+            shared: vec![State::default(); pop.channels],
+        }
+    }
+
+    /// Back to the state of `new` after a run: only tracked sites can hold a
+    /// current (delivery tracks every site it reaches, and a released site's
+    /// current is zero); `u` and `v` of untracked sites are never read.
+    fn reset(&mut self) {
+        let c = self.c;
+        for (l, t) in self.tracked.iter_mut().enumerate() {
+            if std::mem::take(t) {
+                self.a_in[l * c..(l + 1) * c].fill(0);
+            }
+        }
+        self.touched.fill(false);
+        self.shared.fill(State::default());
+    }
+
     /// The shared trajectories, and the state split at the site `bounds`.
     pub fn parts(&mut self, bounds: &[usize]) -> (&[State], Vec<Part<'_>>) {
         let c = self.c;
@@ -97,10 +151,87 @@ impl PopState {
 /// Event-driven state of every on-chip population.
 pub(super) struct EventState {
     pub pops: Vec<Option<PopState>>,
+}
+
+/// What the event-driven run prepares once per network (quantisation and
+/// mapping), independent of the frame: built by `Deployment::new` beside the
+/// float run, and shared by every frame run with it.
+pub struct Prepared {
     /// Per projection into a chip population: `stored_per_group` of its weights.
-    pub nnz: Vec<Vec<u32>>,
+    nnz: Vec<Vec<u32>>,
     /// Per projection: its weights in a narrower form (`fixed_delivery::Form`), if they fit.
-    pub forms: Vec<Option<Form>>,
+    forms: Vec<Option<Form>>,
+    /// A run's state kept for the next run (reset when taken): its pages are
+    /// then already mapped. `None` before `warm` or the first run, or while
+    /// a run holds it.
+    spare: std::sync::Mutex<Option<Vec<Option<PopState>>>>,
+}
+
+impl Prepared {
+    /// The stored-synapse counts and weight forms of every projection into
+    /// an on-chip population of `g`, quantised as `q` and mapped as `map`.
+    pub fn new(g: &SynapticGraph, q: &Quantized, map: &Mapping, roles: &[Role]) -> Prepared {
+        let into_chip = |j: usize| -> Option<(&[i32], &PopMap)> {
+            let d = g.projs[j].dst.index();
+            let w = &q.projs[j].as_ref()?.weight;
+            let dm = map.pops[d].as_ref()?;
+            (roles.get(d) == Some(&Role::Chip)).then_some((&w[..], dm))
+        };
+        let nnz = (0..g.projs.len())
+            .map(|j| match into_chip(j) {
+                Some((w, dm)) => {
+                    let pr = &g.projs[j];
+                    stored_per_group(w, pr.kernel.volume() * pr.c_in, pr.c_out, dm)
+                }
+                None => Vec::new(),
+            })
+            .collect();
+        let bytes = Bytes::available();
+        let forms = (0..g.projs.len())
+            .map(|j| {
+                let (w, dm) = into_chip(j)?;
+                Form::of(w, &g.projs[j], dm, bytes)
+            })
+            .collect();
+        Prepared {
+            nnz,
+            forms,
+            spare: std::sync::Mutex::new(None),
+        }
+    }
+
+    /// Allocates the state of a run of `g` now, every page written, so that
+    /// the next run neither allocates nor faults it in (a caller can do this
+    /// beside other work). About 12 bytes per on-chip neuron stay allocated
+    /// while `self` lives.
+    pub fn warm(&self, g: &SynapticGraph, roles: &[Role]) {
+        let pops = (0..g.pops.len())
+            .map(|p| (roles[p] == Role::Chip).then(|| PopState::new(&g.pops[p], true)))
+            .collect();
+        *self.spare.lock().unwrap_or_else(|e| e.into_inner()) = Some(pops);
+    }
+
+    /// The spare state, reset, if there is one.
+    fn take_spare(&self) -> Option<Vec<Option<PopState>>> {
+        let mut pops = self
+            .spare
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .take()?;
+        pops.iter_mut().flatten().for_each(PopState::reset);
+        Some(pops)
+    }
+}
+
+impl std::fmt::Debug for Prepared {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let forms = self.forms.iter().filter(|x| x.is_some()).count();
+        write!(
+            f,
+            "Prepared {{ projections: {}, narrow forms: {forms} }}",
+            self.nnz.len()
+        )
+    }
 }
 
 /// The shared trajectories' outcome in one step, per channel group of a core.
@@ -117,51 +248,21 @@ struct SharedStep {
 
 impl ChipState for EventState {
     fn new(ctx: &Ctx<'_>) -> Self {
+        if let Some(pops) = ctx.prepared.take_spare() {
+            return EventState { pops };
+        }
         let pops = (0..ctx.g.pops.len())
-            .map(|p| {
-                (ctx.roles[p] == Role::Chip).then(|| {
-                    let pop = &ctx.g.pops[p];
-                    let (s, n) = (pop.grid.sites(), pop.neurons());
-                    PopState {
-                        c: pop.channels,
-                        tracked: vec![false; s],
-                        touched: vec![false; s],
-                        u: vec![0; n],
-                        v: vec![0; n],
-                        a_in: vec![0; n],
-                        shared: vec![State::default(); pop.channels],
-                    }
-                })
-            })
+            .map(|p| (ctx.roles[p] == Role::Chip).then(|| PopState::new(&ctx.g.pops[p], false)))
             .collect();
-        let nnz = ctx
-            .g
-            .projs
-            .iter()
-            .enumerate()
-            .map(|(j, pr)| {
-                match (
-                    ctx.q.projs[j].as_ref(),
-                    ctx.map.pops[pr.dst.index()].as_ref(),
-                ) {
-                    (Some(qj), Some(dm)) if ctx.roles[pr.dst.index()] == Role::Chip => {
-                        stored_per_group(&qj.weight, pr.kernel.volume() * pr.c_in, pr.c_out, dm)
-                    }
-                    _ => Vec::new(),
-                }
-            })
-            .collect();
-        let bytes = Bytes::available();
-        let forms = (0..ctx.g.projs.len())
-            .map(|j| {
-                let pr = &ctx.g.projs[j];
-                let on_chip = ctx.roles[pr.dst.index()] == Role::Chip;
-                let q = ctx.q.projs[j].as_ref().filter(|_| on_chip)?;
-                let dm = ctx.map.pops[pr.dst.index()].as_ref()?;
-                Form::of(&q.weight, pr, dm, bytes)
-            })
-            .collect();
-        EventState { pops, nnz, forms }
+        EventState { pops }
+    }
+
+    fn finish(self, ctx: &Ctx<'_>) {
+        // Kept for the next run (reset when taken); one spare is enough.
+        let mut spare = ctx.prepared.spare.lock().unwrap_or_else(|e| e.into_inner());
+        if spare.is_none() {
+            *spare = Some(self.pops);
+        }
     }
 
     fn update(&mut self, ctx: &Ctx<'_>, p: usize, at: &StepAt<'_>) -> Update {
@@ -172,8 +273,9 @@ impl ChipState for EventState {
     fn deliver(&mut self, ctx: &Ctx<'_>, j: usize, (sp, emit): &Emitted) -> Delivered {
         let d = ctx.g.projs[j].dst.index();
         let ps = self.pops[d].as_mut().expect("chip");
-        let form = self.forms[j].as_ref();
-        super::fixed_delivery::deliver(ctx, j, sp, emit, &self.nnz[j], form, ps)
+        let prep = ctx.prepared;
+        let form = prep.forms[j].as_ref();
+        super::fixed_delivery::deliver(ctx, j, sp, emit, &prep.nnz[j], form, ps)
     }
 
     fn voltages(&self, ctx: &Ctx<'_>, p: usize) -> Vec<i32> {

@@ -13,6 +13,7 @@
 //! the union of both.
 
 use std::collections::BTreeMap;
+use std::sync::Arc;
 
 use serde::Serialize;
 
@@ -91,6 +92,9 @@ pub struct Deployment {
     pub roles: Vec<Role>,
     pub quant: Quantized,
     pub mapping: Mapping,
+    /// The chip run's per-network preparation (weight forms, stored-synapse
+    /// counts), built once here rather than per frame.
+    pub prepared: Arc<sim::Prepared>,
 }
 
 /// One chip step of the report.
@@ -199,11 +203,13 @@ impl Deployment {
             .map(|r| matches!(r, Role::Chip | Role::Source))
             .collect();
         let mapping = Mapping::auto(g, &cfg.hw, &mapped, cfg.sharing, cfg.placement, cfg.threads)?;
+        let prepared = Arc::new(sim::Prepared::new(g, &quant, &mapping, &roles));
         Ok(Deployment {
             cfg,
             roles,
             quant,
             mapping,
+            prepared,
         })
     }
 
@@ -248,7 +254,7 @@ impl Deployment {
             })
             .collect();
         let detailed = self.cfg.timing == TimingModel::Detailed;
-        let r = sim::run(
+        let r = sim::run_prepared(
             g,
             hw,
             &self.quant,
@@ -263,6 +269,7 @@ impl Deployment {
                 record_messages: detailed,
                 ..SimOptions::default()
             },
+            &self.prepared,
         )?;
         let core_pop = self.core_pop();
         let names: Vec<&str> = EventCosts::named(&hw.energy).map(|x| x.0).to_vec();

@@ -42,6 +42,7 @@
 
 use serde::Serialize;
 
+pub use super::fixed_pop::Prepared;
 use super::hw::{EventCosts, Hardware};
 use super::lif_fixed::{FixedLif, State};
 use super::mapping::Mapping;
@@ -287,6 +288,8 @@ pub(super) struct Ctx<'a> {
     pub soma_ps: SomaPs,
     /// Per physical core: global tile x, y and chip x, y (`noc::tile_xy`).
     pub core_xy: Vec<[i64; 4]>,
+    /// The event-driven state's per-network preparation.
+    pub prepared: &'a Prepared,
 }
 
 impl Ctx<'_> {
@@ -436,6 +439,8 @@ pub(super) trait ChipState: Sized {
     fn deliver(&mut self, ctx: &Ctx<'_>, j: usize, em: &Emitted) -> Delivered;
     /// The voltage of every neuron of `p`.
     fn voltages(&self, ctx: &Ctx<'_>, p: usize) -> Vec<i32>;
+    /// The end of the run (the state may be kept for another).
+    fn finish(self, _ctx: &Ctx<'_>) {}
 }
 
 /// Runs the deployment (event-driven, or per neuron with `opts.per_neuron`).
@@ -450,6 +455,24 @@ pub fn run(
     float_steps: usize,
     opts: SimOptions,
 ) -> Result<SimResult> {
+    let prepared = Prepared::new(g, q, map, roles);
+    run_prepared(g, hw, q, map, roles, sources, float_steps, opts, &prepared)
+}
+
+/// `run` with the per-network preparation `prepared` already built
+/// (`Prepared::new` of the same `g`, `q`, `map` and `roles`).
+#[allow(clippy::too_many_arguments)]
+pub fn run_prepared(
+    g: &SynapticGraph,
+    hw: &Hardware,
+    q: &Quantized,
+    map: &Mapping,
+    roles: &[Role],
+    sources: &[Source],
+    float_steps: usize,
+    opts: SimOptions,
+    prepared: &Prepared,
+) -> Result<SimResult> {
     let run: fn(&Inputs<'_>, SimOptions) -> Result<SimResult> = if opts.per_neuron {
         drive::<super::sim_reference::ReferenceState>
     } else {
@@ -463,6 +486,7 @@ pub fn run(
         roles,
         sources,
         float_steps,
+        prepared,
     };
     run(&inputs, opts)
 }
@@ -476,6 +500,7 @@ struct Inputs<'a> {
     roles: &'a [Role],
     sources: &'a [Source],
     float_steps: usize,
+    prepared: &'a Prepared,
 }
 
 /// Runs `S` through every chip step.
@@ -488,6 +513,7 @@ fn drive<S: ChipState>(inputs: &Inputs<'_>, opts: SimOptions) -> Result<SimResul
         roles,
         sources,
         float_steps,
+        prepared,
     } = *inputs;
     let np = g.pops.len();
     let depth = depths(g, q, map, roles, sources, float_steps)?;
@@ -516,6 +542,7 @@ fn drive<S: ChipState>(inputs: &Inputs<'_>, opts: SimOptions) -> Result<SimResul
                 [x, y, x / hw.mesh.tiles_x as i64, y / hw.mesh.tiles_y as i64]
             })
             .collect(),
+        prepared,
     };
     let mut state = S::new(&ctx);
     let mapped_per_core = mapped_per_core(g, map, roles);
@@ -631,6 +658,7 @@ fn drive<S: ChipState>(inputs: &Inputs<'_>, opts: SimOptions) -> Result<SimResul
             messages,
         });
     }
+    state.finish(&ctx);
     let steps_of = (float_steps, chip_steps);
     let (head, host_acs) = host_readouts(g, roles, &depth, &host_spikes, steps_of, opts.threads);
     Ok(SimResult {

@@ -667,6 +667,55 @@ mod exact {
         }
     }
 
+    /// A deployment keeps the chip run's state for its next frame (reset
+    /// when taken) and can allocate it ahead (`Prepared::warm`): a frame run
+    /// after another frame, or on the warmed state, equals the same frame
+    /// run by a fresh deployment, at 1 and 3 threads.
+    #[test]
+    fn a_reused_or_warmed_chip_state_runs_each_frame_as_a_fresh_one() {
+        let (g, inputs_a, cfg) = varied_micro();
+        let topo = topo_ref();
+        let pts = blob_points(&topo.geometry, 600, 3, 9);
+        let inputs_b = input::step_inputs(&topo.geometry, &pts, 3, None, "b").expect("inputs");
+        for threads in [1, 3] {
+            let mut cfg = cfg.clone();
+            cfg.threads = threads;
+            let fresh = Deployment::new(&g, cfg.clone()).expect("deploy");
+            let want = fresh.run(&g, &inputs_b).expect("run");
+            let reused = Deployment::new(&g, cfg.clone()).expect("deploy");
+            let a = reused.run(&g, &inputs_a).expect("run a");
+            assert_ne!(a.sim.spikes, want.sim.spikes, "the two frames must differ");
+            // Then frame a cut off mid-run: its state is left with currents
+            // not yet consumed, tracked sites and shared trajectories off rest.
+            let fl = a.float.spikes.as_ref().expect("recorded");
+            let sources: Vec<Source> = (0..g.pops.len())
+                .filter(|&p| reused.roles[p] == Role::Source)
+                .map(|p| Source {
+                    pop: p,
+                    spikes: fl.per_pop[p].clone(),
+                })
+                .collect();
+            let (q, m, r) = (&reused.quant, &reused.mapping, &reused.roles);
+            let cut = sim_opts(threads, false, Some(3));
+            let steps = inputs_a.len();
+            sim::run_prepared(&g, &cfg.hw, q, m, r, &sources, steps, cut, &reused.prepared)
+                .expect("cut run");
+            let warmed = Deployment::new(&g, cfg).expect("deploy");
+            warmed.prepared.warm(&g, &warmed.roles);
+            for (label, dep) in [("reused", &reused), ("warmed", &warmed)] {
+                let got = dep.run(&g, &inputs_b).expect("run b");
+                assert_eq!(
+                    got.sim.spikes, want.sim.spikes,
+                    "{label}, {threads} threads"
+                );
+                for (x, y) in got.sim.steps.iter().zip(&want.sim.steps) {
+                    assert_eq!(x.per_core, y.per_core, "{label}, {threads} threads");
+                }
+                assert_eq!(got.sim.head, want.sim.head, "{label}, {threads} threads");
+            }
+        }
+    }
+
     /// Random networks (the varied micro model with random weight scales
     /// and biases) driven by random source spikes in bursts with silent
     /// gaps, run well past the last input: tracked sites go quiet, return to
