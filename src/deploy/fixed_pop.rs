@@ -74,12 +74,30 @@ pub(super) struct Part<'a> {
 /// accumulation reads `a_in` (and `tracked`) before writing them.
 fn written_zeros<T: Copy + Default>(n: usize) -> Vec<T> {
     let mut v = vec![T::default(); n];
+    populate(&mut v);
     let per_page = (4096 / std::mem::size_of::<T>().max(1)).max(1);
     for x in v.iter_mut().step_by(per_page) {
         // Opaque, so the store of an equal value is not dropped.
         *x = std::hint::black_box(T::default());
     }
     v
+}
+
+/// Asks Linux to fault in the whole pages of `v` writable in one call
+/// (`MADV_POPULATE_WRITE`, Linux 5.14): the same pages as writing each, without
+/// a trap per page. Where it fails, the caller's page-by-page writes do it.
+fn populate<T>(v: &mut [T]) {
+    const PAGE: usize = 4096;
+    let (a, len) = (v.as_mut_ptr() as usize, std::mem::size_of_val(v));
+    let (lo, hi) = (a.next_multiple_of(PAGE), (a + len) / PAGE * PAGE);
+    if hi > lo {
+        // SAFETY: `lo..hi` lies inside `v`'s allocation, which we own
+        // mutably; populating private anonymous pages leaves their contents
+        // (zeros here) unchanged.
+        unsafe {
+            libc::madvise(lo as *mut libc::c_void, hi - lo, libc::MADV_POPULATE_WRITE);
+        }
+    }
 }
 
 impl PopState {
@@ -513,23 +531,36 @@ fn update_part(x: UpdatePart<'_, '_>) -> Update {
                 continue;
             }
             // The soma's order within the group gives each spike its emission
-            // time. Every lane is written and only spiking ones kept, which
-            // avoids a branch per lane on whether it spiked.
-            let at = soma.spikes.len();
-            soma.spikes.resize(at + fl.len(), 0);
-            soma.emit.resize(at + fl.len(), 0);
-            let (sk, em) = (&mut soma.spikes[at..], &mut soma.emit[at..]);
-            let mut n = 0;
-            for (k, &f) in fl.iter().enumerate() {
-                let active = f & NONZERO != 0;
-                let spiked = f & SPIKED != 0 && active;
-                *t += if active { lat.active } else { lat.inactive } + spiked as u64 * lat.spike;
-                sk[n] = pack(site, c0 + k);
-                em[n] = *t;
-                n += spiked as usize;
+            // time: the group's time so far plus the costs of the lanes up to
+            // and including it, from prefix counts of 64-lane masks of the
+            // active and spiking lanes (work per spike, not per lane).
+            for (w, fw) in fl.chunks(64).enumerate() {
+                let (mut am, mut sm) = (0u64, 0u64);
+                for (k, &f) in fw.iter().enumerate() {
+                    let a = (f & NONZERO != 0) as u64;
+                    am |= a << k;
+                    sm |= (a & (f & SPIKED != 0) as u64) << k;
+                }
+                let mut m = sm;
+                while m != 0 {
+                    let k = m.trailing_zeros() as u64;
+                    let upto = u64::MAX >> (63 - k);
+                    let (na, ns) = (
+                        (am & upto).count_ones() as u64,
+                        (sm & upto).count_ones() as u64,
+                    );
+                    soma.spikes.push(pack(site, c0 + w * 64 + k as usize));
+                    soma.emit
+                        .push(*t + na * lat.active + (k + 1 - na) * lat.inactive + ns * lat.spike);
+                    m &= m - 1;
+                }
+                let (n, na, ns) = (
+                    fw.len() as u64,
+                    am.count_ones() as u64,
+                    sm.count_ones() as u64,
+                );
+                *t += na * lat.active + (n - na) * lat.inactive + ns * lat.spike;
             }
-            soma.spikes.truncate(at + n);
-            soma.emit.truncate(at + n);
         }
     }
     // Every untracked neuron of a channel had the shared outcome.
