@@ -2,8 +2,11 @@
 //! the fixed-point chip run, energy, latency and fidelity.
 //!
 //! Contract: `Deployment::new` fixes the roles (`host`), quantises the
-//! on-chip layers (`quant`) and maps sources and on-chip layers (`mapping`)
-//! once per network; `Deployment::run` runs one frame's voxel inputs. Chip
+//! on-chip layers (`quant`), maps sources and on-chip layers (`mapping`)
+//! and prepares the chip run's weight forms (`sim::Prepared`) once per
+//! network; `Deployment::run` runs one frame's voxel inputs (the chip state
+//! is kept in the `Prepared` for the next frame; results do not depend on
+//! it). Chip
 //! energy per step is the step's counts priced by the hardware file; host
 //! energy is the host layers' float ledger plus the readouts' accumulations,
 //! priced by the host cost table. Latency per frame is the sum of the chip
