@@ -546,9 +546,6 @@ fn drive<S: ChipState>(inputs: &Inputs<'_>, opts: SimOptions) -> Result<SimResul
     };
     let mut state = S::new(&ctx);
     let mapped_per_core = mapped_per_core(g, map, roles);
-    let mut rec_spikes = opts
-        .record_spikes
-        .then(|| vec![vec![Vec::new(); chip_steps]; np]);
     let mut rec_v = opts
         .record_potentials
         .then(|| vec![vec![Vec::new(); chip_steps]; np]);
@@ -561,7 +558,13 @@ fn drive<S: ChipState>(inputs: &Inputs<'_>, opts: SimOptions) -> Result<SimResul
                 .any(|&j| roles[g.projs[j].dst.index()] == Role::HostReadout)
         })
         .collect();
-    let mut host_spikes: Vec<Vec<Vec<u64>>> = vec![vec![Vec::new(); chip_steps]; np];
+    // `[pop][chip step]` spikes kept after the run: every population's when
+    // recording, else those the host readouts need. A step's list moves in
+    // when the next step replaces it in `prev` (no copy).
+    let keep: Vec<bool> = (0..np)
+        .map(|p| opts.record_spikes || needed_by_host[p])
+        .collect();
+    let mut kept: Vec<Vec<Vec<u64>>> = vec![vec![Vec::new(); chip_steps]; np];
     let mut steps = Vec::with_capacity(chip_steps);
     let (mut wraps, mut sats, mut released) = (0u64, 0u64, 0u64);
     let mut prev: Vec<Option<SpikeList>> = vec![None; np];
@@ -642,15 +645,13 @@ fn drive<S: ChipState>(inputs: &Inputs<'_>, opts: SimOptions) -> Result<SimResul
             total.add(c);
         }
         for p in 0..np {
-            prev[p] = emitted[p].take().map(|(sp, _)| {
-                if needed_by_host[p] {
-                    host_spikes[p][tau] = sp.packed.clone();
+            let now = emitted[p].take().map(|(sp, _)| sp);
+            // Step tau - 1's spikes are read no more (`prev` serves one step).
+            if let Some(old) = std::mem::replace(&mut prev[p], now) {
+                if keep[p] {
+                    kept[p][tau - 1] = old.packed;
                 }
-                if let Some(r) = rec_spikes.as_mut() {
-                    r[p][tau] = sp.packed.clone();
-                }
-                sp
-            });
+            }
         }
         steps.push(StepCounts {
             total,
@@ -659,12 +660,17 @@ fn drive<S: ChipState>(inputs: &Inputs<'_>, opts: SimOptions) -> Result<SimResul
         });
     }
     state.finish(&ctx);
+    for (p, last) in prev.into_iter().enumerate() {
+        if let (Some(sp), true) = (last, keep[p]) {
+            kept[p][chip_steps - 1] = sp.packed;
+        }
+    }
     let steps_of = (float_steps, chip_steps);
-    let (head, host_acs) = host_readouts(g, roles, &depth, &host_spikes, steps_of, opts.threads);
+    let (head, host_acs) = host_readouts(g, roles, &depth, &kept, steps_of, opts.threads);
     Ok(SimResult {
         steps,
         depth,
-        spikes: rec_spikes,
+        spikes: opts.record_spikes.then_some(kept),
         potentials: rec_v,
         head,
         host_acs,
