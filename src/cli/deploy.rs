@@ -154,35 +154,36 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let plan = Plan::load(&a.files.model, &a.files.weights, false)?;
     let cfg = a.deploy.config(&a.hw, a.timing.into(), threads)?;
     let t0 = Instant::now();
+    let points = read_points(&a.files.points)?;
+    let opts = FrameOptions {
+        steps: a.steps,
+        ratio: a.ratio,
+        engine: EngineKind::Event,
+        run: RunOptions {
+            threads,
+            record_spikes: true,
+            ..RunOptions::default()
+        },
+    };
+    let inputs = plan.inputs(&points, &opts, &a.files.points.display().to_string())?;
     // The float run does not depend on the deployment: it runs beside the
-    // quantisation and mapping, whose serial parts would leave a core idle.
-    // The deployment's error, if any, still comes first.
-    let (dep, float) = std::thread::scope(|s| {
-        let float = s.spawn(|| -> anyhow::Result<_> {
-            let points = read_points(&a.files.points)?;
-            let opts = FrameOptions {
-                steps: a.steps,
-                ratio: a.ratio,
-                engine: EngineKind::Event,
-                run: RunOptions {
-                    threads,
-                    record_spikes: true,
-                    ..RunOptions::default()
-                },
-            };
-            let inputs = plan.inputs(&points, &opts, &a.files.points.display().to_string())?;
-            let float = float_run(&plan.graph, &inputs, threads)?;
-            Ok((inputs, float))
+    // quantisation and mapping, and then beside the chip run, which needs
+    // only the host sources' spikes (`Deployment::source_spikes`), so that
+    // neither leaves a core idle in its serial parts. The deployment's
+    // error, if any, still comes first.
+    let g = &plan.graph;
+    let (dep, float, chip) = std::thread::scope(|s| {
+        let float = s.spawn(|| float_run(g, &inputs, threads));
+        let dep = Deployment::new(g, cfg).map(|d| (d, t0.elapsed().as_secs_f64()));
+        let chip = dep.as_ref().ok().map(|(d, _)| {
+            // The chip run's state, allocated with its pages written while
+            // the float run still runs (else the chip run faults them in).
+            d.prepared.warm(g, &d.roles);
+            d.source_spikes(g, &inputs, threads)
+                .and_then(|src| d.chip_run(g, inputs.len(), &src))
         });
-        let dep = Deployment::new(&plan.graph, cfg);
-        let t_map = t0.elapsed().as_secs_f64();
-        // The chip run's state, allocated with its pages written while the
-        // float run still runs (else the chip run faults them in itself).
-        if let Ok(d) = &dep {
-            d.prepared.warm(&plan.graph, &d.roles);
-        }
         let float = float.join().expect("the float run panicked");
-        (dep.map(|d| (d, t_map)), float)
+        (dep, float, chip)
     });
     let (dep, t_map) = dep.with_context(|| {
         format!(
@@ -191,8 +192,8 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             a.hw.display()
         )
     })?;
-    let (inputs, float) = float?;
-    let run = dep.run_after(&plan.graph, &inputs, float)?;
+    let chip = chip.expect("a deployment")?;
+    let run = dep.finish(g, &inputs, float?, chip)?;
     let t_run = t0.elapsed().as_secs_f64();
     let decoder = plan.decoder()?;
     let thr = decoder.spec().eval_score_threshold;

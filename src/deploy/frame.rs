@@ -247,7 +247,6 @@ impl Deployment {
         inputs: &[VoxelFrame],
         float: RunResult,
     ) -> Result<FrameRun> {
-        let hw = &self.cfg.hw;
         let rec = float.spikes.as_ref().expect("recorded");
         let sources: Vec<Source> = (0..g.pops.len())
             .filter(|&p| self.roles[p] == Role::Source)
@@ -256,15 +255,53 @@ impl Deployment {
                 spikes: rec.per_pop[p].clone(),
             })
             .collect();
+        let r = self.chip_run(g, inputs.len(), &sources)?;
+        self.finish(g, inputs, float, r)
+    }
+
+    /// The host sources' spikes of `inputs` without the whole float run: a
+    /// float run of the graph's prefix up to the last source population
+    /// (`SynapticGraph::prefix`), whose spikes are the whole run's. So the
+    /// chip run can start while the whole float run (for fidelity) goes on;
+    /// `finish` checks that they agree.
+    pub fn source_spikes(
+        &self,
+        g: &SynapticGraph,
+        inputs: &[VoxelFrame],
+        threads: usize,
+    ) -> Result<Vec<Source>> {
+        let Some(last) = (0..g.pops.len()).rfind(|&p| self.roles[p] == Role::Source) else {
+            return Ok(Vec::new());
+        };
+        let prefix = g.prefix(last + 1).expect("a population's prefix");
+        let mut r = float_run(&prefix, inputs, threads)?;
+        let mut rec = r.spikes.take().expect("recorded");
+        Ok((0..=last)
+            .filter(|&p| self.roles[p] == Role::Source)
+            .map(|p| Source {
+                pop: p,
+                spikes: std::mem::take(&mut rec.per_pop[p]),
+            })
+            .collect())
+    }
+
+    /// The fixed-point chip run of one frame of `float_steps` steps, driven
+    /// by the sources' spikes.
+    pub fn chip_run(
+        &self,
+        g: &SynapticGraph,
+        float_steps: usize,
+        sources: &[Source],
+    ) -> Result<SimResult> {
         let detailed = self.cfg.timing == TimingModel::Detailed;
-        let r = sim::run_prepared(
+        sim::run_prepared(
             g,
-            hw,
+            &self.cfg.hw,
             &self.quant,
             &self.mapping,
             &self.roles,
-            &sources,
-            inputs.len(),
+            sources,
+            float_steps,
             SimOptions {
                 threads: self.cfg.threads,
                 chip_steps: None,
@@ -273,7 +310,31 @@ impl Deployment {
                 ..SimOptions::default()
             },
             &self.prepared,
-        )?;
+        )
+    }
+
+    /// Energy, latency, per-layer figures and fidelity of the chip run `r`
+    /// of `inputs`, whose float run is `float`. An error if the spikes that
+    /// drove the chip are not the float run's own source spikes.
+    pub fn finish(
+        &self,
+        g: &SynapticGraph,
+        inputs: &[VoxelFrame],
+        float: RunResult,
+        r: SimResult,
+    ) -> Result<FrameRun> {
+        let hw = &self.cfg.hw;
+        let detailed = self.cfg.timing == TimingModel::Detailed;
+        let rec = float.spikes.as_ref().expect("recorded");
+        let driven = r.spikes.as_ref().expect("recorded");
+        for p in (0..g.pops.len()).filter(|&p| self.roles[p] == Role::Source) {
+            if (0..inputs.len()).any(|t| driven[p].get(t) != rec.per_pop[p].get(t)) {
+                return Err(crate::error::Error::Config(format!(
+                    "the chip run was driven by spikes of `{}` other than the float run's",
+                    g.pops[p].name
+                )));
+            }
+        }
         let core_pop = self.core_pop();
         let names: Vec<&str> = EventCosts::named(&hw.energy).map(|x| x.0).to_vec();
         let mut by_kind: BTreeMap<String, f64> =

@@ -169,6 +169,12 @@ pub struct SynapticGraph {
     pub projs: Vec<Projection>,
 }
 
+/// A fresh graph id (`SynapticGraph::id`).
+fn next_id() -> u64 {
+    static NEXT_ID: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(1);
+    NEXT_ID.fetch_add(1, std::sync::atomic::Ordering::Relaxed)
+}
+
 impl SynapticGraph {
     /// Compiles a network.
     pub fn compile(net: &Network) -> Result<Self> {
@@ -301,12 +307,53 @@ impl SynapticGraph {
         for p in &mut pops {
             p.incoming.sort_by_key(|&j| projs[j].src);
         }
-        static NEXT_ID: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(1);
         Ok(SynapticGraph {
             name: t.name.clone(),
-            id: NEXT_ID.fetch_add(1, std::sync::atomic::Ordering::Relaxed),
+            id: next_id(),
             pops,
             projs,
+        })
+    }
+
+    /// The first `n` populations and the projections among them, as a graph
+    /// of its own (a new `id`). Populations are in topological order, so
+    /// each kept population keeps every input: its spikes equal those of
+    /// the whole graph's run on the same inputs. `None` when `n` is 0 or
+    /// more than the populations.
+    pub fn prefix(&self, n: usize) -> Option<SynapticGraph> {
+        if n == 0 || n > self.pops.len() {
+            return None;
+        }
+        // Projections keep their order, so the kept ones are renumbered
+        // by their rank among the kept.
+        let kept: Vec<usize> = (0..self.projs.len())
+            .filter(|&j| self.projs[j].dst.index() < n)
+            .collect();
+        let mut new_index = vec![usize::MAX; self.projs.len()];
+        for (i, &j) in kept.iter().enumerate() {
+            new_index[j] = i;
+        }
+        let pops = self.pops[..n]
+            .iter()
+            .map(|p| {
+                let keep = |list: &[usize]| -> Vec<usize> {
+                    list.iter()
+                        .filter(|&&j| new_index[j] != usize::MAX)
+                        .map(|&j| new_index[j])
+                        .collect()
+                };
+                Population {
+                    incoming: keep(&p.incoming),
+                    outgoing: keep(&p.outgoing),
+                    ..p.clone()
+                }
+            })
+            .collect();
+        Some(SynapticGraph {
+            name: self.name.clone(),
+            id: next_id(),
+            pops,
+            projs: kept.iter().map(|&j| self.projs[j].clone()).collect(),
         })
     }
 

@@ -493,6 +493,52 @@ mod exact {
         cfg
     }
 
+    /// The chip run driven by the sources' spikes from the graph's prefix
+    /// (`source_spikes`, as `deploy` runs it beside the whole float run)
+    /// reports what the run driven by the whole float run's spikes reports;
+    /// a chip run driven by other spikes is refused by `finish`.
+    #[test]
+    fn chip_run_from_the_prefix_sources_equals_the_run_after_the_float_run() {
+        let (g, inputs, cfg) = varied_micro();
+        let dep = Deployment::new(&g, cfg).expect("deploy");
+        let float = spikingrtnh::deploy::frame::float_run(&g, &inputs, 2).expect("float");
+        let want = dep
+            .run_after(&g, &inputs, float.clone())
+            .expect("run after");
+        let sources = dep.source_spikes(&g, &inputs, 2).expect("sources");
+        assert!(!sources.is_empty());
+        let rec = float.spikes.as_ref().expect("recorded");
+        for s in &sources {
+            assert_eq!(s.spikes, rec.per_pop[s.pop], "source {}", s.pop);
+        }
+        let chip = dep.chip_run(&g, inputs.len(), &sources).expect("chip run");
+        let got = dep
+            .finish(&g, &inputs, float.clone(), chip)
+            .expect("finish");
+        assert_eq!(got.sim.spikes, want.sim.spikes);
+        assert_eq!(got.sim.head, want.sim.head);
+        assert_eq!(
+            serde_json::to_string(&got.totals).unwrap(),
+            serde_json::to_string(&want.totals).unwrap()
+        );
+        // One source spike fewer: other spikes drove the chip.
+        let mut other = sources.clone();
+        let step = other[0]
+            .spikes
+            .iter()
+            .position(|s| !s.is_empty())
+            .expect("a spike");
+        other[0].spikes[step].pop();
+        let chip = dep.chip_run(&g, inputs.len(), &other).expect("chip run");
+        let err = dep
+            .finish(&g, &inputs, float, chip)
+            .expect_err("other spikes");
+        assert!(
+            err.to_string().contains("other than the float run"),
+            "{err}"
+        );
+    }
+
     #[test]
     fn counts_equal_the_float_engine_where_weights_are_exact() {
         let (g, inputs) = exact_micro();

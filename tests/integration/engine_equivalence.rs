@@ -854,3 +854,39 @@ proptest! {
         check_same(&ev, &run(&b, EngineKind::Event, 2), "random delays threads")?;
     }
 }
+
+/// A prefix of the graph (the first populations, as a deployment's host
+/// sources are computed before the whole float run ends) spikes exactly as
+/// those populations do in the whole graph's run, at 1 and 2 threads; the
+/// prefix is a graph of its own (a new id) and out-of-range prefixes are
+/// refused.
+#[test]
+fn graph_prefix_spikes_equal_the_whole_graphs() {
+    let topo = Topology::from_toml(TINY, "spikingrtnh-tiny.toml").unwrap();
+    let map = calibrated(&topo, 6, 2);
+    let pts = input::simple::blob_points(&topo.geometry, 2500, 4, 3);
+    let inputs = input::step_inputs(&topo.geometry, &pts, 3, Some(0.8), "frame").unwrap();
+    let graph = SynapticGraph::compile(&Network::new(topo, &map).unwrap()).unwrap();
+    let opts = |threads| RunOptions {
+        threads,
+        record_spikes: true,
+        ..RunOptions::default()
+    };
+    let whole = engine::run(&graph, &inputs, EngineKind::Event, opts(2)).unwrap();
+    let all = whole.spikes.as_ref().unwrap();
+    assert!(graph.prefix(0).is_none() && graph.prefix(graph.pops.len() + 1).is_none());
+    for n in [2, 4] {
+        let part = graph.prefix(n).unwrap();
+        assert_eq!(part.pops.len(), n);
+        assert_ne!(part.id, graph.id);
+        for threads in [1, 2] {
+            let r = engine::run(&part, &inputs, EngineKind::Event, opts(threads)).unwrap();
+            let got = r.spikes.as_ref().unwrap();
+            let spikes: usize = got.per_pop[n - 1].iter().map(Vec::len).sum();
+            assert!(spikes > 1000, "prefix {n}: {spikes} spikes");
+            for p in 0..n {
+                assert_eq!(got.per_pop[p], all.per_pop[p], "prefix {n}, population {p}");
+            }
+        }
+    }
+}
