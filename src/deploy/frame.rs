@@ -6,7 +6,12 @@
 //! and prepares the chip run's weight forms (`sim::Prepared`) once per
 //! network; `Deployment::run` runs one frame's voxel inputs (the chip state
 //! is kept in the `Prepared` for the next frame; results do not depend on
-//! it). Chip
+//! it). A frame is the chip run (`chip_run`, driven by the host sources'
+//! spikes) and then `finish` (prices, per layer, fidelity), which refuses a
+//! chip run whose sources are not the float run's; the sources come from
+//! the float run itself (`run_after`) or, so that the chip run can go
+//! beside the float run, from a float run of the graph's prefix up to the
+//! last source (`source_spikes`), whose spikes are the same. Chip
 //! energy per step is the step's counts priced by the hardware file; host
 //! energy is the host layers' float ledger plus the readouts' accumulations,
 //! priced by the host cost table. Latency per frame is the sum of the chip
