@@ -86,6 +86,7 @@ fn written_zeros<T: Copy + Default>(n: usize) -> Vec<T> {
 /// Asks Linux to fault in the whole pages of `v` writable in one call
 /// (`MADV_POPULATE_WRITE`, Linux 5.14): the same pages as writing each, without
 /// a trap per page. Where it fails, the caller's page-by-page writes do it.
+#[cfg(target_os = "linux")]
 fn populate<T>(v: &mut [T]) {
     const PAGE: usize = 4096;
     let (a, len) = (v.as_mut_ptr() as usize, std::mem::size_of_val(v));
@@ -99,6 +100,10 @@ fn populate<T>(v: &mut [T]) {
         }
     }
 }
+
+/// Elsewhere the caller's page-by-page writes fault the pages in.
+#[cfg(not(target_os = "linux"))]
+fn populate<T>(_: &mut [T]) {}
 
 impl PopState {
     /// The state of `pop` before its first step: every site untracked,
