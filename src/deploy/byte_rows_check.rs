@@ -8,7 +8,7 @@
 //! offset `k` one by one, `m << 7` with wrapping, from currents near the
 //! i32 limits, and counts the non-zero weights per group.
 
-use super::dot4::Groups;
+use super::dot4::{Groups, Tally};
 
 /// The starting currents (near both i32 limits, so sums wrap), the currents
 /// after adding `chans`' rows of offset `k` one by one, and the stored
@@ -70,14 +70,14 @@ fn mantissa(rng: &mut rand_chacha::ChaCha8Rng) -> i16 {
 /// offsets (shift 7) are built into a form by `build`, and then `trials`
 /// spike sets (every channel, none, or a random third) of one site go
 /// through `run`, which adds offset `k`'s rows into the currents it is
-/// given and returns the synaptic ops per group from its tally. Currents
-/// and ops must equal the reference's.
+/// given and returns its tally (`dot4::Tally`). Currents and the tally's
+/// synaptic ops per group must equal the reference's.
 pub(super) fn check_against_rows<F>(
     seed: u64,
     cases: &[(usize, usize, usize)],
     trials: usize,
     build: impl Fn(&[i16], usize, usize, Groups) -> F,
-    run: impl Fn(&F, usize, &super::sim::SpikeList, &mut [i32], Groups, usize) -> Vec<u64>,
+    run: impl Fn(&F, usize, &super::sim::SpikeList, &mut [i32]) -> Vec<i32>,
 ) {
     use rand::{Rng, SeedableRng};
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
@@ -104,7 +104,10 @@ pub(super) fn check_against_rows<F>(
                     .collect(),
             );
             let (mut got, want, want_ops) = rows_added_one_by_one(&m, k, c_in, c_out, size, &chans);
-            let ops = run(&form, k, &sp, &mut got, gr, c_out);
+            let tally = run(&form, k, &sp, &mut got);
+            let ops: Vec<u64> = (0..gr.groups)
+                .map(|g| Tally::ops(&tally, g, gr, c_out))
+                .collect();
             assert_eq!(got, want, "c_in {c_in}, c_out {c_out}, spikes {chans:?}");
             assert_eq!(
                 ops, want_ops,

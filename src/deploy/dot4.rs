@@ -351,7 +351,7 @@ mod tests {
             assert_eq!(q.shift, 7);
             q
         };
-        check_against_rows(11, &cases, 20, build, |q, k, sp, got, gr, c_out| {
+        check_against_rows(11, &cases, 20, build, |q, k, sp, got| {
             let quads = SiteQuads::new(sp);
             let of = if sp.sites.is_empty() {
                 &[][..]
@@ -361,9 +361,7 @@ mod tests {
             let mut tally = vec![0i32; q.lanes];
             // SAFETY: available() was checked above.
             unsafe { add(got, &mut tally, q.offset(k), of, q.shift) };
-            (0..gr.groups)
-                .map(|g| Tally::ops(&tally, g, gr, c_out))
-                .collect()
+            tally
         });
         check_refusals(|m, shift, c_in, c_out, gr| {
             Quads::new(m, shift, c_in, c_out, gr).map(|q| q.shift)

@@ -304,7 +304,6 @@ pub(super) unsafe fn add(_: &mut [i32], _: &mut [i32], _: Offset<'_>, _: Site<'_
 #[cfg(test)]
 mod tests {
     use super::super::byte_rows_check::{check_against_rows, check_refusals};
-    use super::super::dot4::Tally;
     use super::*;
 
     /// Random byte mantissas (some zero, some at -128 and 127) and spike
@@ -335,7 +334,7 @@ mod tests {
             assert_eq!(p.shift, 7);
             p
         };
-        check_against_rows(12, &cases, 24, build, |p, k, sp, got, gr, c_out| {
+        check_against_rows(12, &cases, 24, build, |p, k, sp, got| {
             let sites = SitePairs::new(sp);
             let of = if sp.sites.is_empty() {
                 Site::empty()
@@ -345,9 +344,7 @@ mod tests {
             let mut tally = vec![0i32; p.lanes];
             // SAFETY: available() was checked above.
             unsafe { add(got, &mut tally, p.offset(k), of, p.shift) };
-            (0..gr.groups)
-                .map(|g| Tally::ops(&tally, g, gr, c_out))
-                .collect()
+            tally
         });
         check_refusals(|m, shift, c_in, c_out, gr| {
             Pairs::new(m, shift, c_in, c_out, gr).map(|p| p.shift)
