@@ -47,6 +47,10 @@ pub(super) struct PopState {
     pub tracked: Vec<bool>,
     /// Per site: received a spike in the current step's delivery.
     pub touched: Vec<bool>,
+    /// Per site: its last update left every current u zero (meaningful at
+    /// tracked sites only). With no input and no bias its next step is a
+    /// decay of v alone (`Lanes::decay_only`).
+    pub quiet: Vec<bool>,
     /// Per neuron (site-major); meaningful at tracked sites only. Allocated
     /// zeroed, so pages of sites that are never tracked are never touched.
     pub u: Vec<i32>,
@@ -63,6 +67,7 @@ pub(super) struct Part<'a> {
     pub hi: usize,
     pub tracked: &'a mut [bool],
     pub touched: &'a mut [bool],
+    pub quiet: &'a mut [bool],
     pub u: &'a mut [i32],
     pub v: &'a mut [i32],
     pub a: &'a mut [i32],
@@ -122,6 +127,7 @@ impl PopState {
             c: pop.channels,
             tracked: written_zeros(s),
             touched: written_zeros(s),
+            quiet: written_zeros(s),
             u: lazy(n),
             v: lazy(n),
             a_in: written_zeros(n),
@@ -140,6 +146,7 @@ impl PopState {
             }
         }
         self.touched.fill(false);
+        self.quiet.fill(false);
         self.shared.fill(State::default());
     }
 
@@ -147,21 +154,27 @@ impl PopState {
     pub fn parts(&mut self, bounds: &[usize]) -> (&[State], Vec<Part<'_>>) {
         let c = self.c;
         let mut parts = Vec::with_capacity(bounds.len().saturating_sub(1));
-        let (mut tr, mut to) = (&mut self.tracked[..], &mut self.touched[..]);
+        let (mut tr, mut to, mut qu) = (
+            &mut self.tracked[..],
+            &mut self.touched[..],
+            &mut self.quiet[..],
+        );
         let (mut u, mut v, mut a) = (&mut self.u[..], &mut self.v[..], &mut self.a_in[..]);
         for w in bounds.windows(2) {
             let (ns, nn) = (w[1] - w[0], (w[1] - w[0]) * c);
             let (x0, r0) = std::mem::take(&mut tr).split_at_mut(ns);
             let (x1, r1) = std::mem::take(&mut to).split_at_mut(ns);
+            let (xq, rq) = std::mem::take(&mut qu).split_at_mut(ns);
             let (x2, r2) = std::mem::take(&mut u).split_at_mut(nn);
             let (x3, r3) = std::mem::take(&mut v).split_at_mut(nn);
             let (x4, r4) = std::mem::take(&mut a).split_at_mut(nn);
-            (tr, to, u, v, a) = (r0, r1, r2, r3, r4);
+            (tr, to, qu, u, v, a) = (r0, r1, rq, r2, r3, r4);
             parts.push(Part {
                 lo: w[0],
                 hi: w[1],
                 tracked: x0,
                 touched: x1,
+                quiet: xq,
                 u: x2,
                 v: x3,
                 a: x4,
@@ -408,6 +421,11 @@ fn update_pop(
     // The shared state after this step, channel-major as a site's lanes.
     let su: Vec<i32> = shared.iter().map(|s| s.u).collect();
     let sv: Vec<i32> = shared.iter().map(|s| s.v).collect();
+    // Without bias in this step, a quiet site that received nothing only
+    // decays its v (`Lanes::decay_only`); its u then stays equal to a zero
+    // shared u without being read.
+    let decay_only = lanes.filter(|k| k.decays_quietly() && bias.iter().all(|&b| b == 0));
+    let su_zero = su.iter().all(|&x| x == 0);
     let (sh, bias, bias32) = (&sh, &bias[..], &bias32[..]);
     let (su, sv) = (&su[..], &sv[..]);
     let work = |part: Part<'_>| {
@@ -420,7 +438,9 @@ fn update_pop(
             sh,
             su,
             sv,
+            su_zero,
             lanes,
+            decay_only,
             bias,
             bias32,
             part,
@@ -440,8 +460,11 @@ struct UpdatePart<'a, 'b> {
     /// Per channel: the shared u and v after this step.
     su: &'a [i32],
     sv: &'a [i32],
+    su_zero: bool,
     /// The i32 step, when exact; else the scalar step on every lane.
     lanes: Option<Lanes>,
+    /// The i32 step, when quiet sites may only decay in this step.
+    decay_only: Option<Lanes>,
     bias: &'a [i64],
     bias32: &'a [i32],
     part: Part<'b>,
@@ -468,6 +491,7 @@ fn update_part(x: UpdatePart<'_, '_>) -> Update {
         lo: s0,
         tracked: tr,
         touched: to,
+        quiet: qu,
         u,
         v,
         a,
@@ -504,14 +528,28 @@ fn update_part(x: UpdatePart<'_, '_>) -> Update {
         }
         let n = l * c..(l + 1) * c;
         let (u, v, a) = (&mut u[n.clone()], &mut v[n.clone()], &mut a[n]);
-        match x.lanes {
-            Some(k) => k.step(u, v, a, x.bias32, &mut flags),
-            None => qp.lif.step_flags(u, v, a, x.bias, &mut flags),
+        // A quiet site without input keeps u (zero) and `a` (zero) unread.
+        let decays = qu[l] && !to[l] && x.decay_only.is_some();
+        match (x.decay_only.filter(|_| decays), x.lanes) {
+            (Some(k), _) => k.decay_only(v, &mut flags),
+            (None, Some(k)) => {
+                k.step(u, v, a, x.bias32, &mut flags);
+                qu[l] = u.iter().all(|&x| x == 0);
+            }
+            (None, None) => {
+                qp.lif.step_flags(u, v, a, x.bias, &mut flags);
+                qu[l] = false;
+            }
         }
         // Back on the shared trajectory (the step left `a` zero, and input
         // delivered after this update re-tracks the site from the shared state):
         // untracked from the next step on, counted by arithmetic.
-        if u[..] == x.su[..] && v[..] == x.sv[..] {
+        let on_shared = if decays && x.su_zero {
+            v[..] == x.sv[..]
+        } else {
+            u[..] == x.su[..] && v[..] == x.sv[..]
+        };
+        if on_shared {
             tr[l] = false;
             soma.released += 1;
         }

@@ -236,6 +236,29 @@ impl Lanes {
             );
         }
     }
+
+    /// Whether `decay_only` is exact: with a negative threshold a decaying
+    /// voltage can cross it, and then the full step is needed.
+    pub fn decays_quietly(&self) -> bool {
+        self.threshold >= 0
+    }
+
+    /// `step` of lanes whose u, input current and bias are all zero, when
+    /// `decays_quietly` (bit for bit: v and flags equal, u and the input
+    /// stay zero). Every stored v is at most the threshold (a voltage above
+    /// it spiked and was reset), and a decay only moves v toward zero, so
+    /// no lane spikes, wraps or saturates: v decays, and a lane counts as
+    /// updated when its v was non-zero. Only v is read and written.
+    #[inline(always)]
+    pub fn decay_only(&self, v: &mut [i32], flags: &mut [u8]) {
+        let flags = &mut flags[..v.len()];
+        for i in 0..v.len() {
+            let v0 = v[i];
+            debug_assert!(v0 <= self.threshold && v0 >= -self.lim);
+            v[i] = self.decay(v0, self.dv_keep);
+            flags[i] = (v0 != 0) as u8 * NONZERO;
+        }
+    }
 }
 
 /// Lava's bit-accurate Dense weight handling: clip a mantissa to the
@@ -375,6 +398,51 @@ mod tests {
             }
         }
         assert!(lif().lanes(1 << 29).is_none());
+    }
+
+    /// `decay_only` equals the full lane step with u, input and bias zero,
+    /// on every stored voltage (from -lim up to the threshold, edges
+    /// included), for several decays and non-negative thresholds; a
+    /// negative threshold does not allow it.
+    #[test]
+    fn decay_only_equals_the_step_without_current() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+        for (dv, vth) in [(3072, 128), (0, 3), (4095, 0), (17, 1 << 16), (2048, 1)] {
+            let l = FixedLif {
+                dv,
+                vth_mant: vth,
+                ..lif()
+            };
+            let k = l.lanes(0).expect("24-bit formats fit i32 lanes");
+            assert!(k.decays_quietly());
+            let (lim, thr) = ((1i32 << 23) - 1, (vth << 6) as i32);
+            for _ in 0..200 {
+                let n = rng.gen_range(1..80);
+                let v: Vec<i32> = (0..n)
+                    .map(|_| match rng.gen_range(0..5) {
+                        0 => 0,
+                        1 => thr,
+                        2 => -lim,
+                        3 => rng.gen_range(-8..=8.min(thr)),
+                        _ => rng.gen_range(-lim..=thr),
+                    })
+                    .collect();
+                let zeros = vec![0i32; n];
+                let (mut u1, mut v1, mut a1, mut f1) =
+                    (zeros.clone(), v.clone(), zeros.clone(), vec![0u8; n]);
+                k.step(&mut u1, &mut v1, &mut a1, &zeros, &mut f1);
+                let (mut v2, mut f2) = (v.clone(), vec![0u8; n]);
+                k.decay_only(&mut v2, &mut f2);
+                assert_eq!((v1, f1), (v2, f2), "dv {dv} vth {vth}");
+                assert!(u1.iter().chain(&a1).all(|&x| x == 0));
+            }
+        }
+        let negative = FixedLif {
+            vth_mant: -2,
+            ..lif()
+        };
+        assert!(!negative.lanes(0).expect("fits").decays_quietly());
         assert!(FixedLif {
             decay_bits: 16,
             ..lif()

@@ -142,8 +142,26 @@ pub struct Quantized {
     pub layers: Vec<LayerQuant>,
 }
 
+/// `2^p` exactly: the exponent field for normal results, `exp2` beyond.
+fn pow2(p: i32) -> f64 {
+    if (-1022..=1023).contains(&p) {
+        f64::from_bits(((p + 1023) as u64) << 52)
+    } else {
+        (p as f64).exp2()
+    }
+}
+
+/// `x.round() as i64` (half away from zero, saturating, NaN to 0) without
+/// a libm call per weight: below 2^52 the fraction `x - trunc(x)` is exact,
+/// and from 2^52 on every f64 is an integer.
 fn round_half_away(x: f64) -> i64 {
-    x.round() as i64
+    if x.abs() < 4_503_599_627_370_496.0 {
+        let t = x as i64;
+        let f = x - t as f64;
+        t + i64::from(f >= 0.5) - i64::from(f <= -0.5)
+    } else {
+        x as i64
+    }
 }
 
 /// Quantises the populations with `on_chip[p]`.
@@ -228,7 +246,7 @@ pub fn quantize(
         // The stored grid: Lava keeps multiples of 2^drop.
         let step = (1i64 << (8i64 - wb as i64 + 1).max(0)) as f64;
         let raw_of = |w: f32, p: i32| -> i64 {
-            let x = w as f64 * (p as f64).exp2();
+            let x = w as f64 * pow2(p);
             if opts.lava_truncation {
                 round_half_away(x)
             } else {
@@ -241,11 +259,7 @@ pub fn quantize(
             incoming
                 .iter()
                 .flat_map(|&j| g.projs[j].weight.iter())
-                .map(|&w| {
-                    (w as f64 - mant(w, p) as f64 * (-p as f64).exp2())
-                        .abs()
-                        .powi(power)
-                })
+                .map(|&w| (w as f64 - mant(w, p) as f64 * pow2(-p)).abs().powi(power))
                 .sum()
         };
         let rule = opts.rule(&pop.name);
@@ -326,6 +340,7 @@ pub fn quantize(
             })
             .collect();
         let shift = 6 + e;
+        let (scale_p, unscale_p) = (pow2(p), pow2(-p));
         let (mut n, mut clipped, mut zero, mut emax, mut esum) = (0u64, 0u64, 0u64, 0.0f64, 0.0f64);
         let mut worst = 0i64;
         for &j in &incoming {
@@ -333,12 +348,18 @@ pub fn quantize(
             let mut mants = Vec::with_capacity(pr.weight.len());
             let mut ws = Vec::with_capacity(pr.weight.len());
             for &w in &pr.weight {
-                let raw = raw_of(w, p);
+                // `raw_of(w, p)`, with its scale computed once.
+                let x = w as f64 * scale_p;
+                let raw = if opts.lava_truncation {
+                    round_half_away(x)
+                } else {
+                    round_half_away(x / step) * step as i64
+                };
                 let m = truncate_weight(raw, wb, true);
                 n += 1;
                 clipped += u64::from(!(-256..=255).contains(&raw));
                 zero += u64::from(w != 0.0 && m == 0);
-                let err = (w as f64 - m as f64 * (-p as f64).exp2()).abs();
+                let err = (w as f64 - m as f64 * unscale_p).abs();
                 emax = emax.max(err);
                 esum += err;
                 mants.push(m as i16);
@@ -350,8 +371,10 @@ pub fn quantize(
             }
             // Worst case: every presynaptic input of one postsynaptic channel active.
             let mut per_co = vec![0i64; pr.c_out];
-            for (i, &w) in ws.iter().enumerate() {
-                per_co[i % pr.c_out] += (w as i64).abs();
+            for row in ws.chunks(pr.c_out.max(1)) {
+                for (s, &w) in per_co.iter_mut().zip(row) {
+                    *s += (w as i64).abs();
+                }
             }
             worst += per_co.into_iter().max().unwrap_or(0);
             projs[j] = Some(QuantProj {
@@ -390,4 +413,57 @@ pub fn quantize(
         projs,
         layers,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::{pow2, round_half_away};
+
+    /// The fast rounding equals `f64::round` (then `as i64`) on halves,
+    /// neighbours of halves, negatives, the 2^52 edge, huge values and
+    /// non-finite ones.
+    #[test]
+    fn round_half_away_equals_round() {
+        use rand::{Rng, SeedableRng};
+        let mut xs = vec![
+            0.0,
+            -0.0,
+            0.5,
+            -0.5,
+            1.5,
+            -1.5,
+            2.5,
+            -2.5,
+            0.49999999999999994,
+            -0.49999999999999994,
+            4503599627370495.5,
+            -4503599627370495.5,
+            4503599627370496.0,
+            9007199254740993.0,
+            1e300,
+            -1e300,
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+            f64::NAN,
+            f64::MIN_POSITIVE,
+        ];
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        for _ in 0..100_000 {
+            let k: i64 = rng.gen_range(-1 << 40..1 << 40);
+            let half = k as f64 + 0.5;
+            xs.extend([half, half.next_up(), half.next_down()]);
+            xs.push(rng.gen_range(-1e6..1e6));
+            xs.push(rng.gen_range(-300.0f64..300.0) * pow2(rng.gen_range(-60..60)));
+        }
+        for x in xs {
+            assert_eq!(round_half_away(x), x.round() as i64, "{x:e}");
+        }
+    }
+
+    #[test]
+    fn pow2_is_exp2() {
+        for p in -1100..=1100 {
+            assert_eq!(pow2(p).to_bits(), (p as f64).exp2().to_bits(), "2^{p}");
+        }
+    }
 }
