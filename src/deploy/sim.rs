@@ -819,54 +819,95 @@ fn host_readouts(
     let readouts: Vec<usize> = (0..g.pops.len())
         .filter(|&r| roles[r] == Role::HostReadout && g.pops[r].kind == PopKind::Readout)
         .collect();
-    let bounds = aligned_bounds(readouts.len(), 1, threads.max(1));
-    let ranges: Vec<&[usize]> = bounds.windows(2).map(|b| &readouts[b[0]..b[1]]).collect();
-    let one = |r: usize| -> (ReadoutMap, u64) {
+    // One item per (readout, float step): each step's sums are independent
+    // and are added to the readout's in step order afterwards, so the float
+    // sums are the same however the items are spread. The heads differ in
+    // width (8 and 28 channels on SpikingRTNH), so items go greedily,
+    // costliest first, to the least loaded thread (cost: spikes read times
+    // the readout's channels; ties by item order, so the split is fixed).
+    let items: Vec<(usize, usize)> = readouts
+        .iter()
+        .flat_map(|&r| (0..float_steps).map(move |t| (r, t)))
+        .collect();
+    let cost = |&(r, t): &(usize, usize)| -> u64 {
+        let pop = &g.pops[r];
+        let read: usize = pop
+            .incoming
+            .iter()
+            .map(|&j| {
+                let src = g.projs[j].src.index();
+                spikes[src].get(t + depth[src]).map_or(0, Vec::len)
+            })
+            .sum();
+        (read as u64 + 1) * pop.channels as u64
+    };
+    let mut order: Vec<usize> = (0..items.len()).collect();
+    order.sort_by_key(|&i| (std::cmp::Reverse(cost(&items[i])), i));
+    let nt = threads.clamp(1, items.len().max(1));
+    let (mut load, mut groups) = (vec![0u64; nt], vec![Vec::new(); nt]);
+    for i in order {
+        let k = (0..nt).min_by_key(|&k| (load[k], k)).expect("a thread");
+        load[k] += cost(&items[i]);
+        groups[k].push(i);
+    }
+    // The sums of one float step of one readout, and their synaptic ACs.
+    let step_sums = |(r, t): (usize, usize)| -> (Vec<f32>, u64) {
         let pop = &g.pops[r];
         let c = pop.channels;
         let mut acs = 0u64;
-        let mut sum = vec![0.0f32; pop.neurons()];
-        for t in 0..float_steps {
-            let mut acc = vec![0.0f32; pop.neurons()];
-            for &j in &pop.incoming {
-                let pr = &g.projs[j];
-                let tau = t + depth[pr.src.index()];
-                if tau >= chip_steps {
-                    continue;
-                }
-                for &k in &spikes[pr.src.index()][tau] {
-                    let (site, ci) = unpack(k);
-                    let [z, y, x] = pr.src_grid.coords(site);
-                    for &(oz, kz) in pr.fwd[0].of(z) {
-                        for &(oy, ky) in pr.fwd[1].of(y) {
-                            for &(ox, kx) in pr.fwd[2].of(x) {
-                                let o = pr.dst_grid.site(oz as usize, oy as usize, ox as usize);
-                                let row = pr.row(pr.k_index(kz, ky, kx), ci);
-                                for (a, w) in acc[o * c..(o + 1) * c].iter_mut().zip(row) {
-                                    *a += w;
-                                }
-                                acs += c as u64;
+        let mut acc = vec![0.0f32; pop.neurons()];
+        for &j in &pop.incoming {
+            let pr = &g.projs[j];
+            let tau = t + depth[pr.src.index()];
+            if tau >= chip_steps {
+                continue;
+            }
+            for &k in &spikes[pr.src.index()][tau] {
+                let (site, ci) = unpack(k);
+                let [z, y, x] = pr.src_grid.coords(site);
+                for &(oz, kz) in pr.fwd[0].of(z) {
+                    for &(oy, ky) in pr.fwd[1].of(y) {
+                        for &(ox, kx) in pr.fwd[2].of(x) {
+                            let o = pr.dst_grid.site(oz as usize, oy as usize, ox as usize);
+                            let row = pr.row(pr.k_index(kz, ky, kx), ci);
+                            for (a, w) in acc[o * c..(o + 1) * c].iter_mut().zip(row) {
+                                *a += w;
                             }
+                            acs += c as u64;
                         }
                     }
                 }
             }
+        }
+        (acc, acs)
+    };
+    let per_thread = par_map(groups, |is| {
+        is.into_iter()
+            .map(|i| (i, step_sums(items[i])))
+            .collect::<Vec<_>>()
+    });
+    let mut done: Vec<Option<(Vec<f32>, u64)>> = vec![None; items.len()];
+    for (i, x) in per_thread.into_iter().flatten() {
+        done[i] = Some(x);
+    }
+    let (mut maps, mut acs) = (Vec::new(), 0u64);
+    let mut done = done.into_iter();
+    for &r in &readouts {
+        let pop = &g.pops[r];
+        let c = pop.channels;
+        let mut sum = vec![0.0f32; pop.neurons()];
+        for _ in 0..float_steps {
+            let (acc, a) = done.next().flatten().expect("every item ran");
+            acs += a;
             for (i, (s, a)) in sum.iter_mut().zip(&acc).enumerate() {
                 *s += a + pop.bias[i % c];
             }
         }
-        let map = ReadoutMap {
+        maps.push(ReadoutMap {
             name: pop.name.clone(),
             channels: c,
             data: sum.iter().map(|v| v / float_steps as f32).collect(),
-        };
-        (map, acs)
-    };
-    let per_range = par_map(ranges, |rs| rs.iter().map(|&r| one(r)).collect::<Vec<_>>());
-    let (mut maps, mut acs) = (Vec::new(), 0u64);
-    for (m, a) in per_range.into_iter().flatten() {
-        maps.push(m);
-        acs += a;
+        });
     }
     // The head's grid is the last readout's, as the maps are in population order.
     let (hy, hx) = readouts
