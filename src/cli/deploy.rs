@@ -232,7 +232,10 @@ pub fn run(a: Args) -> anyhow::Result<()> {
 
 /// `eval --deploy HW`: every frame of a split through the float engine and
 /// the fixed-point deployment; prints the float AP table and the deployment
-/// totals, and returns the fixed-point AP report.
+/// totals, and returns the fixed-point AP report. Frames run on `jobs`
+/// workers (one thread each when there are several); their results are
+/// gathered and summed in frame order, so the report does not depend on
+/// `jobs`.
 #[allow(clippy::too_many_arguments)]
 pub fn eval_split(
     plan: &Plan,
@@ -241,14 +244,19 @@ pub fn eval_split(
     args: &DeployArgs,
     steps: usize,
     ratio: Option<f64>,
+    jobs: usize,
     cfg: &spikingrtnh::eval::EvalConfig,
     setup: spikingrtnh::eval::report::EvalSetup,
 ) -> anyhow::Result<spikingrtnh::eval::report::EvalReport> {
     use spikingrtnh::eval::report::{format_table, EvalReport};
     use spikingrtnh::eval::split::ground_truth;
-    let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
-    let dep = Deployment::new(&plan.graph, args.config(hw, TimingModel::Simple, threads)?)
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let mut dep = Deployment::new(&plan.graph, args.config(hw, TimingModel::Simple, cores)?)
         .with_context(|| format!("deploying on {}", hw.display()))?;
+    // The mapping above used every core; each frame then runs on its
+    // worker's thread alone (the results do not depend on it).
+    let threads = if jobs > 1 { 1 } else { cores };
+    dep.cfg.threads = threads;
     let decoder = plan.decoder()?;
     let thr = decoder.spec().eval_score_threshold;
     let opts = FrameOptions {
@@ -262,27 +270,39 @@ pub fn eval_split(
         },
     };
     let bar = indicatif::ProgressBar::new(frames.len() as u64);
-    let (mut dt_float, mut dt_fixed) = (Vec::new(), Vec::new());
-    let (mut chip_j, mut host_j, mut lat, mut same, mut n_same) = (0.0, 0.0, 0.0, 0.0, 0usize);
-    for f in frames {
+    let per_frame = spikingrtnh::par::try_par_map_any(jobs, frames.len(), |i| {
+        let f = &frames[i];
         let at = format!("{},{}", f.seq, f.name);
         let points = read_points(&f.points_path)?;
         let inputs = plan.inputs(&points, &opts, &at)?;
         let run = dep
             .run(&plan.graph, &inputs)
             .with_context(|| format!("frame {at}"))?;
-        dt_float.push(above_score(&decoder.decode(&run.float.head)?, thr));
-        dt_fixed.push(above_score(&decoder.decode(&run.sim.head)?, thr));
-        chip_j += run.totals.chip_energy_j;
-        host_j += run.totals.host_energy_j;
-        lat += run.totals.latency_s;
-        for l in &run.fidelity.layers {
-            same += l.identical_share;
+        let float = above_score(&decoder.decode(&run.float.head)?, thr);
+        let fixed = above_score(&decoder.decode(&run.sim.head)?, thr);
+        let shares: Vec<f64> = run
+            .fidelity
+            .layers
+            .iter()
+            .map(|l| l.identical_share)
+            .collect();
+        bar.inc(1);
+        anyhow::Ok((float, fixed, run.totals, shares))
+    })?;
+    bar.finish();
+    let (mut dt_float, mut dt_fixed) = (Vec::new(), Vec::new());
+    let (mut chip_j, mut host_j, mut lat, mut same, mut n_same) = (0.0, 0.0, 0.0, 0.0, 0usize);
+    for (float, fixed, totals, shares) in per_frame {
+        dt_float.push(float);
+        dt_fixed.push(fixed);
+        chip_j += totals.chip_energy_j;
+        host_j += totals.host_energy_j;
+        lat += totals.latency_s;
+        for s in shares {
+            same += s;
             n_same += 1;
         }
-        bar.inc(1);
     }
-    bar.finish();
     let gt = ground_truth(frames);
     let n = frames.len().max(1) as f64;
     println!("float engine (same frames):");

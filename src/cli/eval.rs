@@ -304,6 +304,7 @@ fn run_model(
             &args.deploy_opts,
             steps,
             ratio,
+            jobs,
             cfg,
             setup,
         )?;

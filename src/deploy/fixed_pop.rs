@@ -197,10 +197,11 @@ pub struct Prepared {
     nnz: Vec<Vec<u32>>,
     /// Per projection: its weights in a narrower form (`fixed_delivery::Form`), if they fit.
     forms: Vec<Option<Form>>,
-    /// A run's state kept for the next run (reset when taken): its pages are
-    /// then already mapped. `None` before `warm` or the first run, or while
-    /// a run holds it.
-    spare: std::sync::Mutex<Option<Vec<Option<PopState>>>>,
+    /// States of finished runs kept for the next runs (reset when taken):
+    /// their pages are then already mapped. Empty before `warm` or the first
+    /// run; runs at once (frames on several workers) take one each, so
+    /// there are never more than the most runs that were at once.
+    spare: std::sync::Mutex<Vec<Vec<Option<PopState>>>>,
 }
 
 impl Prepared {
@@ -232,7 +233,7 @@ impl Prepared {
         Prepared {
             nnz,
             forms,
-            spare: std::sync::Mutex::new(None),
+            spare: std::sync::Mutex::new(Vec::new()),
         }
     }
 
@@ -244,16 +245,15 @@ impl Prepared {
         let pops = (0..g.pops.len())
             .map(|p| (roles[p] == Role::Chip).then(|| PopState::new(&g.pops[p], true)))
             .collect();
-        *self.spare.lock().unwrap_or_else(|e| e.into_inner()) = Some(pops);
-    }
-
-    /// The spare state, reset, if there is one.
-    fn take_spare(&self) -> Option<Vec<Option<PopState>>> {
-        let mut pops = self
-            .spare
+        self.spare
             .lock()
             .unwrap_or_else(|e| e.into_inner())
-            .take()?;
+            .push(pops);
+    }
+
+    /// A spare state, reset, if there is one.
+    fn take_spare(&self) -> Option<Vec<Option<PopState>>> {
+        let mut pops = self.spare.lock().unwrap_or_else(|e| e.into_inner()).pop()?;
         pops.iter_mut().flatten().for_each(PopState::reset);
         Some(pops)
     }
@@ -294,11 +294,12 @@ impl ChipState for EventState {
     }
 
     fn finish(self, ctx: &Ctx<'_>) {
-        // Kept for the next run (reset when taken); one spare is enough.
-        let mut spare = ctx.prepared.spare.lock().unwrap_or_else(|e| e.into_inner());
-        if spare.is_none() {
-            *spare = Some(self.pops);
-        }
+        // Kept for the next run (reset when taken).
+        ctx.prepared
+            .spare
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .push(self.pops);
     }
 
     fn update(&mut self, ctx: &Ctx<'_>, p: usize, at: &StepAt<'_>) -> Update {

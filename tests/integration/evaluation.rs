@@ -926,6 +926,56 @@ mod round_trip {
         v["table"].clone()
     }
 
+    /// `eval --deploy` runs frames on several workers: its AP tables, its
+    /// deployment totals (summed in frame order) and its report are those
+    /// of one worker.
+    #[test]
+    fn deploy_eval_does_not_depend_on_jobs() {
+        let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+        let dir = tempfile::tempdir().unwrap();
+        let data = dir.path().join("data");
+        ok(bin()
+            .args([
+                "synth",
+                "--frames",
+                "5",
+                "--seed",
+                "8",
+                "--test-fraction",
+                "1",
+            ])
+            .arg("--out")
+            .arg(&data));
+        let run = |jobs: &str| {
+            let out = dir.path().join(format!("jobs{jobs}"));
+            let text = ok(bin()
+                .arg("eval")
+                .arg("--model")
+                .arg(root.join("models/spikingrtnh-tiny.toml"))
+                .arg("--weights")
+                .arg(root.join("models/spikingrtnh-tiny-snn.safetensors"))
+                .arg("--data")
+                .arg(&data)
+                .arg("--deploy")
+                .arg(root.join("models/hw/loihi1.toml"))
+                .args(["--jobs", jobs, "--out"])
+                .arg(&out));
+            let kept: Vec<String> = text
+                .lines()
+                .filter(|l| !l.starts_with("wrote "))
+                .map(String::from)
+                .collect();
+            (kept, table(&out.join("eval.json")))
+        };
+        let (one, three) = (run("1"), run("3"));
+        assert!(
+            one.0.iter().any(|l| l.starts_with("deployment on loihi1")),
+            "{:?}",
+            one.0
+        );
+        assert_eq!(one, three);
+    }
+
     #[test]
     fn mode_b_output_round_trips_through_mode_a() {
         let root = Path::new(env!("CARGO_MANIFEST_DIR"));
