@@ -388,6 +388,10 @@ fn accumulate_part<A: Adder>(x: Accumulate<'_, '_, A>) -> Vec<u64> {
             size: dm.channels_per_block,
         };
         for (b, t) in tally.chunks_exact(lanes).enumerate() {
+            // No spike reached the block (its ops stay 0).
+            if t[0] == 0 {
+                continue;
+            }
             for (grp, n) in ops[b * groups..(b + 1) * groups].iter_mut().enumerate() {
                 *n = Tally::ops(t, grp, gr, c);
             }

@@ -505,11 +505,39 @@ fn update_part(x: UpdatePart<'_, '_>) -> Update {
     let mut soma = Soma::default();
     let mut untracked = 0u64;
     let mut flags = vec![0u8; c];
+    // When no shared trajectory fires, an untracked site adds the same
+    // counts and soma time to its block's groups and emits nothing: runs of
+    // them are added at once (`pending`: first group's block index and
+    // count), before the next tracked site of the block reads the block's
+    // time for its emission times, and at the block's end.
+    let shared_fires = sh.group.iter().any(|g| g.2 > 0);
+    let add_untracked = |blocks: &mut [(Counts, u64)], (bb, n): (usize, u64)| {
+        for (gi, &(act, inact, _, t)) in sh.group.iter().enumerate() {
+            let (cc, bt) = &mut blocks[bb + gi];
+            cc.neuron_updates_active += n * act;
+            cc.neuron_updates_inactive += n * inact;
+            *bt += n * t;
+        }
+    };
+    let mut pending = (0usize, 0u64);
+    // `bb` is `(l / spb) * groups`, kept without a division per site.
+    let (mut bb, mut block_end) = (0usize, spb);
     for l in 0..tr.len() {
         let site = s0 + l;
-        let bb = (l / spb) * groups;
+        if l == block_end {
+            bb += groups;
+            block_end += spb;
+        }
         if !tr[l] {
             untracked += 1;
+            if !shared_fires {
+                if pending.0 != bb {
+                    add_untracked(&mut blocks, pending);
+                    pending = (bb, 0);
+                }
+                pending.1 += 1;
+                continue;
+            }
             for (gi, &(act, inact, spk, t)) in sh.group.iter().enumerate() {
                 let (cc, bt) = &mut blocks[bb + gi];
                 cc.neuron_updates_active += act;
@@ -527,6 +555,7 @@ fn update_part(x: UpdatePart<'_, '_>) -> Update {
             }
             continue;
         }
+        add_untracked(&mut blocks, std::mem::take(&mut pending));
         let n = l * c..(l + 1) * c;
         let (u, v, a) = (&mut u[n.clone()], &mut v[n.clone()], &mut a[n]);
         // A quiet site without input keeps u (zero) and `a` (zero) unread.
@@ -607,6 +636,7 @@ fn update_part(x: UpdatePart<'_, '_>) -> Update {
             }
         }
     }
+    add_untracked(&mut blocks, pending);
     // Every untracked neuron of a channel had the shared outcome.
     for ch in 0..c {
         soma.wraps += untracked * sh.wrapped[ch] as u64;
