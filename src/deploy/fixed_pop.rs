@@ -15,10 +15,16 @@
 //!   counts as updated when v, u, its input current or its bias is non-zero,
 //!   or when it had input that summed to zero (checked against the previous
 //!   step's spikes only in that rare case);
+//! * a tracked site is *quiet* when its last update left every u zero; in a
+//!   step without bias (outside the layer's window) and without input, a
+//!   quiet site's update is a decay of v alone (`Lanes::decay_only`, for a
+//!   non-negative threshold): no lane can spike, wrap or saturate, so u and
+//!   the input current are neither read nor written;
 //! * the untracked neurons of a core are counted by arithmetic: per site,
 //!   the shared trajectory's outcome of each of the core's channels (updated
 //!   or not, spike or not). When a shared trajectory fires, every untracked
-//!   neuron of that channel emits a real spike.
+//!   neuron of that channel emits a real spike; when none fires, a run of
+//!   untracked sites adds its counts and soma time to its block at once.
 //!
 //! A site that becomes tracked (for the first time or again) starts from the
 //! shared state of each of its channels, and a released site's neurons are
