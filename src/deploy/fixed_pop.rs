@@ -243,10 +243,10 @@ impl Prepared {
         }
     }
 
-    /// Allocates the state of a run of `g` now, every page written, so that
-    /// the next run neither allocates nor faults it in (a caller can do this
-    /// beside other work). About 12 bytes per on-chip neuron stay allocated
-    /// while `self` lives.
+    /// Allocates the state of a run of `g` now, every page written, and
+    /// adds it to the spare states, so that the next run neither allocates
+    /// nor faults it in (a caller can do this beside other work). About 12
+    /// bytes per on-chip neuron stay allocated while `self` lives.
     pub fn warm(&self, g: &SynapticGraph, roles: &[Role]) {
         let pops = (0..g.pops.len())
             .map(|p| (roles[p] == Role::Chip).then(|| PopState::new(&g.pops[p], true)))
