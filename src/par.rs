@@ -18,20 +18,10 @@ pub fn try_par_map<R: Send>(
     n: usize,
     f: impl Fn(usize) -> Result<R> + Sync,
 ) -> Result<Vec<R>> {
-    try_par_map_any(jobs, n, f)
-}
-
-/// `try_par_map` with any error type (the binary's, with its context).
-pub fn try_par_map_any<R: Send, E: Send>(
-    jobs: usize,
-    n: usize,
-    f: impl Fn(usize) -> std::result::Result<R, E> + Sync,
-) -> std::result::Result<Vec<R>, E> {
     let jobs = jobs.max(1).min(n.max(1));
     let next = AtomicUsize::new(0);
     let failed = AtomicBool::new(false);
-    let slots: Vec<Mutex<Option<std::result::Result<R, E>>>> =
-        (0..n).map(|_| Mutex::new(None)).collect();
+    let slots: Vec<Mutex<Option<Result<R>>>> = (0..n).map(|_| Mutex::new(None)).collect();
     std::thread::scope(|s| {
         for _ in 0..jobs {
             s.spawn(|| {

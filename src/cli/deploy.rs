@@ -231,74 +231,93 @@ pub fn run(a: Args) -> anyhow::Result<()> {
 }
 
 /// `eval --deploy HW`: every frame of a split through the float engine and
-/// the fixed-point deployment; prints the float AP table and the deployment
-/// totals, and returns the fixed-point AP report. Frames run on `jobs`
-/// workers (one thread each when there are several); their results are
-/// gathered and summed in frame order, so the report does not depend on
-/// `jobs`.
+/// the fixed-point deployment, stored per frame under `out` and resumed
+/// (`eval::deploy_runner`); prints the float AP table and the deployment
+/// totals, and returns the fixed-point AP report with the output lock.
+/// Frames run on `jobs` workers (one thread each when there are several);
+/// their results are summed in frame order, so the report does not depend
+/// on `jobs` or on what was resumed.
 #[allow(clippy::too_many_arguments)]
 pub fn eval_split(
     plan: &Plan,
+    digests: &spikingrtnh::pipeline::InputDigests,
+    (model, weights): (&Path, &Path),
     frames: &[spikingrtnh::data::layout::FrameRef],
     hw: &Path,
     args: &DeployArgs,
-    steps: usize,
-    ratio: Option<f64>,
-    jobs: usize,
+    (steps, ratio): (usize, Option<f64>),
+    (jobs, out_dir): (usize, &Path),
     cfg: &spikingrtnh::eval::EvalConfig,
     setup: spikingrtnh::eval::report::EvalSetup,
-) -> anyhow::Result<spikingrtnh::eval::report::EvalReport> {
+) -> anyhow::Result<(
+    spikingrtnh::eval::report::EvalReport,
+    spikingrtnh::io::OutputLock,
+)> {
+    use spikingrtnh::eval::deploy_runner::{DeploySettings, DeploySplitRunner};
     use spikingrtnh::eval::report::{format_table, EvalReport};
+    use spikingrtnh::eval::runner::FrameSource;
     use spikingrtnh::eval::split::ground_truth;
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
-    let mut dep = Deployment::new(&plan.graph, args.config(hw, TimingModel::Simple, cores)?)
+    let dcfg = args.config(hw, TimingModel::Simple, cores)?;
+    let hw_bytes = spikingrtnh::io::read_regular(hw)?;
+    let settings = DeploySettings {
+        model: model.display().to_string(),
+        model_sha256: digests.model_sha256.clone(),
+        weights: weights.display().to_string(),
+        weights_sha256: digests.weights_sha256.clone(),
+        hardware: hw.display().to_string(),
+        hardware_sha256: spikingrtnh::io::sha256_hex(&hw_bytes),
+        deployment: dcfg.result_key(),
+        steps,
+        ratio,
+    };
+    let mut dep = Deployment::new(&plan.graph, dcfg)
         .with_context(|| format!("deploying on {}", hw.display()))?;
     // The mapping above used every core; each frame then runs on its
     // worker's thread alone (the results do not depend on it).
     let threads = if jobs > 1 { 1 } else { cores };
     dep.cfg.threads = threads;
     let decoder = plan.decoder()?;
-    let thr = decoder.spec().eval_score_threshold;
-    let opts = FrameOptions {
-        steps,
-        ratio,
-        engine: EngineKind::Event,
-        run: RunOptions {
-            threads,
-            record_spikes: true,
-            ..RunOptions::default()
+    let runner = DeploySplitRunner {
+        plan,
+        decoder: &decoder,
+        deployment: &dep,
+        opts: FrameOptions {
+            steps,
+            ratio,
+            engine: EngineKind::Event,
+            run: RunOptions {
+                threads,
+                record_spikes: true,
+                ..RunOptions::default()
+            },
         },
+        settings,
+        out_dir: out_dir.to_path_buf(),
+        jobs,
     };
+    // Held until the report is written: a second eval into `--out` refuses.
+    let lock = runner.open()?;
     let bar = indicatif::ProgressBar::new(frames.len() as u64);
-    let per_frame = spikingrtnh::par::try_par_map_any(jobs, frames.len(), |i| {
-        let f = &frames[i];
-        let at = format!("{},{}", f.seq, f.name);
-        let points = read_points(&f.points_path)?;
-        let inputs = plan.inputs(&points, &opts, &at)?;
-        let run = dep
-            .run(&plan.graph, &inputs)
-            .with_context(|| format!("frame {at}"))?;
-        let float = above_score(&decoder.decode(&run.float.head)?, thr);
-        let fixed = above_score(&decoder.decode(&run.sim.head)?, thr);
-        let shares: Vec<f64> = run
-            .fidelity
-            .layers
-            .iter()
-            .map(|l| l.identical_share)
-            .collect();
+    let resumed = std::sync::atomic::AtomicUsize::new(0);
+    let per_frame = runner.run(frames, &|src| {
+        if src == FrameSource::Resumed {
+            let n = resumed.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
+            bar.set_message(format!("({n} resumed)"));
+        }
         bar.inc(1);
-        anyhow::Ok((float, fixed, run.totals, shares))
     })?;
     bar.finish();
     let (mut dt_float, mut dt_fixed) = (Vec::new(), Vec::new());
     let (mut chip_j, mut host_j, mut lat, mut same, mut n_same) = (0.0, 0.0, 0.0, 0.0, 0usize);
-    for (float, fixed, totals, shares) in per_frame {
+    for r in &per_frame {
+        let (float, fixed) = r.eval_detections();
         dt_float.push(float);
         dt_fixed.push(fixed);
-        chip_j += totals.chip_energy_j;
-        host_j += totals.host_energy_j;
-        lat += totals.latency_s;
-        for s in shares {
+        chip_j += r.chip_energy_j;
+        host_j += r.host_energy_j;
+        lat += r.latency_s;
+        for s in &r.identical_shares {
             same += s;
             n_same += 1;
         }
@@ -322,9 +341,10 @@ pub fn eval_split(
         100.0 * same / n_same.max(1) as f64
     );
     println!("fixed point:");
-    Ok(EvalReport {
+    let report = EvalReport {
         setup,
         table: spikingrtnh::eval::evaluate(&gt, &dt_fixed, cfg)?,
         energy: None,
-    })
+    };
+    Ok((report, lock))
 }

@@ -294,21 +294,20 @@ fn run_model(
     let decoder = plan.decoder()?;
     let frames = split_frames(args, cfg, layout, &roi)?;
     if let Some(hw) = &args.deploy {
-        let lock = spikingrtnh::io::OutputLock::dir(&out_dir)?;
         let mut setup = setup(args, cfg, &roi, "model");
         setup.deploy = Some(hw.display().to_string());
-        let report = super::deploy::eval_split(
+        return super::deploy::eval_split(
             &plan,
+            &digests,
+            (model, weights),
             &frames,
             hw,
             &args.deploy_opts,
-            steps,
-            ratio,
-            jobs,
+            (steps, ratio),
+            (jobs, &out_dir),
             cfg,
             setup,
-        )?;
-        return Ok((report, lock));
+        );
     }
     let runner = SplitRunner {
         plan: &plan,

@@ -2,6 +2,7 @@
 //! readers, the simulator run over a split, and reports.
 
 pub mod ap;
+pub mod deploy_runner;
 pub mod kitti_rows;
 pub mod report;
 pub mod runner;

@@ -926,11 +926,14 @@ mod round_trip {
         v["table"].clone()
     }
 
-    /// `eval --deploy` runs frames on several workers: its AP tables, its
-    /// deployment totals (summed in frame order) and its report are those
-    /// of one worker.
+    /// `eval --deploy` runs frames on several workers and stores each
+    /// frame's result: its AP tables, its deployment totals (summed in frame
+    /// order) and its report are those of one worker, a rerun resumes what
+    /// is stored (one frame deleted, the rest reused) with the same report,
+    /// and a rerun with another hardware file into the same directory is
+    /// refused, naming it.
     #[test]
-    fn deploy_eval_does_not_depend_on_jobs() {
+    fn deploy_eval_does_not_depend_on_jobs_and_resumes() {
         let root = Path::new(env!("CARGO_MANIFEST_DIR"));
         let dir = tempfile::tempdir().unwrap();
         let data = dir.path().join("data");
@@ -946,10 +949,9 @@ mod round_trip {
             ])
             .arg("--out")
             .arg(&data));
-        let run = |jobs: &str| {
-            let out = dir.path().join(format!("jobs{jobs}"));
-            let text = ok(bin()
-                .arg("eval")
+        let eval = |jobs: &str, out: &Path, hw: &str| {
+            let mut c = bin();
+            c.arg("eval")
                 .arg("--model")
                 .arg(root.join("models/spikingrtnh-tiny.toml"))
                 .arg("--weights")
@@ -957,9 +959,13 @@ mod round_trip {
                 .arg("--data")
                 .arg(&data)
                 .arg("--deploy")
-                .arg(root.join("models/hw/loihi1.toml"))
+                .arg(root.join("models/hw").join(hw))
                 .args(["--jobs", jobs, "--out"])
-                .arg(&out));
+                .arg(out);
+            c
+        };
+        let run = |jobs: &str, out: &Path| {
+            let text = ok(&mut eval(jobs, out, "loihi1.toml"));
             let kept: Vec<String> = text
                 .lines()
                 .filter(|l| !l.starts_with("wrote "))
@@ -967,13 +973,46 @@ mod round_trip {
                 .collect();
             (kept, table(&out.join("eval.json")))
         };
-        let (one, three) = (run("1"), run("3"));
+        let (a, b) = (dir.path().join("a"), dir.path().join("b"));
+        let (one, three) = (run("1", &a), run("3", &b));
         assert!(
             one.0.iter().any(|l| l.starts_with("deployment on loihi1")),
             "{:?}",
             one.0
         );
         assert_eq!(one, three);
+        let stored: Vec<_> = walk(&a.join("deploy"));
+        assert_eq!(stored.len(), 5, "{stored:?}");
+        let mtime = |p: &Path| std::fs::metadata(p).unwrap().modified().unwrap();
+        let before: Vec<_> = stored.iter().map(|p| mtime(p)).collect();
+        std::fs::remove_file(&stored[2]).unwrap();
+        assert_eq!(run("2", &a), one);
+        assert_eq!(walk(&a.join("deploy")), stored);
+        // The four kept frames were reused, not run again.
+        for (i, p) in stored.iter().enumerate() {
+            assert_eq!(mtime(p) == before[i], i != 2, "{}", p.display());
+        }
+        let o = eval("1", &a, "loihi2.toml").output().unwrap();
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(
+            !o.status.success() && err.contains("hardware_sha256"),
+            "{err}"
+        );
+    }
+
+    /// Every file below `d`, sorted.
+    fn walk(d: &Path) -> Vec<std::path::PathBuf> {
+        let mut out = Vec::new();
+        for e in std::fs::read_dir(d).unwrap() {
+            let p = e.unwrap().path();
+            if p.is_dir() {
+                out.extend(walk(&p));
+            } else {
+                out.push(p);
+            }
+        }
+        out.sort();
+        out
     }
 
     #[test]
