@@ -255,7 +255,6 @@ pub fn eval_split(
 )> {
     use spikingrtnh::eval::deploy_runner::{DeploySettings, DeploySplitRunner};
     use spikingrtnh::eval::report::{format_table, EvalReport};
-    use spikingrtnh::eval::runner::FrameSource;
     use spikingrtnh::eval::split::ground_truth;
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
     let dcfg = args.config(hw, TimingModel::Simple, cores)?;
@@ -298,16 +297,7 @@ pub fn eval_split(
     };
     // Held until the report is written: a second eval into `--out` refuses.
     let lock = runner.open()?;
-    let bar = indicatif::ProgressBar::new(frames.len() as u64);
-    let resumed = std::sync::atomic::AtomicUsize::new(0);
-    let per_frame = runner.run(frames, &|src| {
-        if src == FrameSource::Resumed {
-            let n = resumed.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
-            bar.set_message(format!("({n} resumed)"));
-        }
-        bar.inc(1);
-    })?;
-    bar.finish();
+    let per_frame = super::eval::with_frame_bar(frames.len(), |done| runner.run(frames, done))?;
     let (mut dt_float, mut dt_fixed) = (Vec::new(), Vec::new());
     let (mut chip_j, mut host_j, mut lat, mut same, mut n_same) = (0.0, 0.0, 0.0, 0.0, 0usize);
     for r in &per_frame {

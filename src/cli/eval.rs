@@ -342,21 +342,7 @@ fn run_model(
     };
     // Held until the report is written: a second eval into `--out` refuses.
     let lock = runner.open()?;
-    let bar = ProgressBar::new(frames.len() as u64);
-    if let Ok(style) = ProgressStyle::with_template(
-        "{bar:40} {pos}/{len} frames {elapsed_precise} eta {eta} {msg}",
-    ) {
-        bar.set_style(style);
-    }
-    let resumed = std::sync::atomic::AtomicUsize::new(0);
-    let results = runner.run(&frames, &|src| {
-        if src == FrameSource::Resumed {
-            let n = resumed.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
-            bar.set_message(format!("({n} resumed)"));
-        }
-        bar.inc(1);
-    })?;
-    bar.finish();
+    let results = with_frame_bar(frames.len(), |done| runner.run(&frames, done))?;
     let gt = ground_truth(&frames);
     let dt: Vec<_> = results.iter().map(|r| r.eval_detections()).collect();
     let mut setup = setup(args, cfg, &roi, "model");
@@ -369,4 +355,28 @@ fn run_model(
         },
         lock,
     ))
+}
+
+/// Runs `work` with a progress bar over `n` frames: `work` calls the given
+/// function once per finished frame, which counts the resumed ones.
+pub(super) fn with_frame_bar<T>(
+    n: usize,
+    work: impl FnOnce(&(dyn Fn(FrameSource) + Sync)) -> T,
+) -> T {
+    let bar = ProgressBar::new(n as u64);
+    if let Ok(style) = ProgressStyle::with_template(
+        "{bar:40} {pos}/{len} frames {elapsed_precise} eta {eta} {msg}",
+    ) {
+        bar.set_style(style);
+    }
+    let resumed = std::sync::atomic::AtomicUsize::new(0);
+    let out = work(&|src| {
+        if src == FrameSource::Resumed {
+            let n = resumed.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
+            bar.set_message(format!("({n} resumed)"));
+        }
+        bar.inc(1);
+    });
+    bar.finish();
+    out
 }

@@ -23,9 +23,9 @@ use serde::{Deserialize, Serialize};
 use crate::data::layout::FrameRef;
 use crate::deploy::frame::Deployment;
 use crate::detect::{above_score, Detection, HeadDecoder};
-use crate::error::{Error, Result};
+use crate::error::Result;
 use crate::eval::report::write_json;
-use crate::eval::runner::FrameSource;
+use crate::eval::runner::{open_keyed, run_frames, FrameSource};
 use crate::io::OutputLock;
 use crate::pipeline::{FrameOptions, Plan};
 
@@ -132,29 +132,13 @@ impl DeploySplitRunner<'_> {
     /// when the directory holds results of other settings. Keep the lock
     /// while the run lasts.
     pub fn open(&self) -> Result<OutputLock> {
-        let lock = OutputLock::dir(&self.out_dir)?;
-        // `deploy/{seq}/{file}`: two levels below `out`.
-        crate::io::remove_stale_temps(&self.out_dir, 2)?;
-        let mpath = Self::manifest_path(&self.out_dir);
-        match crate::io::read_manifest::<DeployManifest>(&mpath, "deployment")? {
-            Some(m) => {
-                let differs = self.settings.differences(&m.settings);
-                if !differs.is_empty() {
-                    return Err(Error::Mismatch {
-                        path: self.out_dir.clone(),
-                        differs,
-                        hint: "use another output directory or delete it".into(),
-                    });
-                }
-            }
-            None => write_json(
-                &mpath,
-                &DeployManifest {
-                    settings: self.settings.clone(),
-                },
-            )?,
-        }
-        Ok(lock)
+        let m = DeployManifest {
+            settings: self.settings.clone(),
+        };
+        let path = Self::manifest_path(&self.out_dir);
+        open_keyed(&self.out_dir, &path, "deployment", &m, |s| {
+            self.settings.differences(&s.settings)
+        })
     }
 
     fn load_done(&self, f: &FrameRef, points_sha256: &str) -> Option<DeployFrameResult> {
@@ -208,10 +192,6 @@ impl DeploySplitRunner<'_> {
         frames: &[FrameRef],
         on_done: &(dyn Fn(FrameSource) + Sync),
     ) -> Result<Vec<DeployFrameResult>> {
-        crate::par::try_par_map(self.jobs, frames.len(), |i| {
-            let (r, src) = self.frame(&frames[i])?;
-            on_done(src);
-            Ok(r)
-        })
+        run_frames(self.jobs, frames, |f| self.frame(f), on_done)
     }
 }

@@ -188,29 +188,16 @@ impl SplitRunner<'_> {
     /// the directory holds results of other settings. Keep the lock while
     /// the run lasts.
     pub fn open(&self) -> Result<OutputLock> {
-        let lock = OutputLock::dir(&self.out_dir)?;
-        // `pred/{seq}/{file}`: two levels below `out`.
-        crate::io::remove_stale_temps(&self.out_dir, 2)?;
-        let mpath = Self::manifest_path(&self.out_dir);
-        match crate::io::read_manifest::<RunManifest>(&mpath, "run")? {
-            Some(m) => {
-                let differs = self.settings.differences(&m.settings);
-                if !differs.is_empty() {
-                    return Err(Error::Mismatch {
-                        path: self.out_dir.clone(),
-                        differs,
-                        hint: "use another output directory or delete it".into(),
-                    });
-                }
-            }
-            None => {
-                let m = RunManifest {
-                    settings: self.settings.clone(),
-                };
-                write_json(&mpath, &m)?;
-            }
-        }
-        Ok(lock)
+        let m = RunManifest {
+            settings: self.settings.clone(),
+        };
+        open_keyed(
+            &self.out_dir,
+            &Self::manifest_path(&self.out_dir),
+            "run",
+            &m,
+            |s| self.settings.differences(&s.settings),
+        )
     }
 
     fn load_done(&self, f: &FrameRef, points_sha256: &str) -> Option<FrameResult> {
@@ -275,12 +262,52 @@ impl SplitRunner<'_> {
         frames: &[FrameRef],
         on_done: &(dyn Fn(FrameSource) + Sync),
     ) -> Result<Vec<FrameResult>> {
-        crate::par::try_par_map(self.jobs, frames.len(), |i| {
-            let (r, src) = self.frame(&frames[i])?;
-            on_done(src);
-            Ok(r)
-        })
+        run_frames(self.jobs, frames, |f| self.frame(f), on_done)
     }
+}
+
+/// Locks `out_dir`, deletes temp files a killed run left (up to two levels
+/// below it: `{kind}/{seq}/{file}`), and checks the manifest at `path`
+/// against `now` (`differences` of the stored one; refused with
+/// [`Error::Mismatch`] when any), or writes `now` there when there is none.
+pub(crate) fn open_keyed<M: Serialize + serde::de::DeserializeOwned>(
+    out_dir: &Path,
+    path: &Path,
+    what: &str,
+    now: &M,
+    differences: impl Fn(&M) -> Vec<String>,
+) -> Result<OutputLock> {
+    let lock = OutputLock::dir(out_dir)?;
+    crate::io::remove_stale_temps(out_dir, 2)?;
+    match crate::io::read_manifest::<M>(path, what)? {
+        Some(stored) => {
+            let differs = differences(&stored);
+            if !differs.is_empty() {
+                return Err(Error::Mismatch {
+                    path: out_dir.to_path_buf(),
+                    differs,
+                    hint: "use another output directory or delete it".into(),
+                });
+            }
+        }
+        None => write_json(path, now)?,
+    }
+    Ok(lock)
+}
+
+/// `frame` of every frame, `jobs` at a time, `on_done` once per finished
+/// frame; results in frame order, the earliest failed frame's error first.
+pub(crate) fn run_frames<R: Send>(
+    jobs: usize,
+    frames: &[FrameRef],
+    frame: impl Fn(&FrameRef) -> Result<(R, FrameSource)> + Sync,
+    on_done: &(dyn Fn(FrameSource) + Sync),
+) -> Result<Vec<R>> {
+    crate::par::try_par_map(jobs, frames.len(), |i| {
+        let (r, src) = frame(&frames[i])?;
+        on_done(src);
+        Ok(r)
+    })
 }
 
 /// Sums the op counts and joules of frame results.
