@@ -122,6 +122,9 @@ pub struct MemoryUse {
     pub points: usize,
     /// Frames run at once, each with its own engine state.
     pub workers: usize,
+    /// Each worker also runs the frame on a chip (`eval --deploy`) and
+    /// holds the chip run's state.
+    pub deploy: bool,
 }
 
 /// What the process needs before any model is loaded (binary, libraries,
@@ -133,9 +136,11 @@ pub const BASE_BYTES: u64 = 64 << 20;
 /// network, delivery layout) at 4 bytes a parameter; per worker the engine
 /// state of every layer (event: membrane, accumulator, stamp and tracking
 /// words, 8 bytes a neuron + 8 a site; dense: membrane, accumulator, output
-/// and the kept outputs of the step, 16 bytes a neuron + 2 a site); per step
-/// the ledger rows and the step's voxel input. Saturates instead of
-/// overflowing.
+/// and the kept outputs of the step, 16 bytes a neuron + 2 a site), and with
+/// `deploy` the chip run's state as well (u, v and the input current, 12
+/// bytes a neuron, and three flags a site, for every layer but the input);
+/// per step the ledger rows and the step's voxel input. Saturates instead
+/// of overflowing.
 pub fn memory_estimate(t: &Topology, u: &MemoryUse) -> u64 {
     let params = t.parameter_count() as u64;
     let weights = params.saturating_mul(16);
@@ -149,6 +154,10 @@ pub fn memory_estimate(t: &Topology, u: &MemoryUse) -> u64 {
             (EngineKind::Dense, 0) => (4, 1),
             (EngineKind::Event, _) => (8, 8),
             (EngineKind::Dense, _) => (16, 2),
+        };
+        let (per_neuron, per_site) = match (u.deploy, i) {
+            (true, 1..) => (per_neuron + 12, per_site + 3),
+            _ => (per_neuron, per_site),
         };
         state = state
             .saturating_add(neurons.saturating_mul(per_neuron))
@@ -170,12 +179,17 @@ pub fn check_memory(t: &Topology, u: &MemoryUse, limit: u64) -> Result<u64> {
     if need > limit {
         return Err(Error::TooLarge {
             what: format!(
-                "model {} ({}, grid {}, T = {}, {} worker(s))",
+                "model {} ({}, grid {}, T = {}, {} worker(s){})",
                 t.name,
                 t.source,
                 t.geometry.grid,
                 u.steps,
-                u.workers.max(1)
+                u.workers.max(1),
+                if u.deploy {
+                    ", each with a chip run"
+                } else {
+                    ""
+                }
             ),
             need,
             limit,

@@ -287,6 +287,7 @@ fn run_model(
             steps,
             points: 0,
             workers: jobs,
+            deploy: args.deploy.is_some(),
         },
         super::run::memory_limit(args.max_memory),
     )?;

@@ -38,6 +38,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             steps: 1,
             points: 0,
             workers: 1,
+            deploy: false,
         },
         spikingrtnh::pipeline::default_memory_limit(),
     )?;

@@ -126,6 +126,7 @@ impl FrameArgs {
             steps: opts.steps,
             points,
             workers: 1,
+            deploy: false,
         }
     }
 

@@ -778,6 +778,7 @@ mod issue13 {
             steps,
             points,
             workers,
+            deploy: false,
         };
         let err = check_memory(&t, &u(1, 0, 1), 1 << 30).unwrap_err();
         assert!(matches!(err, Error::TooLarge { .. }), "{err}");
@@ -803,6 +804,26 @@ mod issue13 {
             })
             .sum();
         assert_eq!(memory_estimate(&tiny, &u(1, 1000, 2)) - one, state);
+        // A worker of `eval --deploy` also holds a chip state: 12 bytes a
+        // neuron and 3 a site more for every layer.
+        let chip: u64 = tiny.nodes[1..]
+            .iter()
+            .map(|n| {
+                let s = n.out_grid.sites() as u64;
+                s * n.out_channels as u64 * 12 + s * 3
+            })
+            .sum();
+        let dep = |workers| MemoryUse {
+            deploy: true,
+            ..u(1, 1000, workers)
+        };
+        assert_eq!(memory_estimate(&tiny, &dep(1)) - one, chip);
+        assert_eq!(
+            memory_estimate(&tiny, &dep(2)) - memory_estimate(&tiny, &dep(1)),
+            state + chip
+        );
+        let err = check_memory(&t, &dep(2), 1 << 30).unwrap_err();
+        assert!(err.to_string().contains("each with a chip run"), "{err}");
         // Saturates instead of overflowing for absurd step counts.
         assert_eq!(memory_estimate(&tiny, &u(usize::MAX, 1 << 40, 1)), u64::MAX);
     }
