@@ -270,6 +270,9 @@ pub fn eval_split(
         steps,
         ratio,
     };
+    // Held until the report is written: a second eval into `--out` refuses,
+    // as does one with other settings (before the mapping).
+    let lock = DeploySplitRunner::open(out_dir, &settings)?;
     let mut dep = Deployment::new(&plan.graph, dcfg)
         .with_context(|| format!("deploying on {}", hw.display()))?;
     // The mapping above used every core; each frame then runs on its
@@ -295,8 +298,6 @@ pub fn eval_split(
         out_dir: out_dir.to_path_buf(),
         jobs,
     };
-    // Held until the report is written: a second eval into `--out` refuses.
-    let lock = runner.open()?;
     let per_frame = super::eval::with_frame_bar(frames.len(), |done| runner.run(frames, done))?;
     let (mut dt_float, mut dt_fixed) = (Vec::new(), Vec::new());
     let (mut chip_j, mut host_j, mut lat, mut same, mut n_same) = (0.0, 0.0, 0.0, 0.0, 0usize);

@@ -565,8 +565,9 @@ fn update_part(x: UpdatePart<'_, '_>) -> Update {
         let n = l * c..(l + 1) * c;
         let (u, v, a) = (&mut u[n.clone()], &mut v[n.clone()], &mut a[n]);
         // A quiet site without input keeps u (zero) and `a` (zero) unread.
-        let decays = qu[l] && !to[l] && x.decay_only.is_some();
-        match (x.decay_only.filter(|_| decays), x.lanes) {
+        let quiet_step = x.decay_only.filter(|_| qu[l] && !to[l]);
+        let decays = quiet_step.is_some();
+        match (quiet_step, x.lanes) {
             (Some(k), _) => k.decay_only(v, &mut flags),
             (None, Some(k)) => {
                 k.step(u, v, a, x.bias32, &mut flags);

@@ -829,25 +829,28 @@ fn host_readouts(
         .iter()
         .flat_map(|&r| (0..float_steps).map(move |t| (r, t)))
         .collect();
-    let cost = |&(r, t): &(usize, usize)| -> u64 {
-        let pop = &g.pops[r];
-        let read: usize = pop
-            .incoming
-            .iter()
-            .map(|&j| {
-                let src = g.projs[j].src.index();
-                spikes[src].get(t + depth[src]).map_or(0, Vec::len)
-            })
-            .sum();
-        (read as u64 + 1) * pop.channels as u64
-    };
+    let costs: Vec<u64> = items
+        .iter()
+        .map(|&(r, t)| {
+            let pop = &g.pops[r];
+            let read: usize = pop
+                .incoming
+                .iter()
+                .map(|&j| {
+                    let src = g.projs[j].src.index();
+                    spikes[src].get(t + depth[src]).map_or(0, Vec::len)
+                })
+                .sum();
+            (read as u64 + 1) * pop.channels as u64
+        })
+        .collect();
     let mut order: Vec<usize> = (0..items.len()).collect();
-    order.sort_by_key(|&i| (std::cmp::Reverse(cost(&items[i])), i));
+    order.sort_by_key(|&i| (std::cmp::Reverse(costs[i]), i));
     let nt = threads.clamp(1, items.len().max(1));
     let (mut load, mut groups) = (vec![0u64; nt], vec![Vec::new(); nt]);
     for i in order {
         let k = (0..nt).min_by_key(|&k| (load[k], k)).expect("a thread");
-        load[k] += cost(&items[i]);
+        load[k] += costs[i];
         groups[k].push(i);
     }
     // The sums of one float step of one readout, and their synaptic ACs.

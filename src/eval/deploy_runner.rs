@@ -25,7 +25,7 @@ use crate::deploy::frame::Deployment;
 use crate::detect::{above_score, Detection, HeadDecoder};
 use crate::error::Result;
 use crate::eval::report::write_json;
-use crate::eval::runner::{open_keyed, run_frames, FrameSource};
+use crate::eval::runner::{load_stored, open_keyed, run_frames, FrameSource};
 use crate::io::OutputLock;
 use crate::pipeline::{FrameOptions, Plan};
 
@@ -127,28 +127,26 @@ impl DeploySplitRunner<'_> {
         out_dir.join("deploy.json")
     }
 
-    /// Locks the output directory, removes temp files of killed runs and
-    /// checks (or writes) `deploy.json`; refuses with [`Error::Mismatch`]
-    /// when the directory holds results of other settings. Keep the lock
-    /// while the run lasts.
-    pub fn open(&self) -> Result<OutputLock> {
+    /// Locks `out_dir`, removes temp files of killed runs and checks (or
+    /// writes) `deploy.json`; refuses with [`crate::error::Error::Mismatch`] when the
+    /// directory holds results of other settings. It needs no deployment,
+    /// so a refusal comes before the mapping. Keep the lock while the run
+    /// lasts.
+    pub fn open(out_dir: &Path, settings: &DeploySettings) -> Result<OutputLock> {
         let m = DeployManifest {
-            settings: self.settings.clone(),
+            settings: settings.clone(),
         };
-        let path = Self::manifest_path(&self.out_dir);
-        open_keyed(&self.out_dir, &path, "deployment", &m, |s| {
-            self.settings.differences(&s.settings)
+        let path = Self::manifest_path(out_dir);
+        open_keyed(out_dir, &path, "deployment", &m, |s| {
+            settings.differences(&s.settings)
         })
     }
 
     fn load_done(&self, f: &FrameRef, points_sha256: &str) -> Option<DeployFrameResult> {
-        let text = std::fs::read_to_string(self.json_path(&f.seq, &f.name)).ok()?;
-        let r: DeployFrameResult = serde_json::from_str(&text).ok()?;
-        (r.seq == f.seq
-            && r.name == f.name
-            && r.settings == self.settings
-            && r.points_sha256 == points_sha256)
-            .then_some(r)
+        load_stored(&self.json_path(&f.seq, &f.name), |r: &DeployFrameResult| {
+            (&r.seq, &r.name, &r.settings, r.points_sha256.as_str())
+                == (&f.seq, &f.name, &self.settings, points_sha256)
+        })
     }
 
     /// Runs (or resumes) one frame and writes its result.

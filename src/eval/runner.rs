@@ -201,13 +201,10 @@ impl SplitRunner<'_> {
     }
 
     fn load_done(&self, f: &FrameRef, points_sha256: &str) -> Option<FrameResult> {
-        let text = std::fs::read_to_string(self.json_path(&f.seq, &f.name)).ok()?;
-        let r: FrameResult = serde_json::from_str(&text).ok()?;
-        (r.seq == f.seq
-            && r.name == f.name
-            && r.settings == self.settings
-            && r.points_sha256 == points_sha256)
-            .then_some(r)
+        load_stored(&self.json_path(&f.seq, &f.name), |r: &FrameResult| {
+            (&r.seq, &r.name, &r.settings, r.points_sha256.as_str())
+                == (&f.seq, &f.name, &self.settings, points_sha256)
+        })
     }
 
     /// Runs (or resumes) one frame and writes its files.
@@ -293,6 +290,17 @@ pub(crate) fn open_keyed<M: Serialize + serde::de::DeserializeOwned>(
         None => write_json(path, now)?,
     }
     Ok(lock)
+}
+
+/// The stored frame result at `path` when it reads back and `matches` (what
+/// it was made from equals the run's); else `None`, and the frame runs again.
+pub(crate) fn load_stored<T: serde::de::DeserializeOwned>(
+    path: &Path,
+    matches: impl Fn(&T) -> bool,
+) -> Option<T> {
+    let text = std::fs::read_to_string(path).ok()?;
+    let r: T = serde_json::from_str(&text).ok()?;
+    matches(&r).then_some(r)
 }
 
 /// `frame` of every frame, `jobs` at a time, `on_done` once per finished
