@@ -137,8 +137,9 @@ pub const BASE_BYTES: u64 = 64 << 20;
 /// state of every layer (event: membrane, accumulator, stamp and tracking
 /// words, 8 bytes a neuron + 8 a site; dense: membrane, accumulator, output
 /// and the kept outputs of the step, 16 bytes a neuron + 2 a site), and with
-/// `deploy` the chip run's state as well (u, v and the input current, 12
-/// bytes a neuron, and three flags a site, for every layer but the input);
+/// `deploy` the chip run's state as well (the pending current and the
+/// tagged voltage, 8 bytes a neuron, and three flags a site, for every
+/// layer but the input);
 /// per step the ledger rows and the step's voxel input. Saturates instead
 /// of overflowing.
 pub fn memory_estimate(t: &Topology, u: &MemoryUse) -> u64 {
@@ -156,7 +157,7 @@ pub fn memory_estimate(t: &Topology, u: &MemoryUse) -> u64 {
             (EngineKind::Dense, _) => (16, 2),
         };
         let (per_neuron, per_site) = match (u.deploy, i) {
-            (true, 1..) => (per_neuron + 12, per_site + 3),
+            (true, 1..) => (per_neuron + 8, per_site + 3),
             _ => (per_neuron, per_site),
         };
         state = state

@@ -27,7 +27,7 @@
 
 use super::dot4::{Groups, Quads, SiteQuads, Tally};
 use super::fixed_pop::{Part, PopState};
-use super::lif_fixed::State;
+use super::lif_fixed::{tag, State};
 use super::mapping::PopMap;
 use super::pairs::{Pairs, SitePairs};
 use super::sim::{aligned_bounds, merge_cores, par_map, Counts, Ctx, Message, SpikeList};
@@ -351,18 +351,19 @@ fn accumulate_part<A: Adder>(x: Accumulate<'_, '_, A>) -> Vec<u64> {
                             let o = row * nx + ox as usize;
                             let l = o - part.lo;
                             if !part.tracked[l] {
-                                // Until now it followed the shared trajectories.
+                                // Until now it followed the shared trajectories,
+                                // whose u is zero (so is its pending current).
                                 part.tracked[l] = true;
+                                part.x[l * c..(l + 1) * c].fill(0);
                                 for (ch, s) in x.shared.iter().enumerate() {
-                                    part.u[l * c + ch] = s.u;
-                                    part.v[l * c + ch] = s.v;
+                                    part.v[l * c + ch] = tag(s.v, false);
                                 }
                             }
                             part.touched[l] = true;
                             let chans = &sp.chans[sp.ptr[t] as usize..sp.ptr[t + 1] as usize];
                             let b = o / dm.sites_per_block;
                             let tb = &mut tally[b * lanes..(b + 1) * lanes];
-                            w.add(&mut part.a[l * c..(l + 1) * c], tb, k, t, chans);
+                            w.add(&mut part.x[l * c..(l + 1) * c], tb, k, t, chans);
                             if lanes > 0 {
                                 continue;
                             }

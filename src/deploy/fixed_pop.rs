@@ -26,6 +26,12 @@
 //!   neuron of that channel emits a real spike; when none fires, a run of
 //!   untracked sites adds its counts and soma time to its block at once.
 //!
+//! A tracked neuron's state is Lava's in the folded form of `lif_fixed`: its
+//! pending current `x` (`decay(u)`, to which delivery adds the input) and
+//! its tagged voltage (`2 v + [u != 0]`), 8 bytes a neuron. A shared
+//! trajectory has no input, so its u stays zero, and an untracked site's
+//! `x` is zero.
+//!
 //! A site that becomes tracked (for the first time or again) starts from the
 //! shared state of each of its channels, and a released site's neurons are
 //! exactly on the shared trajectory with no input, so neither tracking nor
@@ -35,7 +41,7 @@
 //! as in the reference.
 
 use super::fixed_delivery::{stored_per_group, Bytes, Form};
-use super::lif_fixed::{Lanes, State, NONZERO, SATURATED, SPIKED, WRAPPED};
+use super::lif_fixed::{tag, untag, Lanes, State, NONZERO, SATURATED, SPIKED, WRAPPED};
 use super::mapping::{Mapping, PopMap};
 use super::quant::Quantized;
 use super::sim::{
@@ -57,12 +63,13 @@ pub(super) struct PopState {
     /// tracked sites only). With no input and no bias its next step is a
     /// decay of v alone (`Lanes::decay_only`).
     pub quiet: Vec<bool>,
-    /// Per neuron (site-major); meaningful at tracked sites only. Allocated
-    /// zeroed, so pages of sites that are never tracked are never touched.
-    pub u: Vec<i32>,
+    /// Per neuron (site-major): the pending current (`decay(u)` plus the
+    /// input delivered in this step; zero at untracked sites) and the
+    /// tagged voltage (meaningful at tracked sites only). Allocated zeroed,
+    /// and first written where a site gets tracked, so pages of sites that
+    /// are never tracked are never touched.
+    pub x: Vec<i32>,
     pub v: Vec<i32>,
-    /// Per neuron: the current received in this step's delivery.
-    pub a_in: Vec<i32>,
     /// Per channel: the state of every untracked neuron.
     pub shared: Vec<State>,
 }
@@ -74,15 +81,14 @@ pub(super) struct Part<'a> {
     pub tracked: &'a mut [bool],
     pub touched: &'a mut [bool],
     pub quiet: &'a mut [bool],
-    pub u: &'a mut [i32],
+    pub x: &'a mut [i32],
     pub v: &'a mut [i32],
-    pub a: &'a mut [i32],
 }
 
 /// `n` zeros whose every page has been written once. A calloc'd page first
 /// *read* maps the shared zero page, and the first write after it takes a
 /// second, copy-on-write fault that also flushes the other CPUs' TLBs; the
-/// accumulation reads `a_in` (and `tracked`) before writing them.
+/// accumulation reads `tracked` before writing it.
 fn written_zeros<T: Copy + Default>(n: usize) -> Vec<T> {
     let mut v = vec![T::default(); n];
     populate(&mut v);
@@ -118,7 +124,7 @@ fn populate<T>(_: &mut [T]) {}
 
 impl PopState {
     /// The state of `pop` before its first step: every site untracked,
-    /// every current zero. `u` and `v` are written only where a site gets
+    /// every current zero. `x` and `v` are written only where a site gets
     /// tracked (its first touch is that write), unless `write_all`.
     fn new(pop: &crate::graph::Population, write_all: bool) -> PopState {
         let (s, n) = (pop.grid.sites(), pop.neurons());
@@ -134,21 +140,20 @@ impl PopState {
             tracked: written_zeros(s),
             touched: written_zeros(s),
             quiet: written_zeros(s),
-            u: lazy(n),
+            x: lazy(n),
             v: lazy(n),
-            a_in: written_zeros(n),
             shared: vec![State::default(); pop.channels],
         }
     }
 
     /// Back to the state of `new` after a run: only tracked sites can hold a
     /// current (delivery tracks every site it reaches, and a released site's
-    /// current is zero); `u` and `v` of untracked sites are never read.
+    /// current is zero); `v` of untracked sites is never read.
     fn reset(&mut self) {
         let c = self.c;
         for (l, t) in self.tracked.iter_mut().enumerate() {
             if std::mem::take(t) {
-                self.a_in[l * c..(l + 1) * c].fill(0);
+                self.x[l * c..(l + 1) * c].fill(0);
             }
         }
         self.touched.fill(false);
@@ -165,25 +170,23 @@ impl PopState {
             &mut self.touched[..],
             &mut self.quiet[..],
         );
-        let (mut u, mut v, mut a) = (&mut self.u[..], &mut self.v[..], &mut self.a_in[..]);
+        let (mut x, mut v) = (&mut self.x[..], &mut self.v[..]);
         for w in bounds.windows(2) {
             let (ns, nn) = (w[1] - w[0], (w[1] - w[0]) * c);
             let (x0, r0) = std::mem::take(&mut tr).split_at_mut(ns);
             let (x1, r1) = std::mem::take(&mut to).split_at_mut(ns);
             let (xq, rq) = std::mem::take(&mut qu).split_at_mut(ns);
-            let (x2, r2) = std::mem::take(&mut u).split_at_mut(nn);
+            let (x2, r2) = std::mem::take(&mut x).split_at_mut(nn);
             let (x3, r3) = std::mem::take(&mut v).split_at_mut(nn);
-            let (x4, r4) = std::mem::take(&mut a).split_at_mut(nn);
-            (tr, to, qu, u, v, a) = (r0, r1, rq, r2, r3, r4);
+            (tr, to, qu, x, v) = (r0, r1, rq, r2, r3);
             parts.push(Part {
                 lo: w[0],
                 hi: w[1],
                 tracked: x0,
                 touched: x1,
                 quiet: xq,
-                u: x2,
+                x: x2,
                 v: x3,
-                a: x4,
             });
         }
         (&self.shared, parts)
@@ -245,7 +248,7 @@ impl Prepared {
 
     /// Allocates the state of a run of `g` now, every page written, and
     /// adds it to the spare states, so that the next run neither allocates
-    /// nor faults it in (a caller can do this beside other work). About 12
+    /// nor faults it in (a caller can do this beside other work). About 8
     /// bytes per on-chip neuron stay allocated while `self` lives.
     pub fn warm(&self, g: &SynapticGraph, roles: &[Role]) {
         let pops = (0..g.pops.len())
@@ -327,7 +330,7 @@ impl ChipState for EventState {
         (0..ctx.g.pops[p].neurons())
             .map(|i| {
                 if ps.tracked[i / c] {
-                    ps.v[i]
+                    untag(ps.v[i])
                 } else {
                     ps.shared[i % c].v
                 }
@@ -425,16 +428,14 @@ fn update_pop(
     };
     let c = ps.c;
     let (shared, parts) = ps.parts(&bounds);
-    // The shared state after this step, channel-major as a site's lanes.
-    let su: Vec<i32> = shared.iter().map(|s| s.u).collect();
-    let sv: Vec<i32> = shared.iter().map(|s| s.v).collect();
+    // The shared state after this step as a site's tagged voltages: its u
+    // is zero (no input ever reaches it).
+    debug_assert!(shared.iter().all(|s| s.u == 0));
+    let sv: Vec<i32> = shared.iter().map(|s| tag(s.v, false)).collect();
     // Without bias in this step, a quiet site that received nothing only
-    // decays its v (`Lanes::decay_only`); its u then stays equal to a zero
-    // shared u without being read.
+    // decays its v (`Lanes::decay_only`); its pending current stays zero.
     let decay_only = lanes.filter(|k| k.decays_quietly() && bias.iter().all(|&b| b == 0));
-    let su_zero = su.iter().all(|&x| x == 0);
-    let (sh, bias, bias32) = (&sh, &bias[..], &bias32[..]);
-    let (su, sv) = (&su[..], &sv[..]);
+    let (sh, bias, bias32, sv) = (&sh, &bias[..], &bias32[..], &sv[..]);
     let work = |part: Part<'_>| {
         super::simd::dispatch(UpdatePart {
             ctx,
@@ -443,9 +444,7 @@ fn update_pop(
             prev,
             base_ps,
             sh,
-            su,
             sv,
-            su_zero,
             lanes,
             decay_only,
             bias,
@@ -464,10 +463,8 @@ struct UpdatePart<'a, 'b> {
     prev: &'a [Option<SpikeList>],
     base_ps: &'a [u64],
     sh: &'a SharedStep,
-    /// Per channel: the shared u and v after this step.
-    su: &'a [i32],
+    /// Per channel: the shared tagged voltage after this step.
     sv: &'a [i32],
-    su_zero: bool,
     /// The i32 step, when exact; else the scalar step on every lane.
     lanes: Option<Lanes>,
     /// The i32 step, when quiet sites may only decay in this step.
@@ -499,9 +496,8 @@ fn update_part(x: UpdatePart<'_, '_>) -> Update {
         tracked: tr,
         touched: to,
         quiet: qu,
-        u,
+        x: xs,
         v,
-        a,
         ..
     } = x.part;
     let first = m.first_block + (s0 / spb) * groups;
@@ -563,30 +559,21 @@ fn update_part(x: UpdatePart<'_, '_>) -> Update {
         }
         add_untracked(&mut blocks, std::mem::take(&mut pending));
         let n = l * c..(l + 1) * c;
-        let (u, v, a) = (&mut u[n.clone()], &mut v[n.clone()], &mut a[n]);
-        // A quiet site without input keeps u (zero) and `a` (zero) unread.
-        let quiet_step = x.decay_only.filter(|_| qu[l] && !to[l]);
-        let decays = quiet_step.is_some();
-        match (quiet_step, x.lanes) {
+        let (xl, v) = (&mut xs[n.clone()], &mut v[n]);
+        // A quiet site without input keeps its pending current (zero) unread.
+        match (x.decay_only.filter(|_| qu[l] && !to[l]), x.lanes) {
             (Some(k), _) => k.decay_only(v, &mut flags),
-            (None, Some(k)) => {
-                k.step(u, v, a, x.bias32, &mut flags);
-                qu[l] = u.iter().all(|&x| x == 0);
-            }
+            (None, Some(k)) => qu[l] = !k.step(xl, v, x.bias32, &mut flags),
             (None, None) => {
-                qp.lif.step_flags(u, v, a, x.bias, &mut flags);
+                qp.lif.step_folded(xl, v, x.bias, &mut flags);
                 qu[l] = false;
             }
         }
-        // Back on the shared trajectory (the step left `a` zero, and input
-        // delivered after this update re-tracks the site from the shared state):
-        // untracked from the next step on, counted by arithmetic.
-        let on_shared = if decays && x.su_zero {
-            v[..] == x.sv[..]
-        } else {
-            u[..] == x.su[..] && v[..] == x.sv[..]
-        };
-        if on_shared {
+        // Back on the shared trajectory (every u zero, so the pending
+        // current is zero too, and input delivered after this update
+        // re-tracks the site from the shared state): untracked from the
+        // next step on, counted by arithmetic.
+        if v[..] == x.sv[..] {
             tr[l] = false;
             soma.released += 1;
         }

@@ -16,11 +16,21 @@
 //! The current wraps in `current_bits` two's complement; the voltage
 //! saturates at `+-(2^(voltage_bits - 1) - 1)`.
 //!
-//! `Lanes` is the same step over a site's channels in i32 lanes (for SIMD),
-//! valid when every intermediate fits in 32 bits; `FixedLif::lanes` says
-//! when. It writes per-lane flags (`SPIKED`, `WRAPPED`, `SATURATED`,
-//! `NONZERO`) that `step_flags` also writes from the scalar step, which stays
-//! the reference.
+//! The event-driven state keeps two i32 per neuron in a *folded* form
+//! (`step_folded`): `x`, the pending current `decay(u, du + 1)` to which
+//! each delivery adds its weights (wrapping, as `a_in` wraps), and the
+//! *tagged* voltage `2 v + [u != 0]` (`tag`), whose low bit keeps what the
+//! update count needs of u. The folded step equals the step above bit for
+//! bit, flags included: `a_in` is only ever added to `decay(u)`, integer
+//! addition wraps and is associative, and the current's wrap flag loses
+//! nothing, since an i32 overflow of `decay(u) + a_in` leaves the sum
+//! outside every current of at most 31 bits (`lanes_equal_the_scalar_step`).
+//!
+//! `Lanes` is the folded step over a site's channels in i32 lanes (for
+//! SIMD), valid when every intermediate fits in 32 bits; `FixedLif::lanes`
+//! says when. It writes per-lane flags (`SPIKED`, `WRAPPED`, `SATURATED`,
+//! `NONZERO`) that `step_flags` also writes from the scalar step, which
+//! stays the reference.
 
 use super::hw::Formats;
 
@@ -41,6 +51,19 @@ pub struct FixedLif {
 pub struct State {
     pub u: i32,
     pub v: i32,
+}
+
+/// The tagged voltage `2 v + [u != 0]` of the folded state (exact for
+/// voltages of at most 31 bits).
+#[inline(always)]
+pub fn tag(v: i32, u_nonzero: bool) -> i32 {
+    (v << 1) | u_nonzero as i32
+}
+
+/// The voltage of a tagged voltage.
+#[inline(always)]
+pub fn untag(e: i32) -> i32 {
+    e >> 1
 }
 
 /// What one update saw (for the counters and overflow reports).
@@ -169,8 +192,36 @@ impl FixedLif {
         })
     }
 
-    /// `step` on every lane, writing the lane flags; the reference of
-    /// `Lanes::step`. `a` is taken (left zero).
+    /// The pending current `decay(u, du + 1)` that the next step's input
+    /// is added to (the folded state's `x` after a step that left `u`).
+    #[inline(always)]
+    pub fn carry(&self, u: i32) -> i32 {
+        self.decay(u as i64, self.du + 1) as i32
+    }
+
+    /// `step` on every lane of the folded state (`x` the pending current
+    /// with its input added, `e` the tagged voltage), writing the lane
+    /// flags: the scalar path for formats or biases that `lanes` refuses,
+    /// bit for bit `step_flags` (the module's contract).
+    pub fn step_folded(&self, x: &mut [i32], e: &mut [i32], bias: &[i64], flags: &mut [u8]) {
+        let lim = (1i64 << (self.voltage_bits - 1)) - 1;
+        for i in 0..x.len() {
+            let (x0, e0) = (x[i], e[i]);
+            let v0 = untag(e0);
+            let (w, wrapped) = self.wrap(x0 as i64);
+            let raw = self.decay(v0 as i64, self.dv) + w + bias[i];
+            let v = raw.clamp(-lim, lim);
+            let spiked = v > self.threshold();
+            e[i] = tag(if spiked { 0 } else { v as i32 }, w != 0);
+            x[i] = self.carry(w as i32);
+            let nz = (e0 & 1) != 0 || x0 != 0 || v0 != 0 || bias[i] != 0;
+            flags[i] = lane_flags(spiked, wrapped, v != raw, nz);
+        }
+    }
+
+    /// `step` on every lane, writing the lane flags: the reference of the
+    /// folded steps. `a` is taken (left zero).
+    #[cfg(test)]
     pub fn step_flags(
         &self,
         u: &mut [i32],
@@ -203,38 +254,30 @@ impl Lanes {
         (m ^ s) - s
     }
 
-    /// One step of every lane (as `FixedLif::step_flags`, bit for bit).
+    /// One step of every lane of the folded state (`x` the pending current
+    /// with its input added, `e` the tagged voltage), as
+    /// `FixedLif::step_folded`, bit for bit. Returns whether some lane's new
+    /// u is non-zero.
     #[inline(always)]
-    pub fn step(
-        &self,
-        u: &mut [i32],
-        v: &mut [i32],
-        a: &mut [i32],
-        bias: &[i32],
-        flags: &mut [u8],
-    ) {
-        let n = u.len();
-        let (v, a, bias, flags) = (&mut v[..n], &mut a[..n], &bias[..n], &mut flags[..n]);
+    pub fn step(&self, x: &mut [i32], e: &mut [i32], bias: &[i32], flags: &mut [u8]) -> bool {
+        let n = x.len();
+        let (e, bias, flags) = (&mut e[..n], &bias[..n], &mut flags[..n]);
+        let mut any_u = 0i32;
         for i in 0..n {
-            let (u0, v0, ai, b) = (u[i], v[i], a[i], bias[i]);
-            a[i] = 0;
-            let du = self.decay(u0, self.du_keep);
-            let x = du.wrapping_add(ai);
-            // An i32 overflow means the true sum is outside any current of at most 29 bits.
-            let overflow = ((du ^ x) & (ai ^ x)) < 0;
-            let w = (x << self.wrap_shift) >> self.wrap_shift;
+            let (x0, e0, b) = (x[i], e[i], bias[i]);
+            let v0 = e0 >> 1;
+            // This step's u: the pending current after the wrap.
+            let w = (x0 << self.wrap_shift) >> self.wrap_shift;
             let raw = self.decay(v0, self.dv_keep) + w + b;
             let vc = raw.clamp(-self.lim, self.lim);
             let spiked = vc > self.threshold;
-            u[i] = w;
-            v[i] = if spiked { 0 } else { vc };
-            flags[i] = lane_flags(
-                spiked,
-                overflow | (w != x),
-                vc != raw,
-                (u0 | v0 | ai | b) != 0,
-            );
+            let unz = (w != 0) as i32;
+            any_u |= unz;
+            e[i] = ((if spiked { 0 } else { vc }) << 1) | unz;
+            x[i] = self.decay(w, self.du_keep);
+            flags[i] = lane_flags(spiked, w != x0, vc != raw, ((e0 & 1) | x0 | v0 | b) != 0);
         }
+        any_u != 0
     }
 
     /// Whether `decay_only` is exact: with a negative threshold a decaying
@@ -243,20 +286,22 @@ impl Lanes {
         self.threshold >= 0
     }
 
-    /// `step` of lanes whose u, input current and bias are all zero, when
-    /// `decays_quietly` (bit for bit: v and flags equal, u and the input
-    /// stay zero). Every stored v is at most the threshold (a voltage above
-    /// it spiked and was reset), and a decay only moves v toward zero, so
-    /// no lane spikes, wraps or saturates: v decays, and a lane counts as
-    /// updated when its v was non-zero. Only v is read and written.
+    /// `step` of lanes whose u, pending current and bias are all zero,
+    /// when `decays_quietly` (bit for bit: voltage and flags equal, u and
+    /// the pending current stay zero). Every stored v is at most the
+    /// threshold (a voltage above it spiked and was reset), and a decay
+    /// only moves v toward zero, so no lane spikes, wraps or saturates: v
+    /// decays, and a lane counts as updated when its v was non-zero. Only
+    /// the tagged voltages `e` (every tag zero) are read and written.
     #[inline(always)]
-    pub fn decay_only(&self, v: &mut [i32], flags: &mut [u8]) {
-        let flags = &mut flags[..v.len()];
-        for i in 0..v.len() {
-            let v0 = v[i];
-            debug_assert!(v0 <= self.threshold && v0 >= -self.lim);
-            v[i] = self.decay(v0, self.dv_keep);
-            flags[i] = (v0 != 0) as u8 * NONZERO;
+    pub fn decay_only(&self, e: &mut [i32], flags: &mut [u8]) {
+        let flags = &mut flags[..e.len()];
+        for i in 0..e.len() {
+            let e0 = e[i];
+            let v0 = e0 >> 1;
+            debug_assert!(e0 & 1 == 0 && v0 <= self.threshold && v0 >= -self.lim);
+            e[i] = self.decay(v0, self.dv_keep) << 1;
+            flags[i] = (e0 != 0) as u8 * NONZERO;
         }
     }
 }
@@ -338,9 +383,23 @@ mod tests {
         assert_eq!(truncate_weight(-3, 8, false), 0);
     }
 
-    /// The i32 lanes equal the scalar step lane for lane (state, flags),
-    /// over random states at the edges of the formats, several decays and
-    /// thresholds (a negative one included), through the SIMD dispatch.
+    /// The folded state of (u, v) with input `a`: (x, e).
+    fn fold(l: &FixedLif, u: &[i32], v: &[i32], a: &[i32]) -> (Vec<i32>, Vec<i32>) {
+        let x = u
+            .iter()
+            .zip(a)
+            .map(|(&u, &a)| l.carry(u).wrapping_add(a))
+            .collect();
+        let e = u.iter().zip(v).map(|(&u, &v)| tag(v, u != 0)).collect();
+        (x, e)
+    }
+
+    /// The folded steps, the i32 lanes and the scalar `step_folded`, equal
+    /// the scalar step lane for lane (state, flags), over random states at
+    /// the edges of the formats (inputs over the whole i32 range, so the
+    /// current's sum overflows i32), several decays and thresholds (a
+    /// negative one included), the lanes through the SIMD dispatch; and
+    /// `step_folded` also at 31-bit formats with biases beyond the lanes.
     #[test]
     fn lanes_equal_the_scalar_step() {
         use rand::{Rng, SeedableRng};
@@ -348,59 +407,76 @@ mod tests {
             &'a Lanes,
             &'a mut [i32],
             &'a mut [i32],
-            &'a mut [i32],
             &'a [i32],
             &'a mut [u8],
         );
         impl crate::deploy::simd::Kernel for Both<'_> {
-            type Output = ();
+            type Output = bool;
             #[inline(always)]
-            fn run(self) {
-                self.0.step(self.1, self.2, self.3, self.4, self.5)
+            fn run(self) -> bool {
+                self.0.step(self.1, self.2, self.3, self.4)
             }
         }
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
-        for (du, dv, vth) in [
-            (4095, 3072, 128),
-            (1000, 0, 3),
-            (0, 4095, -2),
-            (4096, 17, 1 << 20),
+        let edge = |r: &mut rand_chacha::ChaCha8Rng, m: i64| match r.gen_range(0..4) {
+            0 => 0,
+            1 => m,
+            2 => -m,
+            _ => r.gen_range(-m..=m),
+        };
+        for (du, dv, vth, bits) in [
+            (4095, 3072, 128, 24),
+            (1000, 0, 3, 24),
+            (0, 4095, -2, 24),
+            (4096, 17, 1 << 20, 24),
+            (0, 100, 1 << 22, 31),
+            (2048, 3072, -5, 31),
         ] {
             let l = FixedLif {
                 du,
                 dv,
                 vth_mant: vth,
+                current_bits: bits,
+                voltage_bits: bits,
                 ..lif()
             };
-            let k = l.lanes(1 << 28).expect("24-bit formats fit i32 lanes");
+            let max_bias = if bits == 24 { 1i64 << 28 } else { 1 << 40 };
+            let lanes = l.lanes(max_bias);
+            assert_eq!(lanes.is_some(), bits == 24);
             for _ in 0..200 {
                 let n = rng.gen_range(1..80);
-                let lim = (1i32 << 23) - 1;
-                let edge = |r: &mut rand_chacha::ChaCha8Rng, m: i32| match r.gen_range(0..4) {
-                    0 => 0,
-                    1 => m,
-                    2 => -m,
-                    _ => r.gen_range(-m..=m),
-                };
-                let u: Vec<i32> = (0..n).map(|_| edge(&mut rng, 1 << 23)).collect();
-                let v: Vec<i32> = (0..n).map(|_| edge(&mut rng, lim)).collect();
-                let a: Vec<i32> = (0..n).map(|_| edge(&mut rng, i32::MAX)).collect();
-                let b: Vec<i64> = (0..n).map(|_| edge(&mut rng, 1 << 28) as i64).collect();
-                let b32: Vec<i32> = b.iter().map(|&x| x as i32).collect();
+                let lim = (1i64 << (bits - 1)) - 1;
+                let u: Vec<i32> = (0..n).map(|_| edge(&mut rng, lim + 1) as i32).collect();
+                let v: Vec<i32> = (0..n).map(|_| edge(&mut rng, lim) as i32).collect();
+                let a: Vec<i32> = (0..n)
+                    .map(|_| edge(&mut rng, i32::MAX as i64) as i32)
+                    .collect();
+                let b: Vec<i64> = (0..n).map(|_| edge(&mut rng, max_bias)).collect();
                 let (mut u1, mut v1, mut a1, mut f1) =
                     (u.clone(), v.clone(), a.clone(), vec![0u8; n]);
                 l.step_flags(&mut u1, &mut v1, &mut a1, &b, &mut f1);
-                let (mut u2, mut v2, mut a2, mut f2) =
-                    (u.clone(), v.clone(), a.clone(), vec![0u8; n]);
-                crate::deploy::simd::dispatch(Both(&k, &mut u2, &mut v2, &mut a2, &b32, &mut f2));
-                assert_eq!((u1, v1, f1), (u2, v2, f2), "du {du} dv {dv} vth {vth}");
-                assert!(a1.iter().chain(&a2).all(|&x| x == 0));
+                assert!(a1.iter().all(|&x| x == 0));
+                let want = fold(&l, &u1, &v1, &vec![0; n]);
+                let (mut x2, mut e2) = fold(&l, &u, &v, &a);
+                let mut f2 = vec![0u8; n];
+                l.step_folded(&mut x2, &mut e2, &b, &mut f2);
+                let at = format!("du {du} dv {dv} vth {vth} bits {bits}");
+                assert_eq!((&x2, &e2, &f2), (&want.0, &want.1, &f1), "scalar, {at}");
+                if let Some(k) = lanes {
+                    let b32: Vec<i32> = b.iter().map(|&x| x as i32).collect();
+                    let (mut x3, mut e3) = fold(&l, &u, &v, &a);
+                    let mut f3 = vec![0u8; n];
+                    let any_u =
+                        crate::deploy::simd::dispatch(Both(&k, &mut x3, &mut e3, &b32, &mut f3));
+                    assert_eq!((&x3, &e3, &f3), (&want.0, &want.1, &f1), "lanes, {at}");
+                    assert_eq!(any_u, u1.iter().any(|&x| x != 0), "{at}");
+                }
             }
         }
         assert!(lif().lanes(1 << 29).is_none());
     }
 
-    /// `decay_only` equals the full lane step with u, input and bias zero,
+    /// `decay_only` equals the full lane step with u, pending current and bias zero,
     /// on every stored voltage (from -lim up to the threshold, edges
     /// included), for several decays and non-negative thresholds; a
     /// negative threshold does not allow it.
@@ -429,13 +505,13 @@ mod tests {
                     })
                     .collect();
                 let zeros = vec![0i32; n];
-                let (mut u1, mut v1, mut a1, mut f1) =
-                    (zeros.clone(), v.clone(), zeros.clone(), vec![0u8; n]);
-                k.step(&mut u1, &mut v1, &mut a1, &zeros, &mut f1);
-                let (mut v2, mut f2) = (v.clone(), vec![0u8; n]);
-                k.decay_only(&mut v2, &mut f2);
-                assert_eq!((v1, f1), (v2, f2), "dv {dv} vth {vth}");
-                assert!(u1.iter().chain(&a1).all(|&x| x == 0));
+                let e: Vec<i32> = v.iter().map(|&v| tag(v, false)).collect();
+                let (mut x1, mut e1, mut f1) = (zeros.clone(), e.clone(), vec![0u8; n]);
+                assert!(!k.step(&mut x1, &mut e1, &zeros, &mut f1));
+                let (mut e2, mut f2) = (e.clone(), vec![0u8; n]);
+                k.decay_only(&mut e2, &mut f2);
+                assert_eq!((e1, f1), (e2, f2), "dv {dv} vth {vth}");
+                assert!(x1.iter().all(|&x| x == 0));
             }
         }
         let negative = FixedLif {
