@@ -41,11 +41,34 @@ enum Command {
 
 fn main() {
     restore_sigpipe();
+    tune_malloc();
     let cli = Cli::parse();
     // Errors are for users: the cause chain, no backtrace, exit code 1.
     if let Err(e) = dispatch(cli) {
         eprintln!("error: {}", cli::error_text(&e));
         std::process::exit(1);
+    }
+}
+
+/// glibc's malloc gives large freed blocks back to the kernel (munmap, or a
+/// trim of the heap top), and every page of the next block of that size is
+/// faulted in and zeroed again. The runs here allocate and free spike lists
+/// of megabytes every step, and on a virtual machine a fault costs several
+/// microseconds: on the wide frame's `deploy` the kernel's page work was a
+/// sixth of the CPU time. So blocks up to 32 MiB come from the heap, freed
+/// memory stays in the process for the next block, and one arena serves
+/// every thread (a block freed by one worker is reused by the others).
+/// Results do not depend on it. A user's own `GLIBC_TUNABLES` wins.
+fn tune_malloc() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    if std::env::var_os("GLIBC_TUNABLES").is_none() {
+        // SAFETY: called in main before any thread exists; mallopt only
+        // sets allocator parameters.
+        unsafe {
+            libc::mallopt(libc::M_MMAP_THRESHOLD, 32 << 20);
+            libc::mallopt(libc::M_TRIM_THRESHOLD, i32::MAX);
+            libc::mallopt(libc::M_ARENA_MAX, 1);
+        }
     }
 }
 

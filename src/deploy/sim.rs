@@ -393,15 +393,24 @@ impl Update {
     }
 
     pub fn merge(parts: Vec<Update>) -> Update {
-        let mut out = Update {
-            spikes: Vec::new(),
-            emit: Vec::new(),
-            cores: Vec::new(),
-            wraps: 0,
-            sats: 0,
-            released: 0,
+        let mut parts = parts.into_iter();
+        let Some(mut out) = parts.next() else {
+            return Update {
+                spikes: Vec::new(),
+                emit: Vec::new(),
+                cores: Vec::new(),
+                wraps: 0,
+                sats: 0,
+                released: 0,
+            };
         };
-        for r in parts {
+        // The first part's lists are extended in place: a fresh list would
+        // fault in and copy every spike of the step once more.
+        let rest: Vec<Update> = parts.collect();
+        let more: usize = rest.iter().map(|r| r.spikes.len()).sum();
+        out.spikes.reserve_exact(more);
+        out.emit.reserve_exact(more);
+        for r in rest {
             out.spikes.extend(r.spikes);
             out.emit.extend(r.emit);
             out.cores.extend(r.cores);
