@@ -313,14 +313,22 @@ fn local_search(mesh: &Mesh, adj: &[Vec<(u32, u64)>], mut addrs: Vec<CoreAddr>) 
             let t = (median(&mut xs), median(&mut ys));
             let mut best = (0i64, usize::MAX);
             for (dx, dy) in [(0, 0), (1, 0), (-1, 0), (0, 1), (0, -1)] {
-                let Some(cands) = at.get(&(t.0 + dx, t.1 + dy)) else {
+                let tile = (t.0 + dx, t.1 + dy);
+                let Some(cands) = at.get(&tile) else {
                     continue;
                 };
+                if tile == pos[a] {
+                    continue;
+                }
+                // a's move to this tile over all its links, once per tile:
+                // a candidate's own link to a then adds back what the move
+                // would have taken from it (the candidate stands on the tile).
+                let ga = gain(&pos, a, tile, usize::MAX);
                 for &b in cands {
-                    if b == a || pos[b] == pos[a] {
-                        continue;
-                    }
-                    let d = gain(&pos, a, pos[b], b) + gain(&pos, b, pos[a], a);
+                    let own = adj[a]
+                        .binary_search_by_key(&(b as u32), |e| e.0)
+                        .map_or(0, |i| adj[a][i].1 as i64 * dist(pos[a], tile) as i64);
+                    let d = ga + own + gain(&pos, b, pos[a], a);
                     if d < best.0 || (d == best.0 && d < 0 && b < best.1) {
                         best = (d, b);
                     }
