@@ -874,20 +874,31 @@ fn host_readouts(
             if tau >= chip_steps {
                 continue;
             }
+            // The spikes come site by site: a site's (target, kernel
+            // offset) list is worked out once for all its channels (the
+            // additions keep their order).
+            let (mut last, mut targets) = (usize::MAX, Vec::new());
             for &k in &spikes[pr.src.index()][tau] {
                 let (site, ci) = unpack(k);
-                let [z, y, x] = pr.src_grid.coords(site);
-                for &(oz, kz) in pr.fwd[0].of(z) {
-                    for &(oy, ky) in pr.fwd[1].of(y) {
-                        for &(ox, kx) in pr.fwd[2].of(x) {
-                            let o = pr.dst_grid.site(oz as usize, oy as usize, ox as usize);
-                            let row = pr.row(pr.k_index(kz, ky, kx), ci);
-                            for (a, w) in acc[o * c..(o + 1) * c].iter_mut().zip(row) {
-                                *a += w;
+                if site != last {
+                    last = site;
+                    targets.clear();
+                    let [z, y, x] = pr.src_grid.coords(site);
+                    for &(oz, kz) in pr.fwd[0].of(z) {
+                        for &(oy, ky) in pr.fwd[1].of(y) {
+                            for &(ox, kx) in pr.fwd[2].of(x) {
+                                let o = pr.dst_grid.site(oz as usize, oy as usize, ox as usize);
+                                targets.push((o, pr.k_index(kz, ky, kx)));
                             }
-                            acs += c as u64;
                         }
                     }
+                }
+                for &(o, kk) in &targets {
+                    let row = pr.row(kk, ci);
+                    for (a, w) in acc[o * c..(o + 1) * c].iter_mut().zip(row) {
+                        *a += w;
+                    }
+                    acs += c as u64;
                 }
             }
         }
