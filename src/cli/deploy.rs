@@ -16,7 +16,7 @@ use spikingrtnh::deploy::sanafe;
 use spikingrtnh::deploy::timing::TimingModel;
 use spikingrtnh::detect::above_score;
 use spikingrtnh::engine::{EngineKind, RunOptions};
-use spikingrtnh::pipeline::{FrameOptions, Plan};
+use spikingrtnh::pipeline::{FrameOptions, MemoryUse, Plan};
 
 /// The `--timing` choices (the library's `TimingModel` stays free of CLI words).
 #[derive(clap::ValueEnum, Debug, Clone, Copy, PartialEq, Eq)]
@@ -145,18 +145,38 @@ pub struct Args {
     /// Worker threads (results do not depend on it); default: all cores.
     #[arg(long)]
     pub threads: Option<usize>,
+    /// Refuse a deployment whose memory estimate (the float run's and the
+    /// chip run's state) is above this (e.g. 8G, 512M); default: the
+    /// machine's physical memory.
+    #[arg(long, value_parser = super::validate::parse_bytes)]
+    pub max_memory: Option<u64>,
     #[command(flatten)]
     pub deploy: DeployArgs,
 }
 
 pub fn run(a: Args) -> anyhow::Result<()> {
     let threads = super::validate::threads("--threads", a.threads)?;
-    let plan = Plan::load(&a.files.model, &a.files.weights, false)?;
+    let steps = super::validate::steps("--steps", a.steps)?;
+    let points = read_points(&a.files.points)?;
+    // The estimate is checked before the checkpoint is read or any state
+    // allocated: the float run's and the chip run's state, one frame.
+    let plan = Plan::load_within(
+        &a.files.model,
+        &a.files.weights,
+        false,
+        &MemoryUse {
+            engine: EngineKind::Event,
+            steps,
+            points: points.len(),
+            workers: 1,
+            deploy: true,
+        },
+        super::run::memory_limit(a.max_memory),
+    )?;
     let cfg = a.deploy.config(&a.hw, a.timing.into(), threads)?;
     let t0 = Instant::now();
-    let points = read_points(&a.files.points)?;
     let opts = FrameOptions {
-        steps: a.steps,
+        steps,
         ratio: a.ratio,
         engine: EngineKind::Event,
         run: RunOptions {

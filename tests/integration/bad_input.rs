@@ -638,6 +638,44 @@ fn zero_threads_is_refused_by_deploy_and_study() {
     }
 }
 
+/// `deploy` loaded the checkpoint and allocated the chip state without a
+/// memory estimate, where `run` and `eval` refuse a run above the limit
+/// first; and it took `--steps` unchecked.
+#[test]
+fn deploy_checks_the_memory_estimate_and_the_steps() {
+    let f = cli_files();
+    let args = |extra: &[&str]| -> Vec<OsString> {
+        let mut v: Vec<OsString> = vec![
+            "deploy".into(),
+            "--model".into(),
+            f.model.clone().into(),
+            "--weights".into(),
+            f.weights.clone().into(),
+            "--points".into(),
+            f.good_points.clone().into(),
+            "--hw".into(),
+            "no-such-hw.toml".into(),
+        ];
+        v.extend(extra.iter().map(OsString::from));
+        v
+    };
+    for (extra, needles) in [
+        (
+            &["--max-memory", "1K"][..],
+            &["--max-memory", "chip run"][..],
+        ),
+        (&["--steps", "0"][..], &["--steps"][..]),
+        (&["--steps", "1000000"][..], &["--steps"][..]),
+    ] {
+        let (ok, err) = cli(&args(extra));
+        assert!(!ok, "{extra:?} must fail");
+        assert_mentions(&err, needles);
+        // Refused before the hardware file is read.
+        assert!(!err.contains("no-such-hw.toml"), "{err}");
+        assert!(!err.contains("panicked"), "no panic: {err}");
+    }
+}
+
 // ---- issue 13: range checks, bounded reads, safe outputs, content-keyed reuse ----
 
 mod issue13 {
