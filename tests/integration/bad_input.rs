@@ -537,6 +537,23 @@ fn cli_files() -> CliFiles {
     }
 }
 
+impl CliFiles {
+    /// `cmd` on the model, checkpoint and good frame, then `extra`.
+    fn frame_args(&self, cmd: &str, extra: &[&str]) -> Vec<OsString> {
+        let mut v: Vec<OsString> = vec![
+            cmd.into(),
+            "--model".into(),
+            self.model.clone().into(),
+            "--weights".into(),
+            self.weights.clone().into(),
+            "--points".into(),
+            self.good_points.clone().into(),
+        ];
+        v.extend(extra.iter().map(OsString::from));
+        v
+    }
+}
+
 fn cli(args: &[OsString]) -> (bool, String) {
     let out = Command::new(env!("CARGO_BIN_EXE_spikingrtnh"))
         .args(args)
@@ -644,20 +661,11 @@ fn zero_threads_is_refused_by_deploy_and_study() {
 #[test]
 fn deploy_checks_the_memory_estimate_and_the_steps() {
     let f = cli_files();
-    let args = |extra: &[&str]| -> Vec<OsString> {
-        let mut v: Vec<OsString> = vec![
-            "deploy".into(),
-            "--model".into(),
-            f.model.clone().into(),
-            "--weights".into(),
-            f.weights.clone().into(),
-            "--points".into(),
-            f.good_points.clone().into(),
-            "--hw".into(),
-            "no-such-hw.toml".into(),
-        ];
-        v.extend(extra.iter().map(OsString::from));
-        v
+    let args = |extra: &[&str]| {
+        f.frame_args(
+            "deploy",
+            &[&["--hw", "no-such-hw.toml"][..], extra].concat(),
+        )
     };
     for (extra, needles) in [
         (
@@ -1222,19 +1230,7 @@ mod issue13 {
     #[test]
     fn cli_refuses_absurd_flags_and_survives_a_closed_pipe() {
         let f = cli_files();
-        let run = |extra: &[&str]| {
-            let mut v: Vec<OsString> = vec![
-                "run".into(),
-                "--model".into(),
-                f.model.clone().into(),
-                "--weights".into(),
-                f.weights.clone().into(),
-                "--points".into(),
-                f.good_points.clone().into(),
-            ];
-            v.extend(extra.iter().map(OsString::from));
-            cli(&v)
-        };
+        let run = |extra: &[&str]| cli(&f.frame_args("run", extra));
         for (extra, needle) in [
             (&["--threads", "100000"][..], "--threads"),
             (&["--threads", "1099511627776"][..], "--threads"),
