@@ -352,7 +352,9 @@ fn accumulate_part<A: Adder>(x: Accumulate<'_, '_, A>) -> Vec<u64> {
                             let l = o - part.lo;
                             if !part.tracked[l] {
                                 // Until now it followed the shared trajectories,
-                                // whose u is zero (so is its pending current).
+                                // whose u is zero. Its pending current is already
+                                // zero; writing it makes the first touch of a
+                                // fresh page a write (see `fixed_pop::written_zeros`).
                                 part.tracked[l] = true;
                                 part.x[l * c..(l + 1) * c].fill(0);
                                 for (ch, s) in x.shared.iter().enumerate() {

@@ -265,15 +265,14 @@ impl Lanes {
         let mut any_u = 0i32;
         for i in 0..n {
             let (x0, e0, b) = (x[i], e[i], bias[i]);
-            let v0 = e0 >> 1;
+            let v0 = untag(e0);
             // This step's u: the pending current after the wrap.
             let w = (x0 << self.wrap_shift) >> self.wrap_shift;
             let raw = self.decay(v0, self.dv_keep) + w + b;
             let vc = raw.clamp(-self.lim, self.lim);
             let spiked = vc > self.threshold;
-            let unz = (w != 0) as i32;
-            any_u |= unz;
-            e[i] = ((if spiked { 0 } else { vc }) << 1) | unz;
+            any_u |= (w != 0) as i32;
+            e[i] = tag(if spiked { 0 } else { vc }, w != 0);
             x[i] = self.decay(w, self.du_keep);
             flags[i] = lane_flags(spiked, w != x0, vc != raw, ((e0 & 1) | x0 | v0 | b) != 0);
         }
@@ -298,9 +297,9 @@ impl Lanes {
         let flags = &mut flags[..e.len()];
         for i in 0..e.len() {
             let e0 = e[i];
-            let v0 = e0 >> 1;
+            let v0 = untag(e0);
             debug_assert!(e0 & 1 == 0 && v0 <= self.threshold && v0 >= -self.lim);
-            e[i] = self.decay(v0, self.dv_keep) << 1;
+            e[i] = tag(self.decay(v0, self.dv_keep), false);
             flags[i] = (e0 != 0) as u8 * NONZERO;
         }
     }

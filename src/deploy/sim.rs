@@ -357,6 +357,7 @@ impl Soma {
 }
 
 /// What the update of one population produced.
+#[derive(Default)]
 pub(super) struct Update {
     pub spikes: Vec<u64>,
     /// Emission time (ps into the step) of each spike.
@@ -393,24 +394,14 @@ impl Update {
     }
 
     pub fn merge(parts: Vec<Update>) -> Update {
+        let more: usize = parts.iter().skip(1).map(|r| r.spikes.len()).sum();
         let mut parts = parts.into_iter();
-        let Some(mut out) = parts.next() else {
-            return Update {
-                spikes: Vec::new(),
-                emit: Vec::new(),
-                cores: Vec::new(),
-                wraps: 0,
-                sats: 0,
-                released: 0,
-            };
-        };
+        let mut out = parts.next().unwrap_or_default();
         // The first part's lists are extended in place: a fresh list would
-        // fault in and copy every spike of the step once more.
-        let rest: Vec<Update> = parts.collect();
-        let more: usize = rest.iter().map(|r| r.spikes.len()).sum();
+        // copy its spikes once more, into freshly faulted pages.
         out.spikes.reserve_exact(more);
         out.emit.reserve_exact(more);
-        for r in rest {
+        for r in parts {
             out.spikes.extend(r.spikes);
             out.emit.extend(r.emit);
             out.cores.extend(r.cores);
