@@ -38,7 +38,8 @@
 //! release changes any neuron's trajectory: spikes, potentials and counts
 //! equal the per-neuron reference exactly. Emission times (the soma's order:
 //! site by site, channel by channel within a core) are integer picoseconds,
-//! as in the reference.
+//! as in the reference; they are worked out only for the detailed timing,
+//! whose messages are their one reader.
 
 use super::fixed_delivery::{stored_per_group, Bytes, Form};
 use super::lif_fixed::{tag, untag, Lanes, State, NONZERO, SATURATED, SPIKED, WRAPPED};
@@ -522,6 +523,8 @@ fn update_part(x: UpdatePart<'_, '_>) -> Update {
         }
     };
     let mut pending = (0usize, 0u64);
+    // Emission times only feed the detailed timing's messages.
+    let timed = ctx.keep_messages;
     // `bb` is `(l / spb) * groups`, kept without a division per site.
     let (mut bb, mut block_end) = (0usize, spb);
     for l in 0..tr.len() {
@@ -549,7 +552,9 @@ fn update_part(x: UpdatePart<'_, '_>) -> Update {
                     for ch in gi * cpb..((gi + 1) * cpb).min(c) {
                         if sh.spiked[ch] {
                             soma.spikes.push(pack(site, ch));
-                            soma.emit.push(*bt + sh.prefix_ps[ch]);
+                            if timed {
+                                soma.emit.push(*bt + sh.prefix_ps[ch]);
+                            }
                         }
                     }
                 }
@@ -578,7 +583,9 @@ fn update_part(x: UpdatePart<'_, '_>) -> Update {
             soma.released += 1;
         }
         // A zero current with a zero state may still come from inputs that cancel.
-        if std::mem::take(&mut to[l]) {
+        // (Rare: most touched sites have every lane counted already, which
+        // one vectorised AND over the flags tells.)
+        if std::mem::take(&mut to[l]) && flags.iter().fold(NONZERO, |a, &f| a & f) == 0 {
             for (ch, f) in flags.iter_mut().enumerate() {
                 if *f & NONZERO == 0 && had_input(ctx, p, site, ch, x.prev) {
                     *f |= NONZERO;
@@ -593,8 +600,15 @@ fn update_part(x: UpdatePart<'_, '_>) -> Update {
             cc.neuron_updates_active += act;
             cc.neuron_updates_inactive += fl.len() as u64 - act;
             cc.spikes += spk;
-            if spk == 0 {
-                *t += act * lat.active + (fl.len() as u64 - act) * lat.inactive;
+            if spk == 0 || !timed {
+                *t += act * lat.active + (fl.len() as u64 - act) * lat.inactive + spk * lat.spike;
+                if spk > 0 {
+                    for (k, &f) in fl.iter().enumerate() {
+                        if f & (NONZERO | SPIKED) == NONZERO | SPIKED {
+                            soma.spikes.push(pack(site, c0 + k));
+                        }
+                    }
+                }
                 continue;
             }
             // The soma's order within the group gives each spike its emission

@@ -284,6 +284,7 @@ pub(super) struct Ctx<'a> {
     pub map: &'a Mapping,
     pub roles: &'a [Role],
     pub threads: usize,
+    /// Keep every message with its emission time (the detailed timing).
     pub keep_messages: bool,
     pub soma_ps: SomaPs,
     /// Per physical core: global tile x, y and chip x, y (`noc::tile_xy`).
@@ -360,7 +361,7 @@ impl Soma {
 #[derive(Default)]
 pub(super) struct Update {
     pub spikes: Vec<u64>,
-    /// Emission time (ps into the step) of each spike.
+    /// Emission time (ps into the step) of each spike, with `keep_messages`.
     pub emit: Vec<u64>,
     /// (core, counts, soma ps) per block, in block order.
     pub cores: Vec<(usize, Counts, u64)>,
@@ -413,7 +414,8 @@ impl Update {
     }
 }
 
-/// One population's spikes of a step with their emission times (ps).
+/// One population's spikes of a step with their emission times (ps; empty
+/// unless `Ctx::keep_messages`, the only reader).
 pub(super) type Emitted = (SpikeList, Vec<u64>);
 
 /// What a delivery counted per core, and its messages.
@@ -589,7 +591,8 @@ fn drive<S: ChipState>(inputs: &Inputs<'_>, opts: SimOptions) -> Result<SimResul
                         let (site, ch) = unpack(k);
                         per_core[map.core_of(p, site, ch)].source_spikes += 1;
                     }
-                    let n = sp.len();
+                    // Emission times (all 0) only where the detailed timing reads them.
+                    let n = if ctx.keep_messages { sp.len() } else { 0 };
                     emitted[p] = Some((SpikeList::new(sp), vec![0; n]));
                 }
                 Role::Chip => {
