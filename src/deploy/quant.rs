@@ -164,6 +164,83 @@ fn round_half_away(x: f64) -> i64 {
     }
 }
 
+/// The mantissa rule of one layer: `round(w * scale / step) * step` half
+/// away from zero, Lava's clip and drop (`truncate_weight`), and the
+/// current `m << shift` (`>>` when negative).
+#[derive(Debug, Clone, Copy)]
+struct Rounding {
+    scale: f64,
+    /// `1 / scale`.
+    unscale: f64,
+    /// The stored grid (a power of two; 1 with `lava_truncation`).
+    step: i32,
+    weight_bits: u32,
+    shift: i32,
+}
+
+/// What `Rounding::apply` saw.
+#[derive(Debug, Default, PartialEq)]
+struct RoundingStats {
+    n: u64,
+    clipped: u64,
+    zero: u64,
+    emax: f64,
+    /// The absolute errors summed in weight order (of every projection in
+    /// turn, as one pass would).
+    esum: f64,
+}
+
+/// Weights per pass of `Rounding::apply`: its error buffer stays in L1.
+const ROUNDING_CHUNK: usize = 1024;
+
+impl Rounding {
+    /// The mantissas and currents of `w` into `mants` and `ws` (as long as
+    /// `w`), its clip, zero and error figures added to `st`. Lane-wise work in a
+    /// loop the compiler vectorises; only the f64 error sum runs in weight
+    /// order after it, so the sum is the same to the bit as one pass. Every
+    /// value is clamped to 2^20 grid steps before the i32 conversion: a
+    /// larger one is clipped whatever its exact value (to the same
+    /// mantissa), and the clamp keeps `x * step` inside i32.
+    fn apply(&self, w: &[f32], mants: &mut [i16], ws: &mut [i32], st: &mut RoundingStats) {
+        let inv_step = 1.0 / self.step as f64; // exact: a power of two
+        let lim = (1 << 20) as f64;
+        let drop = (9i32 - self.weight_bits as i32).max(0) as u32;
+        let mut err = [0.0f64; ROUNDING_CHUNK];
+        for ((w, m), c) in w
+            .chunks(ROUNDING_CHUNK)
+            .zip(mants.chunks_mut(ROUNDING_CHUNK))
+            .zip(ws.chunks_mut(ROUNDING_CHUNK))
+        {
+            let (mut clipped, mut zero, mut emax) = (0u32, 0u32, st.emax);
+            for (((&w, m), c), e) in w.iter().zip(m.iter_mut()).zip(c.iter_mut()).zip(&mut err) {
+                let x = (w as f64 * self.scale * inv_step).clamp(-lim, lim);
+                let t = x as i32;
+                let f = x - t as f64;
+                let raw = (t + i32::from(f >= 0.5) - i32::from(f <= -0.5)) * self.step;
+                let mm = (raw.clamp(-256, 255) >> drop) << drop;
+                clipped += u32::from(!(-256..=255).contains(&raw));
+                zero += u32::from(w != 0.0 && mm == 0);
+                let ee = (w as f64 - mm as f64 * self.unscale).abs();
+                emax = emax.max(ee);
+                *e = ee;
+                *m = mm as i16;
+                *c = if self.shift >= 0 {
+                    mm << self.shift
+                } else {
+                    mm >> -self.shift
+                };
+            }
+            st.n += w.len() as u64;
+            st.clipped += clipped as u64;
+            st.zero += zero as u64;
+            st.emax = emax;
+            for &e in &err[..w.len()] {
+                st.esum += e;
+            }
+        }
+    }
+}
+
 /// Quantises the populations with `on_chip[p]`.
 pub fn quantize(
     g: &SynapticGraph,
@@ -250,7 +327,7 @@ pub fn quantize(
             if opts.lava_truncation {
                 round_half_away(x)
             } else {
-                round_half_away(x / step) * step as i64
+                round_half_away(x / step).saturating_mul(step as i64)
             }
         };
         let mant = |w: f32, p: i32| truncate_weight(raw_of(w, p), wb, true);
@@ -341,34 +418,20 @@ pub fn quantize(
             .collect();
         let shift = 6 + e;
         let (scale_p, unscale_p) = (pow2(p), pow2(-p));
-        let (mut n, mut clipped, mut zero, mut emax, mut esum) = (0u64, 0u64, 0u64, 0.0f64, 0.0f64);
+        let mut st = RoundingStats::default();
         let mut worst = 0i64;
+        let rounding = Rounding {
+            scale: scale_p,
+            unscale: unscale_p,
+            step: if opts.lava_truncation { 1 } else { step as i32 },
+            weight_bits: wb,
+            shift,
+        };
         for &j in &incoming {
             let pr = &g.projs[j];
-            let mut mants = Vec::with_capacity(pr.weight.len());
-            let mut ws = Vec::with_capacity(pr.weight.len());
-            for &w in &pr.weight {
-                // `raw_of(w, p)`, with its scale computed once.
-                let x = w as f64 * scale_p;
-                let raw = if opts.lava_truncation {
-                    round_half_away(x)
-                } else {
-                    round_half_away(x / step) * step as i64
-                };
-                let m = truncate_weight(raw, wb, true);
-                n += 1;
-                clipped += u64::from(!(-256..=255).contains(&raw));
-                zero += u64::from(w != 0.0 && m == 0);
-                let err = (w as f64 - m as f64 * unscale_p).abs();
-                emax = emax.max(err);
-                esum += err;
-                mants.push(m as i16);
-                ws.push(if shift >= 0 {
-                    (m << shift) as i32
-                } else {
-                    (m >> -shift) as i32
-                });
-            }
+            let mut mants = vec![0i16; pr.weight.len()];
+            let mut ws = vec![0i32; pr.weight.len()];
+            rounding.apply(&pr.weight, &mut mants, &mut ws, &mut st);
             // Worst case: every presynaptic input of one postsynaptic channel active.
             let mut per_co = vec![0i64; pr.c_out];
             for row in ws.chunks(pr.c_out.max(1)) {
@@ -391,11 +454,11 @@ pub fn quantize(
             vth_mant: vth,
             du,
             dv,
-            weights: n,
-            clipped,
-            became_zero: zero,
-            max_abs_error: emax,
-            mean_abs_error: if n > 0 { esum / n as f64 } else { 0.0 },
+            weights: st.n,
+            clipped: st.clipped,
+            became_zero: st.zero,
+            max_abs_error: st.emax,
+            mean_abs_error: if st.n > 0 { st.esum / st.n as f64 } else { 0.0 },
             bias_max_rel_error: bias_rel,
             worst_case_current: worst,
             current_may_wrap: worst > (1i64 << (f.current_bits - 1)) - 1,
@@ -457,6 +520,75 @@ mod tests {
         }
         for x in xs {
             assert_eq!(round_half_away(x), x.round() as i64, "{x:e}");
+        }
+    }
+
+    /// The lane-wise rounding equals the per-weight rule (`round_half_away`
+    /// on i64, `truncate_weight`) on weights at and beside the grid's
+    /// halves, huge and tiny ones, for every weight width and shift.
+    #[test]
+    fn rounding_equals_the_per_weight_rule() {
+        use super::{truncate_weight, Rounding, RoundingStats};
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+        for case in 0..400 {
+            let p = rng.gen_range(-4..16);
+            let wb = rng.gen_range(1..=9u32);
+            let lava = case % 2 == 0;
+            let shift = rng.gen_range(-10..=22);
+            let step = 1i64 << (8 - wb as i64 + 1).max(0);
+            let mut w: Vec<f32> = vec![0.0, -0.0, f32::MAX, f32::MIN, 1e-30, -1e-30];
+            for _ in 0..3000 {
+                let k = rng.gen_range(-600i64..600);
+                let half = ((k as f64 + 0.5) * step as f64 * pow2(-p)) as f32;
+                w.extend([half, half.next_up(), half.next_down()]);
+                w.push(rng.gen_range(-1.0f32..1.0) * pow2(rng.gen_range(-12..12)) as f32);
+            }
+            let r = Rounding {
+                scale: pow2(p),
+                unscale: pow2(-p),
+                step: if lava { 1 } else { step as i32 },
+                weight_bits: wb,
+                shift,
+            };
+            let (mut m, mut c) = (vec![0i16; w.len()], vec![0i32; w.len()]);
+            let mut st = RoundingStats {
+                esum: 0.25,
+                ..RoundingStats::default()
+            };
+            r.apply(&w, &mut m, &mut c, &mut st);
+            let mut want = RoundingStats {
+                esum: 0.25,
+                ..RoundingStats::default()
+            };
+            for (i, &x) in w.iter().enumerate() {
+                let y = x as f64 * pow2(p);
+                let raw = if lava {
+                    round_half_away(y)
+                } else {
+                    // Saturating: a huge weight is clipped (the i64
+                    // product of the loop before wrapped).
+                    round_half_away(y / step as f64).saturating_mul(step)
+                };
+                let mm = truncate_weight(raw, wb, true);
+                let cur = if shift >= 0 {
+                    mm << shift
+                } else {
+                    mm >> -shift
+                } as i32;
+                assert_eq!(
+                    (m[i] as i64, c[i]),
+                    (mm, cur),
+                    "{x:e} p {p} wb {wb} lava {lava}"
+                );
+                let e = (x as f64 - mm as f64 * pow2(-p)).abs();
+                want.n += 1;
+                want.clipped += u64::from(!(-256..=255).contains(&raw));
+                want.zero += u64::from(x != 0.0 && mm == 0);
+                want.emax = want.emax.max(e);
+                want.esum += e;
+            }
+            assert_eq!(st, want, "p {p} wb {wb} lava {lava}");
         }
     }
 
