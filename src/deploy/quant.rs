@@ -202,39 +202,65 @@ impl Rounding {
     /// larger one is clipped whatever its exact value (to the same
     /// mantissa), and the clamp keeps `x * step` inside i32.
     fn apply(&self, w: &[f32], mants: &mut [i16], ws: &mut [i32], st: &mut RoundingStats) {
-        let inv_step = 1.0 / self.step as f64; // exact: a power of two
+        super::simd::dispatch(Apply {
+            r: *self,
+            w,
+            mants,
+            ws,
+            st,
+        })
+    }
+}
+
+/// `Rounding::apply` compiled once per vector extension.
+struct Apply<'a> {
+    r: Rounding,
+    w: &'a [f32],
+    mants: &'a mut [i16],
+    ws: &'a mut [i32],
+    st: &'a mut RoundingStats,
+}
+
+impl super::simd::Kernel for Apply<'_> {
+    type Output = ();
+
+    #[inline(always)]
+    fn run(self) {
+        let Apply {
+            r,
+            w,
+            mants,
+            ws,
+            st,
+        } = self;
+        let inv_step = 1.0 / r.step as f64; // exact: a power of two
         let lim = (1 << 20) as f64;
-        let drop = (9i32 - self.weight_bits as i32).max(0) as u32;
+        let drop = (9i32 - r.weight_bits as i32).max(0) as u32;
+        let (left, right) = (r.shift.max(0) as u32, (-r.shift).max(0) as u32);
         let mut err = [0.0f64; ROUNDING_CHUNK];
         for ((w, m), c) in w
             .chunks(ROUNDING_CHUNK)
             .zip(mants.chunks_mut(ROUNDING_CHUNK))
             .zip(ws.chunks_mut(ROUNDING_CHUNK))
         {
-            let (mut clipped, mut zero, mut emax) = (0u32, 0u32, st.emax);
+            let (mut clipped, mut zero) = (0u32, 0u32);
             for (((&w, m), c), e) in w.iter().zip(m.iter_mut()).zip(c.iter_mut()).zip(&mut err) {
-                let x = (w as f64 * self.scale * inv_step).clamp(-lim, lim);
+                let x = (w as f64 * r.scale * inv_step).clamp(-lim, lim);
                 let t = x as i32;
                 let f = x - t as f64;
-                let raw = (t + i32::from(f >= 0.5) - i32::from(f <= -0.5)) * self.step;
+                let raw = (t + i32::from(f >= 0.5) - i32::from(f <= -0.5)) * r.step;
                 let mm = (raw.clamp(-256, 255) >> drop) << drop;
                 clipped += u32::from(!(-256..=255).contains(&raw));
                 zero += u32::from(w != 0.0 && mm == 0);
-                let ee = (w as f64 - mm as f64 * self.unscale).abs();
-                emax = emax.max(ee);
-                *e = ee;
+                *e = (w as f64 - mm as f64 * r.unscale).abs();
                 *m = mm as i16;
-                *c = if self.shift >= 0 {
-                    mm << self.shift
-                } else {
-                    mm >> -self.shift
-                };
+                *c = (mm << left) >> right;
             }
             st.n += w.len() as u64;
             st.clipped += clipped as u64;
             st.zero += zero as u64;
-            st.emax = emax;
             for &e in &err[..w.len()] {
+                st.emax = st.emax.max(e);
                 st.esum += e;
             }
         }
