@@ -514,19 +514,16 @@ impl Deployment {
     }
 }
 
-/// Elements common to two ascending lists.
+/// Elements common to two ascending lists (of distinct elements). The
+/// merge steps without branches: which list moves depends on the data, and
+/// mispredicted branches cost more than the compares.
 fn sorted_common(a: &[u64], b: &[u64]) -> u64 {
     let (mut i, mut j, mut n) = (0, 0, 0u64);
     while i < a.len() && j < b.len() {
-        match a[i].cmp(&b[j]) {
-            std::cmp::Ordering::Less => i += 1,
-            std::cmp::Ordering::Greater => j += 1,
-            std::cmp::Ordering::Equal => {
-                n += 1;
-                i += 1;
-                j += 1;
-            }
-        }
+        let (x, y) = (a[i], b[j]);
+        n += u64::from(x == y);
+        i += usize::from(x <= y);
+        j += usize::from(y <= x);
     }
     n
 }
@@ -534,6 +531,39 @@ fn sorted_common(a: &[u64], b: &[u64]) -> u64 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The branch-free merge counts what a set intersection counts, on
+    /// empty, disjoint, equal and random ascending lists.
+    #[test]
+    fn sorted_common_counts_the_intersection() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        let mut cases: Vec<(Vec<u64>, Vec<u64>)> = vec![
+            (vec![], vec![]),
+            (vec![1, 2], vec![]),
+            (vec![1, 3, 5], vec![2, 4, 6]),
+            (vec![1, 2, 3], vec![1, 2, 3]),
+            (vec![u64::MAX], vec![0, u64::MAX]),
+        ];
+        for _ in 0..200 {
+            let (na, nb) = (rng.gen_range(0..300), rng.gen_range(0..300));
+            let hi = 1 + rng.gen_range(0..600u64);
+            let mut list = |n: usize| {
+                let mut v: Vec<u64> = (0..n).map(|_| rng.gen_range(0..hi)).collect();
+                v.sort_unstable();
+                v.dedup();
+                v
+            };
+            let (a, b) = (list(na), list(nb));
+            cases.push((a, b));
+        }
+        for (a, b) in cases {
+            let sa: std::collections::BTreeSet<u64> = a.iter().copied().collect();
+            let want = b.iter().filter(|x| sa.contains(x)).count() as u64;
+            assert_eq!(sorted_common(&a, &b), want, "{a:?} {b:?}");
+            assert_eq!(sorted_common(&b, &a), want);
+        }
+    }
 
     /// A study reuses stored deployment records only under an equal key, so
     /// every setting that changes a result must change the key, and the
