@@ -603,9 +603,17 @@ fn update_part(x: UpdatePart<'_, '_>) -> Update {
             if spk == 0 || !timed {
                 *t += act * lat.active + (fl.len() as u64 - act) * lat.inactive + spk * lat.spike;
                 if spk > 0 {
-                    for (k, &f) in fl.iter().enumerate() {
-                        if f & (NONZERO | SPIKED) == NONZERO | SPIKED {
-                            soma.spikes.push(pack(site, c0 + k));
+                    // Masks of 64 lanes (a loop that vectorises), then one
+                    // push per spike.
+                    for (w, fw) in fl.chunks(64).enumerate() {
+                        let mut m = 0u64;
+                        for (k, &f) in fw.iter().enumerate() {
+                            m |= u64::from(f & (NONZERO | SPIKED) == NONZERO | SPIKED) << k;
+                        }
+                        while m != 0 {
+                            soma.spikes
+                                .push(pack(site, c0 + w * 64 + m.trailing_zeros() as usize));
+                            m &= m - 1;
                         }
                     }
                 }
