@@ -311,7 +311,7 @@ impl Deployment {
                 threads: self.cfg.threads,
                 chip_steps: None,
                 record_spikes: true,
-                record_messages: detailed,
+                detailed_latency: detailed,
                 ..SimOptions::default()
             },
             &self.prepared,
@@ -353,7 +353,7 @@ impl Deployment {
             }
             let (simple, sc) = timing::simple(hw, &self.mapping, s);
             let (lat, core) = if detailed {
-                timing::detailed(hw, &self.mapping, s)
+                s.detailed.expect("worked out in the run")
             } else {
                 (simple, sc)
             };

@@ -44,6 +44,52 @@ pub fn route(m: &Mesh, a: CoreAddr, b: CoreAddr) -> Hops {
     }
 }
 
+/// The links of the X-then-Y path between two global tile positions,
+/// one at a time without storing them: `hop(h)` is `path`'s link `h`.
+#[derive(Debug, Clone, Copy)]
+pub struct Route {
+    from: [i64; 2],
+    to: [i64; 2],
+    tiles: [i64; 2],
+}
+
+impl Route {
+    pub fn new(m: &Mesh, a: CoreAddr, b: CoreAddr) -> Route {
+        Route {
+            from: tile_xy(m, a).into(),
+            to: tile_xy(m, b).into(),
+            tiles: [m.tiles_x as i64, m.tiles_y as i64],
+        }
+    }
+
+    /// Links on the path.
+    pub fn len(&self) -> usize {
+        (self.from[0].abs_diff(self.to[0]) + self.from[1].abs_diff(self.to[1])) as usize
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.from == self.to
+    }
+
+    /// Link `h` (< `len`) and whether it crosses a chip boundary.
+    pub fn hop(&self, h: usize) -> (Link, bool) {
+        let dx = self.from[0].abs_diff(self.to[0]) as usize;
+        let (axis, k) = if h < dx { (0, h) } else { (1, h - dx) };
+        let mut at = self.from;
+        if axis == 1 {
+            // The x leg is done.
+            at[0] = self.to[0];
+        }
+        let back = self.to[axis] < at[axis];
+        let sign = if back { -1 } else { 1 };
+        at[axis] += sign * k as i64;
+        let next = at[axis] + sign;
+        let dir = 2 * axis as u8 + back as u8;
+        let crosses = at[axis] / self.tiles[axis] != next / self.tiles[axis];
+        ((at[0] as u32, at[1] as u32, dir), crosses)
+    }
+}
+
 /// The links of the X-then-Y path from `a` to `b`, in order, each with
 /// whether it crosses a chip boundary.
 pub fn path(m: &Mesh, a: CoreAddr, b: CoreAddr, out: &mut Vec<(Link, bool)>) {
@@ -83,6 +129,26 @@ mod tests {
             chip,
             tile,
             core: 0,
+        }
+    }
+
+    /// `Route::hop` is `path`'s link by link, and `len` its length, for
+    /// every pair of tiles of a board of 2 x 2 chips.
+    #[test]
+    fn route_hops_equal_the_stored_path() {
+        let m = mesh();
+        let mut p = Vec::new();
+        for a in 0..4 * 32 {
+            for b in 0..4 * 32 {
+                let (a, b) = (at(a / 32, a % 32), at(b / 32, b % 32));
+                path(&m, a, b, &mut p);
+                let r = Route::new(&m, a, b);
+                assert_eq!(r.len(), p.len());
+                assert_eq!(r.is_empty(), p.is_empty());
+                for (h, &x) in p.iter().enumerate() {
+                    assert_eq!(r.hop(h), x, "{a:?} -> {b:?}, hop {h}");
+                }
+            }
         }
     }
 

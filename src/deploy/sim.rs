@@ -81,8 +81,12 @@ pub struct SimOptions {
     pub chip_steps: Option<usize>,
     pub record_spikes: bool,
     pub record_potentials: bool,
-    /// Keep every message for the detailed timing model.
+    /// Keep every message in `StepCounts::messages`.
     pub record_messages: bool,
+    /// Work out each step's detailed latency (`timing::detailed`) as the
+    /// step ends, into `StepCounts::detailed`. Its messages are then
+    /// dropped unless `record_messages`, so that only one step's are held.
+    pub detailed_latency: bool,
     /// Run the per-neuron reference (`sim_reference`) instead of the
     /// event-driven state (the same results, far slower; for tests).
     pub per_neuron: bool,
@@ -96,6 +100,7 @@ impl Default for SimOptions {
             record_spikes: false,
             record_potentials: false,
             record_messages: false,
+            detailed_latency: false,
             per_neuron: false,
         }
     }
@@ -183,7 +188,11 @@ impl Message {
 pub struct StepCounts {
     pub total: Counts,
     pub per_core: Vec<Counts>,
+    /// With `SimOptions::record_messages`.
     pub messages: Vec<Message>,
+    /// With `SimOptions::detailed_latency`: `timing::detailed` of the step
+    /// (seconds, the core that finished last).
+    pub detailed: Option<(f64, usize)>,
 }
 
 /// What a deployment run produces.
@@ -530,7 +539,7 @@ fn drive<S: ChipState>(inputs: &Inputs<'_>, opts: SimOptions) -> Result<SimResul
         map,
         roles,
         threads: opts.threads.max(1),
-        keep_messages: opts.record_messages,
+        keep_messages: opts.record_messages || opts.detailed_latency,
         soma_ps: SomaPs {
             active: ps(lat.neuron_access + lat.neuron_update_active),
             inactive: ps(lat.neuron_access + lat.neuron_update_inactive),
@@ -656,11 +665,19 @@ fn drive<S: ChipState>(inputs: &Inputs<'_>, opts: SimOptions) -> Result<SimResul
                 }
             }
         }
-        steps.push(StepCounts {
+        let mut step = StepCounts {
             total,
             per_core,
             messages,
-        });
+            detailed: None,
+        };
+        if opts.detailed_latency {
+            step.detailed = Some(super::timing::detailed(hw, map, &step));
+            if !opts.record_messages {
+                step.messages = Vec::new();
+            }
+        }
+        steps.push(step);
     }
     state.finish(&ctx);
     for (p, last) in prev.into_iter().enumerate() {

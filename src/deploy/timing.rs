@@ -23,8 +23,6 @@
 use std::cmp::Reverse;
 use std::collections::BinaryHeap;
 
-use hashbrown::HashMap;
-
 use super::hw::Hardware;
 use super::mapping::Mapping;
 use super::noc;
@@ -80,36 +78,44 @@ pub fn detailed(hw: &Hardware, map: &Mapping, step: &StepCounts) -> (f64, usize)
         (m[a].src_core, m[a].emit_ps, m[a].order).cmp(&(m[b].src_core, m[b].emit_ps, m[b].order))
     });
     let mut port = vec![0u64; n];
-    // (time, seq) -> (message, hop index)
+    // (time, seq) -> (message, hop index). A message's route is worked out
+    // again at each of its hops (X-then-Y is a formula), not stored.
     let mut heap: BinaryHeap<Reverse<(u64, u64, usize, usize)>> = BinaryHeap::new();
-    let mut paths: Vec<Vec<(noc::Link, bool)>> = vec![Vec::new(); m.len()];
+    let route = |i: usize| {
+        noc::Route::new(
+            &hw.mesh,
+            map.cores[m[i].src_core as usize],
+            map.cores[m[i].dst_core as usize],
+        )
+    };
     let mut seq = 0u64;
     for &i in &msgs {
         let s = m[i].src_core as usize;
         let t = port[s].max(m[i].emit_ps) + ps(l.message_out);
         port[s] = t;
         done[s] = done[s].max(t);
-        noc::path(
-            &hw.mesh,
-            map.cores[s],
-            map.cores[m[i].dst_core as usize],
-            &mut paths[i],
-        );
         heap.push(Reverse((t, seq, i, 0)));
         seq += 1;
     }
-    let mut link_free: HashMap<noc::Link, u64> = HashMap::new();
+    // When each directed link is free, indexed by (global tile x, y, direction).
+    let (w, h) = (
+        hw.mesh.chips_x * hw.mesh.tiles_x,
+        hw.mesh.chips_y * hw.mesh.tiles_y,
+    );
+    let mut link_free = vec![0u64; w * h * 4];
     let mut syn_free = vec![0u64; n];
-    while let Some(Reverse((t, _, i, h))) = heap.pop() {
-        if h < paths[i].len() {
-            let (link, cross) = paths[i][h];
+    while let Some(Reverse((t, _, i, hop))) = heap.pop() {
+        let r = route(i);
+        if hop < r.len() {
+            let (link, cross) = r.hop(hop);
             let cost =
                 if link.2 < 2 { l.hop_ew } else { l.hop_ns } + if cross { l.chip_hop } else { 0.0 };
-            let free = link_free.entry(link).or_insert(0);
+            let free =
+                &mut link_free[(link.0 as usize * h + link.1 as usize) * 4 + link.2 as usize];
             let start = t.max(*free);
             let end = start + ps(cost);
             *free = end;
-            heap.push(Reverse((end, seq, i, h + 1)));
+            heap.push(Reverse((end, seq, i, hop + 1)));
             seq += 1;
         } else {
             let d = m[i].dst_core as usize;
@@ -128,4 +134,85 @@ pub fn detailed(hw: &Hardware, map: &Mapping, step: &StepCounts) -> (f64, usize)
         (worst as f64 * 1e-3 + hw.barrier.ns(map.tiles, map.chips)) * 1e-9,
         core,
     )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::deploy::hw::EventCosts;
+    use crate::deploy::mapping::CoreAddr;
+    use crate::deploy::sim::Message;
+
+    /// Latencies of whole nanoseconds: 1 per message out, 10 per hop, and
+    /// nothing else, on a board of one chip.
+    fn hw() -> Hardware {
+        let path = std::path::Path::new(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/models/hw/loihi1.toml"
+        ));
+        let mut hw = Hardware::from_file(path).expect("shipped hardware file");
+        hw.latency = EventCosts {
+            neuron_access: 0.0,
+            neuron_update_active: 0.0,
+            neuron_update_inactive: 0.0,
+            spike: 0.0,
+            synaptic_op: 0.0,
+            message_out: 1.0,
+            message_in: 0.0,
+            hop_ew: 10.0,
+            hop_ns: 10.0,
+            chip_hop: 0.0,
+        };
+        hw
+    }
+
+    /// One core on each of the tiles `x = 0, 1, 2` of row 0.
+    fn row(hw: &Hardware) -> Mapping {
+        let cores = (0..3)
+            .map(|x| CoreAddr {
+                chip: 0,
+                tile: (x * hw.mesh.tiles_y) as u32,
+                core: 0,
+            })
+            .collect();
+        Mapping {
+            pops: Vec::new(),
+            block_core: Vec::new(),
+            cores,
+            chips: 1,
+            tiles: 3,
+            layers: Vec::new(),
+            sharing: false,
+        }
+    }
+
+    /// The detailed latency without the barrier, in ns.
+    fn ns(hw: &Hardware, map: &Mapping, messages: Vec<Message>) -> f64 {
+        let step = StepCounts {
+            total: Counts::default(),
+            per_core: vec![Counts::default(); 3],
+            messages,
+            detailed: None,
+        };
+        let (s, _) = detailed(hw, map, &step);
+        (s * 1e9 - hw.barrier.ns(map.tiles, map.chips)).round()
+    }
+
+    /// By hand: a message that reaches a link another one holds waits for
+    /// it; links of one tile in opposite directions do not wait for each
+    /// other.
+    #[test]
+    fn links_serve_one_message_at_a_time_per_direction() {
+        let hw = hw();
+        let map = row(&hw);
+        // Tile 0 -> 2 leaves at 1 and holds (0, E) until 11; tile 1 -> 2
+        // leaves at 5 and holds (1, E) until 15, so the first waits for it
+        // and arrives at 25 (21 without the wait).
+        let wait = vec![Message::new(0, 2, 1, 0, 0), Message::new(1, 2, 1, 4000, 0)];
+        assert_eq!(ns(&hw, &map, wait), 25.0);
+        // From tile 1 west (leaves at 1, arrives at 11) and east (leaves at
+        // 2 through the same port, arrives at 12): no wait between them.
+        let opposite = vec![Message::new(1, 0, 1, 0, 0), Message::new(1, 2, 1, 0, 1)];
+        assert_eq!(ns(&hw, &map, opposite), 12.0);
+    }
 }

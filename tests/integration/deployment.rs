@@ -384,6 +384,7 @@ fn sanafe_energy_latency_messages_and_hops() {
             threads: 2,
             chip_steps: Some(x.steps),
             record_messages: true,
+            detailed_latency: true,
             ..SimOptions::default()
         };
         let r = sim::run(&x.graph, &hw, &q, &map, &ROLES, &x.sources, x.steps, opts).expect("run");
@@ -437,7 +438,9 @@ fn sanafe_energy_latency_messages_and_hops() {
                     lat[t]
                 );
             } else {
-                let (l, _) = timing::detailed(&hw, &map, s);
+                let (l, core) = timing::detailed(&hw, &map, s);
+                // The run's own, worked out as the step ended, is the same.
+                assert_eq!(s.detailed, Some((l, core)), "{at}: detailed in the run");
                 detailed_worst = detailed_worst.max(rel(l, lat[t]));
             }
         }
@@ -654,6 +657,14 @@ mod exact {
             ma.sort();
             mb.sort();
             assert_eq!(ma, mb, "{label}, step {t}: messages");
+            assert_eq!(
+                a.detailed, b.detailed,
+                "{label}, step {t}: detailed latency"
+            );
+            assert!(
+                a.detailed.is_some(),
+                "{label}, step {t}: worked out in the run"
+            );
         }
         assert_eq!(
             (got.current_wraps, got.voltage_saturations, got.host_acs),
@@ -671,6 +682,7 @@ mod exact {
             record_spikes: true,
             record_potentials: true,
             record_messages: true,
+            detailed_latency: true,
             per_neuron,
         }
     }
