@@ -21,7 +21,8 @@
 //! plus the barrier.
 
 use std::cmp::Reverse;
-use std::collections::BinaryHeap;
+
+use radix_heap::RadixHeapMap;
 
 use super::hw::Hardware;
 use super::mapping::Mapping;
@@ -78,9 +79,13 @@ pub fn detailed(hw: &Hardware, map: &Mapping, step: &StepCounts) -> (f64, usize)
         (m[a].src_core, m[a].emit_ps, m[a].order).cmp(&(m[b].src_core, m[b].emit_ps, m[b].order))
     });
     let mut port = vec![0u64; n];
-    // (time, seq) -> (message, hop index). A message's route is worked out
-    // again at each of its hops (X-then-Y is a formula), not stored.
-    let mut heap: BinaryHeap<Reverse<(u64, u64, usize, usize)>> = BinaryHeap::new();
+    // (time, seq) -> (message, hop index). Every event a pop makes is no
+    // earlier than the popped one and has a larger seq, so the keys only
+    // grow and a radix heap (a monotone priority queue) pops them in the
+    // same order as a binary heap, with fewer cache misses. A message's
+    // route is worked out again at each of its hops (X-then-Y is a
+    // formula), not stored.
+    let mut heap: RadixHeapMap<Reverse<(u64, u64)>, (usize, usize)> = RadixHeapMap::new();
     let route = |i: usize| {
         noc::Route::new(
             &hw.mesh,
@@ -94,7 +99,7 @@ pub fn detailed(hw: &Hardware, map: &Mapping, step: &StepCounts) -> (f64, usize)
         let t = port[s].max(m[i].emit_ps) + ps(l.message_out);
         port[s] = t;
         done[s] = done[s].max(t);
-        heap.push(Reverse((t, seq, i, 0)));
+        heap.push(Reverse((t, seq)), (i, 0));
         seq += 1;
     }
     // When each directed link is free, indexed by (global tile x, y, direction).
@@ -104,7 +109,7 @@ pub fn detailed(hw: &Hardware, map: &Mapping, step: &StepCounts) -> (f64, usize)
     );
     let mut link_free = vec![0u64; w * h * 4];
     let mut syn_free = vec![0u64; n];
-    while let Some(Reverse((t, _, i, hop))) = heap.pop() {
+    while let Some((Reverse((t, _)), (i, hop))) = heap.pop() {
         let r = route(i);
         if hop < r.len() {
             let (link, cross) = r.hop(hop);
@@ -115,7 +120,7 @@ pub fn detailed(hw: &Hardware, map: &Mapping, step: &StepCounts) -> (f64, usize)
             let start = t.max(*free);
             let end = start + ps(cost);
             *free = end;
-            heap.push(Reverse((end, seq, i, hop + 1)));
+            heap.push(Reverse((end, seq)), (i, hop + 1));
             seq += 1;
         } else {
             let d = m[i].dst_core as usize;
