@@ -600,29 +600,16 @@ fn update_part(x: UpdatePart<'_, '_>) -> Update {
             cc.neuron_updates_active += act;
             cc.neuron_updates_inactive += fl.len() as u64 - act;
             cc.spikes += spk;
-            if spk == 0 || !timed {
-                *t += act * lat.active + (fl.len() as u64 - act) * lat.inactive + spk * lat.spike;
-                if spk > 0 {
-                    // Masks of 64 lanes (a loop that vectorises), then one
-                    // push per spike.
-                    for (w, fw) in fl.chunks(64).enumerate() {
-                        let mut m = 0u64;
-                        for (k, &f) in fw.iter().enumerate() {
-                            m |= u64::from(f & (NONZERO | SPIKED) == NONZERO | SPIKED) << k;
-                        }
-                        while m != 0 {
-                            soma.spikes
-                                .push(pack(site, c0 + w * 64 + m.trailing_zeros() as usize));
-                            m &= m - 1;
-                        }
-                    }
-                }
+            if spk == 0 {
+                *t += act * lat.active + (fl.len() as u64 - act) * lat.inactive;
                 continue;
             }
-            // The soma's order within the group gives each spike its emission
-            // time: the group's time so far plus the costs of the lanes up to
-            // and including it, from prefix counts of 64-lane masks of the
-            // active and spiking lanes (work per spike, not per lane).
+            // Per 64 lanes: masks of the active and spiking lanes (a loop
+            // that vectorises), then one push per spike. With the detailed
+            // timing each spike also gets its emission time, the soma's
+            // order within the group: the group's time so far plus the
+            // costs of the lanes up to and including it, from prefix counts
+            // of the masks (work per spike, not per lane).
             for (w, fw) in fl.chunks(64).enumerate() {
                 let (mut am, mut sm) = (0u64, 0u64);
                 for (k, &f) in fw.iter().enumerate() {
@@ -633,14 +620,17 @@ fn update_part(x: UpdatePart<'_, '_>) -> Update {
                 let mut m = sm;
                 while m != 0 {
                     let k = m.trailing_zeros() as u64;
-                    let upto = u64::MAX >> (63 - k);
-                    let (na, ns) = (
-                        (am & upto).count_ones() as u64,
-                        (sm & upto).count_ones() as u64,
-                    );
                     soma.spikes.push(pack(site, c0 + w * 64 + k as usize));
-                    soma.emit
-                        .push(*t + na * lat.active + (k + 1 - na) * lat.inactive + ns * lat.spike);
+                    if timed {
+                        let upto = u64::MAX >> (63 - k);
+                        let (na, ns) = (
+                            (am & upto).count_ones() as u64,
+                            (sm & upto).count_ones() as u64,
+                        );
+                        soma.emit.push(
+                            *t + na * lat.active + (k + 1 - na) * lat.inactive + ns * lat.spike,
+                        );
+                    }
                     m &= m - 1;
                 }
                 let (n, na, ns) = (

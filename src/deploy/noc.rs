@@ -91,7 +91,9 @@ impl Route {
 }
 
 /// The links of the X-then-Y path from `a` to `b`, in order, each with
-/// whether it crosses a chip boundary.
+/// whether it crosses a chip boundary: the stored form that `Route` is
+/// tested against.
+#[cfg(test)]
 pub fn path(m: &Mesh, a: CoreAddr, b: CoreAddr, out: &mut Vec<(Link, bool)>) {
     out.clear();
     let mut at = <[i64; 2]>::from(tile_xy(m, a));

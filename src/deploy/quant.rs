@@ -164,7 +164,21 @@ fn round_half_away(x: f64) -> i64 {
     }
 }
 
-/// The mantissa rule of one layer: `round(w * scale / step) * step` half
+/// The per-weight rule: `w * scale` rounded half away from zero to the
+/// stored grid (multiples of `step`, or integers with `lava_truncation`),
+/// as the raw value before the clip and the mantissa after Lava's clip and
+/// drop. The product saturates, so a huge weight is clipped.
+fn mantissa(w: f32, scale: f64, step: i64, lava_truncation: bool, weight_bits: u32) -> (i64, i64) {
+    let x = w as f64 * scale;
+    let raw = if lava_truncation {
+        round_half_away(x)
+    } else {
+        round_half_away(x / step as f64).saturating_mul(step)
+    };
+    (raw, truncate_weight(raw, weight_bits, true))
+}
+
+/// `mantissa` for a whole layer: `round(w * scale / step) * step` half
 /// away from zero, Lava's clip and drop (`truncate_weight`), and the
 /// current `m << shift` (`>>` when negative).
 #[derive(Debug, Clone, Copy)]
@@ -347,16 +361,8 @@ pub fn quantize(
         };
         let wb = hw.core.weight_bits;
         // The stored grid: Lava keeps multiples of 2^drop.
-        let step = (1i64 << (8i64 - wb as i64 + 1).max(0)) as f64;
-        let raw_of = |w: f32, p: i32| -> i64 {
-            let x = w as f64 * pow2(p);
-            if opts.lava_truncation {
-                round_half_away(x)
-            } else {
-                round_half_away(x / step).saturating_mul(step as i64)
-            }
-        };
-        let mant = |w: f32, p: i32| truncate_weight(raw_of(w, p), wb, true);
+        let step = 1i64 << (8i64 - wb as i64 + 1).max(0);
+        let mant = |w: f32, p: i32| mantissa(w, pow2(p), step, opts.lava_truncation, wb).1;
         // Sum over the layer's weights of |error|^power at mantissa scale 2^p.
         let error_sum = |p: i32, power: i32| -> f64 {
             incoming
@@ -554,7 +560,7 @@ mod tests {
     /// halves, huge and tiny ones, for every weight width and shift.
     #[test]
     fn rounding_equals_the_per_weight_rule() {
-        use super::{truncate_weight, Rounding, RoundingStats};
+        use super::{mantissa, Rounding, RoundingStats};
         use rand::{Rng, SeedableRng};
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
         for case in 0..400 {
@@ -588,15 +594,7 @@ mod tests {
                 ..RoundingStats::default()
             };
             for (i, &x) in w.iter().enumerate() {
-                let y = x as f64 * pow2(p);
-                let raw = if lava {
-                    round_half_away(y)
-                } else {
-                    // Saturating: a huge weight is clipped (the i64
-                    // product of the loop before wrapped).
-                    round_half_away(y / step as f64).saturating_mul(step)
-                };
-                let mm = truncate_weight(raw, wb, true);
+                let (raw, mm) = mantissa(x, pow2(p), step, lava, wb);
                 let cur = if shift >= 0 {
                     mm << shift
                 } else {
