@@ -140,12 +140,14 @@ pub const BASE_BYTES: u64 = 64 << 20;
 /// `deploy` the chip run's state as well (the pending current and the
 /// tagged voltage, 8 bytes a neuron, and three flags a site, for every
 /// layer but the input);
-/// per step the ledger rows and the step's voxel input. Saturates instead
-/// of overflowing.
+/// per step the ledger rows and the step's voxel input, and with `deploy`,
+/// per worker, the spike sets of both runs (a bit a neuron each, for every
+/// layer but the input). Saturates instead of overflowing.
 pub fn memory_estimate(t: &Topology, u: &MemoryUse) -> u64 {
     let params = t.parameter_count() as u64;
     let weights = params.saturating_mul(16);
     let mut state = 0u64;
+    let mut sets = 0u64;
     let input_sites = t.geometry.grid.sites() as u64;
     for (i, n) in t.nodes.iter().enumerate() {
         let sites = n.out_grid.sites() as u64;
@@ -157,7 +159,10 @@ pub fn memory_estimate(t: &Topology, u: &MemoryUse) -> u64 {
             (EngineKind::Dense, _) => (16, 2),
         };
         let (per_neuron, per_site) = match (u.deploy, i) {
-            (true, 1..) => (per_neuron + 8, per_site + 3),
+            (true, 1..) => {
+                sets = sets.saturating_add(neurons.div_ceil(4));
+                (per_neuron + 8, per_site + 3)
+            }
             _ => (per_neuron, per_site),
         };
         state = state
@@ -166,7 +171,8 @@ pub fn memory_estimate(t: &Topology, u: &MemoryUse) -> u64 {
     }
     let voxels = (u.points as u64).min(input_sites);
     let per_step = (t.nodes.len() as u64 * std::mem::size_of::<OpCounts>() as u64)
-        .saturating_add(voxels.saturating_mul(4 + 4 * t.geometry.input_dim as u64));
+        .saturating_add(voxels.saturating_mul(4 + 4 * t.geometry.input_dim as u64))
+        .saturating_add(sets.saturating_mul(u.workers.max(1) as u64));
     BASE_BYTES
         .saturating_add(weights)
         .saturating_add(state.saturating_mul(u.workers.max(1) as u64))

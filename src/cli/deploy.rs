@@ -181,7 +181,6 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         engine: EngineKind::Event,
         run: RunOptions {
             threads,
-            record_spikes: true,
             ..RunOptions::default()
         },
     };
@@ -310,7 +309,6 @@ pub fn eval_split(
             engine: EngineKind::Event,
             run: RunOptions {
                 threads,
-                record_spikes: true,
                 ..RunOptions::default()
             },
         },

@@ -115,6 +115,7 @@ impl FrameArgs {
                 threads: self.threads()?,
                 record_spikes,
                 readout: self.readout.into(),
+                ..RunOptions::default()
             },
         })
     }

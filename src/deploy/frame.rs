@@ -18,7 +18,8 @@
 //! steps' latencies (the host is assumed to overlap with the chip). Fidelity
 //! compares, per on-chip layer, the fixed-point spikes of float step `t`
 //! (chip step `t + depth`) with the float engine's: identical spikes over
-//! the union of both.
+//! the union of both. Both runs keep their spikes for it as `SpikeSet`s, a
+//! bit a neuron.
 
 use std::collections::BTreeMap;
 use std::sync::Arc;
@@ -31,7 +32,7 @@ use super::placement::Placement;
 use super::quant::{self, QuantOptions, Quantized};
 use super::sim::{self, Role, SimOptions, SimResult, Source};
 use super::timing::{self, TimingModel};
-use crate::engine::{self, EngineKind, RunOptions, RunResult};
+use crate::engine::{self, EngineKind, RunOptions, RunResult, SpikeSet};
 use crate::error::Result;
 use crate::graph::SynapticGraph;
 use crate::input::VoxelFrame;
@@ -186,7 +187,8 @@ pub struct FrameRun {
 }
 
 /// The float event engine's run of `inputs` that a deployment compares
-/// against (spikes recorded: they also drive the host sources).
+/// against, its spikes recorded as sets (`SpikeSet`: the fidelity compares
+/// them, and the host sources' spikes are read back from them).
 pub fn float_run(g: &SynapticGraph, inputs: &[VoxelFrame], threads: usize) -> Result<RunResult> {
     engine::run(
         g,
@@ -194,7 +196,7 @@ pub fn float_run(g: &SynapticGraph, inputs: &[VoxelFrame], threads: usize) -> Re
         EngineKind::Event,
         RunOptions {
             threads,
-            record_spikes: true,
+            record_spike_sets: true,
             ..RunOptions::default()
         },
     )
@@ -252,16 +254,22 @@ impl Deployment {
         inputs: &[VoxelFrame],
         float: RunResult,
     ) -> Result<FrameRun> {
-        let rec = float.spikes.as_ref().expect("recorded");
-        let sources: Vec<Source> = (0..g.pops.len())
+        let sources = self.sources_of(&float);
+        let r = self.chip_run(g, inputs.len(), &sources)?;
+        self.finish(g, inputs, float, r)
+    }
+
+    /// The host sources' spikes of `float` (a `float_run`), as the chip run
+    /// takes them.
+    pub fn sources_of(&self, float: &RunResult) -> Vec<Source> {
+        let sets = float.spike_sets.as_ref().expect("recorded");
+        (0..self.roles.len())
             .filter(|&p| self.roles[p] == Role::Source)
             .map(|p| Source {
                 pop: p,
-                spikes: rec.per_pop[p].clone(),
+                spikes: sets[p].iter().map(SpikeSet::to_packed).collect(),
             })
-            .collect();
-        let r = self.chip_run(g, inputs.len(), &sources)?;
-        self.finish(g, inputs, float, r)
+            .collect()
     }
 
     /// The host sources' spikes of `inputs` without the whole float run: a
@@ -279,7 +287,12 @@ impl Deployment {
             return Ok(Vec::new());
         };
         let prefix = g.prefix(last + 1).expect("a population's prefix");
-        let mut r = float_run(&prefix, inputs, threads)?;
+        let lists = RunOptions {
+            threads,
+            record_spikes: true,
+            ..RunOptions::default()
+        };
+        let mut r = engine::run(&prefix, inputs, EngineKind::Event, lists)?;
         let mut rec = r.spikes.take().expect("recorded");
         Ok((0..=last)
             .filter(|&p| self.roles[p] == Role::Source)
@@ -310,7 +323,7 @@ impl Deployment {
             SimOptions {
                 threads: self.cfg.threads,
                 chip_steps: None,
-                record_spikes: true,
+                record_spike_sets: true,
                 detailed_latency: detailed,
                 ..SimOptions::default()
             },
@@ -330,10 +343,10 @@ impl Deployment {
     ) -> Result<FrameRun> {
         let hw = &self.cfg.hw;
         let detailed = self.cfg.timing == TimingModel::Detailed;
-        let rec = float.spikes.as_ref().expect("recorded");
-        let driven = r.spikes.as_ref().expect("recorded");
+        let rec = float.spike_sets.as_ref().expect("recorded");
+        let driven = r.spike_sets.as_ref().expect("recorded");
         for p in (0..g.pops.len()).filter(|&p| self.roles[p] == Role::Source) {
-            if (0..inputs.len()).any(|t| driven[p].get(t) != rec.per_pop[p].get(t)) {
+            if (0..inputs.len()).any(|t| driven[p].get(t) != rec[p].get(t)) {
                 return Err(crate::error::Error::Config(format!(
                     "the chip run was driven by spikes of `{}` other than the float run's",
                     g.pops[p].name
@@ -436,7 +449,8 @@ impl Deployment {
         }
         // Fidelity: every (layer, float step) compared on the threads, items
         // interleaved over them; the integer counts add up in any order.
-        let fixed = r.spikes.as_ref().expect("recorded");
+        let fixed = r.spike_sets.as_ref().expect("recorded");
+        let none = SpikeSet::default();
         let chip: Vec<usize> = (0..g.pops.len())
             .filter(|&p| self.roles[p] == Role::Chip)
             .collect();
@@ -451,15 +465,10 @@ impl Deployment {
             let mut acc = vec![[0u64; 4]; chip.len()];
             for &(i, t) in items.iter().skip(k).step_by(threads) {
                 let p = chip[i];
-                let a = &rec.per_pop[p][t];
-                let b = fixed[p].get(t + r.depth[p]).map_or(&[][..], |v| &v[..]);
-                let common = sorted_common(a, b);
-                let n = [
-                    common,
-                    a.len() as u64 + b.len() as u64 - common,
-                    a.len() as u64,
-                    b.len() as u64,
-                ];
+                let a = &rec[p][t];
+                let b = fixed[p].get(t + r.depth[p]).unwrap_or(&none);
+                let common = a.common(b);
+                let n = [common, a.len() + b.len() - common, a.len(), b.len()];
                 acc[i].iter_mut().zip(n).for_each(|(x, y)| *x += y);
             }
             acc
@@ -514,56 +523,9 @@ impl Deployment {
     }
 }
 
-/// Elements common to two ascending lists (of distinct elements). The
-/// merge steps without branches: which list moves depends on the data, and
-/// mispredicted branches cost more than the compares.
-fn sorted_common(a: &[u64], b: &[u64]) -> u64 {
-    let (mut i, mut j, mut n) = (0, 0, 0u64);
-    while i < a.len() && j < b.len() {
-        let (x, y) = (a[i], b[j]);
-        n += u64::from(x == y);
-        i += usize::from(x <= y);
-        j += usize::from(y <= x);
-    }
-    n
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    /// The branch-free merge counts what a set intersection counts, on
-    /// empty, disjoint, equal and random ascending lists.
-    #[test]
-    fn sorted_common_counts_the_intersection() {
-        use rand::{Rng, SeedableRng};
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
-        let mut cases: Vec<(Vec<u64>, Vec<u64>)> = vec![
-            (vec![], vec![]),
-            (vec![1, 2], vec![]),
-            (vec![1, 3, 5], vec![2, 4, 6]),
-            (vec![1, 2, 3], vec![1, 2, 3]),
-            (vec![u64::MAX], vec![0, u64::MAX]),
-        ];
-        for _ in 0..200 {
-            let (na, nb) = (rng.gen_range(0..300), rng.gen_range(0..300));
-            let hi = 1 + rng.gen_range(0..600u64);
-            let mut list = |n: usize| {
-                let mut v: Vec<u64> = (0..n).map(|_| rng.gen_range(0..hi)).collect();
-                v.sort_unstable();
-                v.dedup();
-                v
-            };
-            let (a, b) = (list(na), list(nb));
-            cases.push((a, b));
-        }
-        for (a, b) in cases {
-            let sa: std::collections::BTreeSet<u64> = a.iter().copied().collect();
-            let want = b.iter().filter(|x| sa.contains(x)).count() as u64;
-            assert_eq!(sorted_common(&a, &b), want, "{a:?} {b:?}");
-            assert_eq!(sorted_common(&b, &a), want);
-        }
-    }
 
     /// A study reuses stored deployment records only under an equal key, so
     /// every setting that changes a result must change the key, and the

@@ -139,11 +139,11 @@ pub fn export(dir: &Path, g: &SynapticGraph, dep: &Deployment, run: &FrameRun) -
                         "    - name: {}\n      attributes: [log_spikes: true]\n      neurons:",
                         pop.name
                     )?;
-                    let src = run.float.spikes.as_ref().map(|r| &r.per_pop[p]);
+                    let src = run.float.spike_sets.as_ref().map(|r| &r[p]);
                     let mut trains = vec![vec![0u8; steps]; pop.neurons()];
                     if let Some(s) = src {
-                        for (t, list) in s.iter().enumerate().take(steps) {
-                            for &k in list {
+                        for (t, set) in s.iter().enumerate().take(steps) {
+                            for k in set.to_packed() {
                                 let (site, ch) = unpack(k);
                                 trains[site * pop.channels + ch][t] = 1;
                             }

@@ -47,7 +47,7 @@ use super::hw::{EventCosts, Hardware};
 use super::lif_fixed::{FixedLif, State};
 use super::mapping::Mapping;
 use super::quant::Quantized;
-use crate::engine::{pack, unpack};
+use crate::engine::{pack, unpack, SpikeSet};
 use crate::error::{Error, Result};
 use crate::graph::{PopKind, SynapticGraph};
 use crate::output::{HeadOutput, ReadoutMap};
@@ -80,6 +80,9 @@ pub struct SimOptions {
     /// Chip steps to run; default: float steps + the deepest population's depth.
     pub chip_steps: Option<usize>,
     pub record_spikes: bool,
+    /// Keep every source and chip population's spikes of each chip step as
+    /// a `SpikeSet` (a deployment's fidelity).
+    pub record_spike_sets: bool,
     pub record_potentials: bool,
     /// Keep every message in `StepCounts::messages`.
     pub record_messages: bool,
@@ -98,6 +101,7 @@ impl Default for SimOptions {
             threads: 1,
             chip_steps: None,
             record_spikes: false,
+            record_spike_sets: false,
             record_potentials: false,
             record_messages: false,
             detailed_latency: false,
@@ -203,6 +207,9 @@ pub struct SimResult {
     pub depth: Vec<usize>,
     /// `[pop][chip step]` packed spikes (sources and chip populations).
     pub spikes: Option<Vec<Vec<Vec<u64>>>>,
+    /// The same as `SpikeSet`s, with `SimOptions::record_spike_sets` (empty
+    /// for populations off chip).
+    pub spike_sets: Option<Vec<Vec<SpikeSet>>>,
     /// `[pop][chip step]` membrane voltage v of every neuron after the step.
     pub potentials: Option<Vec<Vec<Vec<i32>>>>,
     pub head: HeadOutput,
@@ -576,6 +583,19 @@ fn drive<S: ChipState>(inputs: &Inputs<'_>, opts: SimOptions) -> Result<SimResul
         .map(|p| opts.record_spikes || needed_by_host[p])
         .collect();
     let mut kept: Vec<Vec<Vec<u64>>> = vec![vec![Vec::new(); chip_steps]; np];
+    let mut sets = opts
+        .record_spike_sets
+        .then(|| vec![vec![SpikeSet::default(); chip_steps]; np]);
+    // A step's spikes leave `prev` into what the run keeps of them.
+    let mut retire = |p: usize, tau: usize, sp: SpikeList| {
+        if let Some(sets) = sets.as_mut() {
+            let pop = &g.pops[p];
+            sets[p][tau] = SpikeSet::from_packed(&sp.packed, pop.channels, pop.neurons());
+        }
+        if keep[p] {
+            kept[p][tau] = sp.packed;
+        }
+    };
     let mut steps = Vec::with_capacity(chip_steps);
     let (mut wraps, mut sats, mut released) = (0u64, 0u64, 0u64);
     let mut prev: Vec<Option<SpikeList>> = vec![None; np];
@@ -660,9 +680,7 @@ fn drive<S: ChipState>(inputs: &Inputs<'_>, opts: SimOptions) -> Result<SimResul
             let now = emitted[p].take().map(|(sp, _)| sp);
             // Step tau - 1's spikes are read no more (`prev` serves one step).
             if let Some(old) = std::mem::replace(&mut prev[p], now) {
-                if keep[p] {
-                    kept[p][tau - 1] = old.packed;
-                }
+                retire(p, tau - 1, old);
             }
         }
         let mut step = StepCounts {
@@ -681,8 +699,8 @@ fn drive<S: ChipState>(inputs: &Inputs<'_>, opts: SimOptions) -> Result<SimResul
     }
     state.finish(&ctx);
     for (p, last) in prev.into_iter().enumerate() {
-        if let (Some(sp), true) = (last, keep[p]) {
-            kept[p][chip_steps - 1] = sp.packed;
+        if let Some(sp) = last {
+            retire(p, chip_steps - 1, sp);
         }
     }
     let steps_of = (float_steps, chip_steps);
@@ -691,6 +709,7 @@ fn drive<S: ChipState>(inputs: &Inputs<'_>, opts: SimOptions) -> Result<SimResul
         steps,
         depth,
         spikes: opts.record_spikes.then_some(kept),
+        spike_sets: sets,
         potentials: rec_v,
         head,
         host_acs,

@@ -20,7 +20,7 @@ use crate::input::VoxelFrame;
 use crate::ledger::{Ledger, OpCounts, OpKind};
 
 use super::kernel::Source;
-use super::{pack, update, RunOptions, RunResult, SpikeRecord};
+use super::{pack, update, RunOptions, RunResult, SpikeRecord, SpikeSet};
 
 /// Runs one frame densely.
 pub fn run(graph: &SynapticGraph, inputs: &[VoxelFrame], opts: RunOptions) -> Result<RunResult> {
@@ -30,6 +30,9 @@ pub fn run(graph: &SynapticGraph, inputs: &[VoxelFrame], opts: RunOptions) -> Re
     let mut record = opts.record_spikes.then(|| SpikeRecord {
         per_pop: vec![vec![Vec::new(); steps]; np],
     });
+    let mut sets = opts
+        .record_spike_sets
+        .then(|| vec![vec![SpikeSet::default(); steps]; np]);
     let mut membranes: Vec<Vec<f32>> = graph
         .pops
         .iter()
@@ -143,6 +146,9 @@ pub fn run(graph: &SynapticGraph, inputs: &[VoxelFrame], opts: RunOptions) -> Re
                         }
                     }
                     counts.add(OpKind::SpikesOut, spikes.len() as u64);
+                    if let Some(sets) = sets.as_mut() {
+                        sets[p][t] = SpikeSet::from_packed(&spikes, c, pop.neurons());
+                    }
                     if let Some(rec) = record.as_mut() {
                         rec.per_pop[p][t] = spikes;
                     }
@@ -189,6 +195,7 @@ pub fn run(graph: &SynapticGraph, inputs: &[VoxelFrame], opts: RunOptions) -> Re
         head: graph.head_output(&sums, opts.readout.steps_read(steps)),
         ledger,
         spikes: record,
+        spike_sets: sets,
         voxels_per_step: inputs.iter().map(VoxelFrame::len).collect(),
     })
 }

@@ -39,7 +39,7 @@ use super::pool::{self, Pool};
 use super::scheduler::{EventKey, Scheduler};
 use super::state::{self, Batch, PopState, Scratch};
 use super::update::{self, Current};
-use super::{ChannelStats, RunOptions, RunResult, SpikeRecord};
+use super::{ChannelStats, RunOptions, RunResult, SpikeRecord, SpikeSet};
 
 /// Runs one frame event by event.
 pub fn run(graph: &SynapticGraph, inputs: &[VoxelFrame], opts: RunOptions) -> Result<RunResult> {
@@ -84,6 +84,7 @@ pub struct Stepper<'a, 's> {
     backgrounds: Vec<Vec<f32>>,
     ledger: Ledger,
     record: Option<SpikeRecord>,
+    sets: Option<Vec<Vec<SpikeSet>>>,
     /// The population `next_population` handles (0: the input), and its
     /// next step.
     p: usize,
@@ -117,6 +118,9 @@ impl<'a, 's> Stepper<'a, 's> {
             record: opts.record_spikes.then(|| SpikeRecord {
                 per_pop: vec![vec![Vec::new(); steps]; graph.pops.len()],
             }),
+            sets: opts
+                .record_spike_sets
+                .then(|| vec![vec![SpikeSet::default(); steps]; graph.pops.len()]),
             p: 0,
             t: 0,
             lent: false,
@@ -348,6 +352,9 @@ impl<'a, 's> Stepper<'a, 's> {
                 if let Some(rec) = self.record.as_mut() {
                     rec.per_pop[p][t] = batch.packed();
                 }
+                if let Some(sets) = self.sets.as_mut() {
+                    sets[p][t] = batch.spike_set(pop.channels, pop.neurons());
+                }
                 self.emit(p, t, Arc::new(batch));
             }
             PopKind::Readout => {
@@ -394,6 +401,7 @@ impl<'a, 's> Stepper<'a, 's> {
                 .head_output(&sums, self.opts.readout.steps_read(steps)),
             ledger: self.ledger,
             spikes: self.record,
+            spike_sets: self.sets,
             voxels_per_step: self.inputs.iter().map(VoxelFrame::len).collect(),
         }
     }

@@ -45,6 +45,7 @@ pub mod fire;
 pub mod kernel;
 pub mod pool;
 pub mod scheduler;
+pub mod spike_set;
 pub mod state;
 pub mod update;
 
@@ -55,6 +56,8 @@ use crate::graph::SynapticGraph;
 use crate::input::VoxelFrame;
 use crate::ledger::Ledger;
 use crate::output::HeadOutput;
+
+pub use spike_set::SpikeSet;
 
 /// Which engine runs a frame.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
@@ -104,6 +107,9 @@ pub struct RunOptions {
     pub threads: usize,
     /// Keep every spike (needed for `--dump-spikes` and the tests).
     pub record_spikes: bool,
+    /// Keep every spiking population's spikes of each step as a `SpikeSet`
+    /// (a deployment's fidelity: a bit a neuron, not 8 bytes a spike).
+    pub record_spike_sets: bool,
     /// Mean of the head over the steps, or the last step only.
     pub readout: Readout,
 }
@@ -113,6 +119,7 @@ impl Default for RunOptions {
         RunOptions {
             threads: 1,
             record_spikes: false,
+            record_spike_sets: false,
             readout: Readout::Mean,
         }
     }
@@ -146,6 +153,9 @@ pub struct RunResult {
     pub head_last_step: HeadOutput,
     pub ledger: Ledger,
     pub spikes: Option<SpikeRecord>,
+    /// `[population][step]`, with `RunOptions::record_spike_sets` (empty sets
+    /// for populations that do not spike).
+    pub spike_sets: Option<Vec<Vec<SpikeSet>>>,
     /// Occupied voxels per step.
     pub voxels_per_step: Vec<usize>,
 }
@@ -169,6 +179,7 @@ impl RunResult {
             head_last_step: self.head_last_step.clone(),
             ledger,
             spikes: self.spikes.clone(),
+            spike_sets: self.spike_sets.clone(),
             voxels_per_step: self.voxels_per_step.clone(),
         }
     }

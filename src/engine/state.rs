@@ -332,6 +332,17 @@ impl Batch {
     }
 
     /// Packed `(site, channel)` spikes in canonical order (for the record).
+    /// The batch's spikes as a set over the population's `neurons`.
+    pub fn spike_set(&self, channels: usize, neurons: usize) -> super::SpikeSet {
+        let sites = self.parts.iter().flat_map(|part| {
+            (0..part.ptr.len().saturating_sub(1)).map(move |l| {
+                let chans = &part.chans[part.ptr[l] as usize..part.ptr[l + 1] as usize];
+                (part.site0 + l, chans)
+            })
+        });
+        super::SpikeSet::from_sites(channels, neurons, self.events as usize, sites)
+    }
+
     pub fn packed(&self) -> Vec<u64> {
         let mut out = Vec::with_capacity(self.events as usize);
         for part in &self.parts {

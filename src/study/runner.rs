@@ -366,8 +366,8 @@ impl StudyInputs {
             },
             run: RunOptions {
                 threads,
-                record_spikes: false,
                 readout: c.readout,
+                ..RunOptions::default()
             },
         }
     }

@@ -851,12 +851,14 @@ mod issue13 {
             .sum();
         assert_eq!(memory_estimate(&tiny, &u(1, 1000, 2)) - one, state);
         // A worker of `eval --deploy` also holds a chip state: 8 bytes a
-        // neuron and 3 a site more for every layer.
+        // neuron and 3 a site more for every layer, and per step the two
+        // runs' spike sets, a bit a neuron each.
         let chip: u64 = tiny.nodes[1..]
             .iter()
             .map(|n| {
                 let s = n.out_grid.sites() as u64;
-                s * n.out_channels as u64 * 8 + s * 3
+                let neurons = s * n.out_channels as u64;
+                neurons * 8 + s * 3 + neurons.div_ceil(4)
             })
             .sum();
         let dep = |workers| MemoryUse {

@@ -510,15 +510,17 @@ mod exact {
             .expect("run after");
         let sources = dep.source_spikes(&g, &inputs, 2).expect("sources");
         assert!(!sources.is_empty());
-        let rec = float.spikes.as_ref().expect("recorded");
-        for s in &sources {
-            assert_eq!(s.spikes, rec.per_pop[s.pop], "source {}", s.pop);
+        let from_float = dep.sources_of(&float);
+        assert_eq!(sources.len(), from_float.len());
+        for (s, f) in sources.iter().zip(&from_float) {
+            assert_eq!((s.pop, &s.spikes), (f.pop, &f.spikes), "source {}", s.pop);
         }
         let chip = dep.chip_run(&g, inputs.len(), &sources).expect("chip run");
         let got = dep
             .finish(&g, &inputs, float.clone(), chip)
             .expect("finish");
-        assert_eq!(got.sim.spikes, want.sim.spikes);
+        assert!(want.sim.spike_sets.is_some());
+        assert_eq!(got.sim.spike_sets, want.sim.spike_sets);
         assert_eq!(got.sim.head, want.sim.head);
         assert_eq!(
             serde_json::to_string(&got.totals).unwrap(),
@@ -597,7 +599,8 @@ mod exact {
         // The same run on another thread count is identical.
         let dep2 = Deployment::new(&g, config("loihi1.toml", 3)).expect("deploy");
         let run2 = dep2.run(&g, &inputs).expect("run");
-        assert_eq!(run.sim.spikes, run2.sim.spikes);
+        assert!(run.sim.spike_sets.is_some());
+        assert_eq!(run.sim.spike_sets, run2.sim.spike_sets);
         for (a, b) in run.sim.steps.iter().zip(&run2.sim.steps) {
             assert_eq!(a.per_core, b.per_core);
         }
@@ -648,6 +651,14 @@ mod exact {
     /// Every figure of the event-driven run `got` equals the reference's (`want`).
     fn assert_same_run(got: &sim::SimResult, want: &sim::SimResult, label: &str) {
         assert_eq!(got.spikes, want.spikes, "{label}: spikes");
+        assert_eq!(got.spike_sets, want.spike_sets, "{label}: spike sets");
+        // Each set holds exactly its chip step's list.
+        let (sets, lists) = (got.spike_sets.as_ref(), got.spikes.as_ref());
+        for (sp, lp) in sets.expect("sets").iter().zip(lists.expect("lists")) {
+            for (s, l) in sp.iter().zip(lp) {
+                assert_eq!(&s.to_packed(), l, "{label}: a set and its list");
+            }
+        }
         assert_eq!(got.potentials, want.potentials, "{label}: potentials");
         assert_eq!(got.steps.len(), want.steps.len());
         for (t, (a, b)) in got.steps.iter().zip(&want.steps).enumerate() {
@@ -680,6 +691,7 @@ mod exact {
             threads,
             chip_steps,
             record_spikes: true,
+            record_spike_sets: true,
             record_potentials: true,
             record_messages: true,
             detailed_latency: true,
@@ -692,14 +704,7 @@ mod exact {
         let (g, inputs, cfg) = varied_micro();
         let dep = Deployment::new(&g, cfg.clone()).expect("deploy");
         let run = dep.run(&g, &inputs).expect("run");
-        let fl = run.float.spikes.as_ref().expect("recorded");
-        let sources: Vec<Source> = (0..g.pops.len())
-            .filter(|&p| dep.roles[p] == Role::Source)
-            .map(|p| Source {
-                pop: p,
-                spikes: fl.per_pop[p].clone(),
-            })
-            .collect();
+        let sources = dep.sources_of(&run.float);
         let run_sim = |o: SimOptions| {
             let (q, m) = (&dep.quant, &dep.mapping);
             sim::run(&g, &cfg.hw, q, m, &dep.roles, &sources, inputs.len(), o)
@@ -725,6 +730,64 @@ mod exact {
         }
     }
 
+    /// The fidelity, which compares the two runs' spike sets, counts what
+    /// the two runs' spike lists give: per on-chip layer, the float spikes
+    /// of each float step, the fixed-point spikes of chip step `t + depth`,
+    /// and the spikes in both over those in either.
+    #[test]
+    fn fidelity_counts_the_spikes_both_runs_share() {
+        use spikingrtnh::engine::{self, EngineKind, RunOptions};
+        use std::collections::BTreeSet;
+        let (g, inputs, cfg) = varied_micro();
+        let dep = Deployment::new(&g, cfg.clone()).expect("deploy");
+        let run = dep.run(&g, &inputs).expect("run");
+        let lists = RunOptions {
+            threads: 2,
+            record_spikes: true,
+            ..RunOptions::default()
+        };
+        let float = engine::run(&g, &inputs, EngineKind::Event, lists).expect("float");
+        let fl = float.spikes.as_ref().expect("recorded");
+        let sources = dep.sources_of(&run.float);
+        let (q, m) = (&dep.quant, &dep.mapping);
+        let o = SimOptions {
+            threads: 2,
+            record_spikes: true,
+            ..SimOptions::default()
+        };
+        let chip =
+            sim::run(&g, &cfg.hw, q, m, &dep.roles, &sources, inputs.len(), o).expect("chip");
+        let fx = chip.spikes.as_ref().expect("recorded");
+        let mut partial = 0;
+        for l in &run.fidelity.layers {
+            let p = g
+                .pops
+                .iter()
+                .position(|x| x.name == l.layer)
+                .expect("layer");
+            let (mut both, mut union, mut nf, mut nx) = (0u64, 0u64, 0u64, 0u64);
+            for t in 0..inputs.len() {
+                let a: BTreeSet<u64> = fl.per_pop[p][t].iter().copied().collect();
+                let b: BTreeSet<u64> = fx[p][t + chip.depth[p]].iter().copied().collect();
+                both += a.intersection(&b).count() as u64;
+                union += a.union(&b).count() as u64;
+                (nf, nx) = (nf + a.len() as u64, nx + b.len() as u64);
+            }
+            assert_eq!((l.float_spikes, l.fixed_spikes), (nf, nx), "{}", l.layer);
+            let share = if union == 0 {
+                1.0
+            } else {
+                both as f64 / union as f64
+            };
+            assert_eq!(l.identical_share, share, "{}", l.layer);
+            partial += usize::from(share > 0.0 && share < 1.0);
+        }
+        assert!(
+            partial >= 2,
+            "layers with some spikes not shared: {partial}"
+        );
+    }
+
     /// A deployment keeps the chip run's state for its next frame (reset
     /// when taken) and can allocate it ahead (`Prepared::warm`): a frame run
     /// after another frame, or on the warmed state, equals the same frame
@@ -742,17 +805,14 @@ mod exact {
             let want = fresh.run(&g, &inputs_b).expect("run");
             let reused = Deployment::new(&g, cfg.clone()).expect("deploy");
             let a = reused.run(&g, &inputs_a).expect("run a");
-            assert_ne!(a.sim.spikes, want.sim.spikes, "the two frames must differ");
+            assert!(want.sim.spike_sets.is_some());
+            assert_ne!(
+                a.sim.spike_sets, want.sim.spike_sets,
+                "the two frames must differ"
+            );
             // Then frame a cut off mid-run: its state is left with currents
             // not yet consumed, tracked sites and shared trajectories off rest.
-            let fl = a.float.spikes.as_ref().expect("recorded");
-            let sources: Vec<Source> = (0..g.pops.len())
-                .filter(|&p| reused.roles[p] == Role::Source)
-                .map(|p| Source {
-                    pop: p,
-                    spikes: fl.per_pop[p].clone(),
-                })
-                .collect();
+            let sources = reused.sources_of(&a.float);
             let (q, m, r) = (&reused.quant, &reused.mapping, &reused.roles);
             let cut = sim_opts(threads, false, Some(3));
             let steps = inputs_a.len();
@@ -763,7 +823,7 @@ mod exact {
             for (label, dep) in [("reused", &reused), ("warmed", &warmed)] {
                 let got = dep.run(&g, &inputs_b).expect("run b");
                 assert_eq!(
-                    got.sim.spikes, want.sim.spikes,
+                    got.sim.spike_sets, want.sim.spike_sets,
                     "{label}, {threads} threads"
                 );
                 for (x, y) in got.sim.steps.iter().zip(&want.sim.steps) {

@@ -284,6 +284,7 @@ fn run(b: &Built, kind: EngineKind, threads: usize) -> RunResult {
         RunOptions {
             threads,
             record_spikes: true,
+            record_spike_sets: true,
             ..RunOptions::default()
         },
     )
@@ -326,6 +327,16 @@ fn check_event_vs_dense(ev: &RunResult, de: &RunResult) -> Result<(), TestCaseEr
         de.spikes.as_ref(),
         "spike records differ"
     );
+    prop_assert_eq!(&ev.spike_sets, &de.spike_sets, "spike sets differ");
+    // Each set holds exactly its step's list.
+    if let (Some(sets), Some(rec)) = (&ev.spike_sets, &ev.spikes) {
+        for (p, (sp, lp)) in sets.iter().zip(&rec.per_pop).enumerate() {
+            for (t, (s, l)) in sp.iter().zip(lp).enumerate() {
+                prop_assert_eq!(&s.to_packed(), l, "population {} step {}", p, t);
+                prop_assert_eq!(s.len(), l.len() as u64);
+            }
+        }
+    }
     prop_assert_eq!(head_bits(ev), head_bits(de), "head outputs differ in bits");
     prop_assert_eq!(&ev.voxels_per_step, &de.voxels_per_step);
     prop_assert_eq!(ev.ledger.layers.len(), de.ledger.layers.len());
@@ -685,6 +696,7 @@ fn run_readout(b: &Built, kind: EngineKind, readout: Readout) -> RunResult {
             threads: 2,
             record_spikes: true,
             readout,
+            ..RunOptions::default()
         },
     )
     .expect("run")

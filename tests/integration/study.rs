@@ -108,6 +108,7 @@ fn tools_run(steps: usize) -> (SynapticGraph, engine::RunResult) {
         threads: 1,
         record_spikes: true,
         readout: Readout::Mean,
+        ..RunOptions::default()
     };
     let run = engine::run(&graph, &inputs, EngineKind::Event, opts).unwrap();
     (graph, run)

@@ -1,0 +1,150 @@
+//! One population's spikes of one step as a set of neurons, one bit each.
+//!
+//! Contract: bit `site * channels + channel` is set when that neuron spiked,
+//! for a population of `neurons` neurons with `channels` channels per site.
+//! A step without spikes holds no words, so equal sets (`==`) are equal
+//! spike lists, and `to_packed` gives the packed list (`pack`) back in the
+//! canonical (site, channel) order. A deployment keeps its two runs' spikes
+//! in this form for the fidelity comparison: a bit a neuron instead of the
+//! 8 bytes a spike of a packed list.
+
+use super::{pack, unpack};
+
+#[derive(Debug, Clone, PartialEq, Eq, Default)]
+pub struct SpikeSet {
+    channels: usize,
+    words: Vec<u64>,
+    len: u64,
+}
+
+impl SpikeSet {
+    /// The set of `spikes` (packed, each inside the population).
+    ///
+    /// # Panics
+    /// If a spike's neuron lies outside the `neurons` of the population: the
+    /// lists come from the runs, which never emit such a spike.
+    pub fn from_packed(spikes: &[u64], channels: usize, neurons: usize) -> SpikeSet {
+        let mut s = SpikeSet::with_room(channels, neurons, spikes.len());
+        for &k in spikes {
+            let (site, ch) = unpack(k);
+            s.insert(site, ch, neurons);
+        }
+        s
+    }
+
+    /// The set of the spiking channels `chans` of each `(site, chans)`;
+    /// `count` is the number of spikes in all (so that a step without any
+    /// allocates nothing).
+    pub fn from_sites<'a>(
+        channels: usize,
+        neurons: usize,
+        count: usize,
+        sites: impl IntoIterator<Item = (usize, &'a [u32])>,
+    ) -> SpikeSet {
+        let mut s = SpikeSet::with_room(channels, neurons, count);
+        for (site, chans) in sites {
+            for &ch in chans {
+                s.insert(site, ch as usize, neurons);
+            }
+        }
+        s
+    }
+
+    fn with_room(channels: usize, neurons: usize, count: usize) -> SpikeSet {
+        let words = if count == 0 {
+            Vec::new()
+        } else {
+            vec![0u64; neurons.div_ceil(64)]
+        };
+        SpikeSet {
+            channels,
+            words,
+            len: 0,
+        }
+    }
+
+    #[inline(always)]
+    fn insert(&mut self, site: usize, ch: usize, neurons: usize) {
+        let i = site * self.channels + ch;
+        assert!(
+            ch < self.channels && i < neurons,
+            "spike outside the population"
+        );
+        let (w, bit) = (&mut self.words[i / 64], 1u64 << (i % 64));
+        self.len += u64::from(*w & bit == 0);
+        *w |= bit;
+    }
+
+    /// Spikes in the set.
+    pub fn len(&self) -> u64 {
+        self.len
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len == 0
+    }
+
+    /// Spikes in both sets (of the same population).
+    pub fn common(&self, other: &SpikeSet) -> u64 {
+        self.words
+            .iter()
+            .zip(&other.words)
+            .map(|(a, b)| u64::from((a & b).count_ones()))
+            .sum()
+    }
+
+    /// The spikes as the packed, ascending list.
+    pub fn to_packed(&self) -> Vec<u64> {
+        let mut out = Vec::with_capacity(self.len as usize);
+        for (w, &word) in self.words.iter().enumerate() {
+            let mut bits = word;
+            while bits != 0 {
+                let i = w * 64 + bits.trailing_zeros() as usize;
+                out.push(pack(i / self.channels, i % self.channels));
+                bits &= bits - 1;
+            }
+        }
+        out
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_set_gives_its_list_back_and_counts_the_common_spikes() {
+        // 3 channels, 50 sites: neurons straddle several words.
+        let (c, n) = (3, 150);
+        let a: Vec<u64> = [(0, 0), (0, 2), (21, 1), (21, 2), (49, 2)]
+            .iter()
+            .map(|&(s, ch)| pack(s, ch))
+            .collect();
+        let b: Vec<u64> = [(0, 2), (1, 0), (21, 2), (49, 1)]
+            .iter()
+            .map(|&(s, ch)| pack(s, ch))
+            .collect();
+        let (sa, sb) = (
+            SpikeSet::from_packed(&a, c, n),
+            SpikeSet::from_packed(&b, c, n),
+        );
+        assert_eq!(sa.to_packed(), a);
+        assert_eq!(sb.to_packed(), b);
+        assert_eq!((sa.len(), sb.len()), (5, 4));
+        assert_eq!(sa.common(&sb), 2);
+        let empty = SpikeSet::from_packed(&[], c, n);
+        assert!(empty.is_empty() && empty.to_packed().is_empty());
+        assert_eq!(sa.common(&empty), 0);
+        assert_eq!(empty, SpikeSet::from_sites(c, n, 0, []));
+        let by_sites =
+            SpikeSet::from_sites(c, n, 5, [(0, &[0u32, 2][..]), (21, &[1, 2]), (49, &[2])]);
+        assert_eq!(by_sites, sa);
+        assert_ne!(sa, sb);
+    }
+
+    #[test]
+    #[should_panic(expected = "outside the population")]
+    fn a_spike_outside_the_population_is_refused() {
+        SpikeSet::from_packed(&[pack(50, 0)], 3, 150);
+    }
+}
