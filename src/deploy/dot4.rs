@@ -148,26 +148,42 @@ impl SiteQuads {
 /// bytes)` with byte `i` 1 when channel `width group + i` spiked, strictly
 /// ascending within a site, and the offsets of each site's groups.
 pub(super) fn group_channels(sp: &SpikeList, width: u32) -> (Vec<u32>, Vec<(u32, u32)>) {
-    let mut ptr = Vec::with_capacity(sp.sites.len() + 1);
-    let mut g: Vec<(u32, u32)> = Vec::with_capacity(sp.chans.len());
-    ptr.push(0);
-    for i in 0..sp.sites.len() {
-        let start = g.len();
-        for &ci in &sp.chans[sp.ptr[i] as usize..sp.ptr[i + 1] as usize] {
-            let bit = 1u32 << (8 * (ci % width));
-            match g[start..].last_mut() {
-                Some(e) if e.0 == ci / width => e.1 |= bit,
-                // `pairs::add` checks only a site's last pair against its
-                // bounds, which needs the groups ascending.
-                Some(e) => {
-                    assert!(e.0 < ci / width, "spiking channels not ascending");
-                    g.push((ci / width, bit));
+    // Ranges of whole sites on the list's threads, concatenated in order.
+    let threads = sp.threads().min(sp.sites.len()).max(1);
+    let bounds: Vec<usize> = (0..=threads)
+        .map(|i| sp.sites.len() * i / threads)
+        .collect();
+    let parts = crate::par::map_parts(threads, bounds.windows(2).collect(), |w| {
+        let mut ptr = Vec::with_capacity(w[1] - w[0]);
+        let chans = (sp.ptr[w[1]] - sp.ptr[w[0]]) as usize;
+        let mut g: Vec<(u32, u32)> = Vec::with_capacity(chans);
+        for i in w[0]..w[1] {
+            ptr.push(g.len() as u32);
+            let start = g.len();
+            for &ci in &sp.chans[sp.ptr[i] as usize..sp.ptr[i + 1] as usize] {
+                let bit = 1u32 << (8 * (ci % width));
+                match g[start..].last_mut() {
+                    Some(e) if e.0 == ci / width => e.1 |= bit,
+                    // `pairs::add` checks only a site's last pair against its
+                    // bounds, which needs the groups ascending.
+                    Some(e) => {
+                        assert!(e.0 < ci / width, "spiking channels not ascending");
+                        g.push((ci / width, bit));
+                    }
+                    None => g.push((ci / width, bit)),
                 }
-                None => g.push((ci / width, bit)),
             }
         }
-        ptr.push(g.len() as u32);
+        (ptr, g)
+    });
+    let mut ptr = Vec::with_capacity(sp.sites.len() + 1);
+    let mut g = Vec::new();
+    for (p, part) in parts {
+        let base = g.len() as u32;
+        ptr.extend(p.into_iter().map(|x| x + base));
+        g.extend(part);
     }
+    ptr.push(g.len() as u32);
     (ptr, g)
 }
 

@@ -30,7 +30,7 @@ use super::fixed_pop::{Part, PopState};
 use super::lif_fixed::{tag, State};
 use super::mapping::PopMap;
 use super::pairs::{Pairs, SitePairs};
-use super::sim::{aligned_bounds, merge_cores, par_map, Counts, Ctx, Message, SpikeList};
+use super::sim::{aligned_bounds, merge_cores, parts_for, Counts, Ctx, Message, SpikeList};
 use crate::engine::delivery::src_site_ranges;
 use crate::engine::unpack;
 use crate::graph::Projection;
@@ -450,9 +450,9 @@ fn accumulate<A: Adder>(
     dm: &PopMap,
     dst: &mut PopState,
 ) -> Vec<u64> {
-    let bounds = aligned_bounds(pr.dst_grid.sites(), pr.dst_grid.x, ctx.threads);
+    let bounds = aligned_bounds(pr.dst_grid.sites(), pr.dst_grid.x, parts_for(ctx.threads));
     let (shared, parts) = dst.parts(&bounds);
-    let per_part = par_map(parts, |part| {
+    let per_part = crate::par::map_parts(ctx.threads, parts, |part| {
         super::simd::dispatch(Accumulate {
             pr,
             sp,
@@ -536,6 +536,7 @@ fn messages(
     } else {
         sp.sites.len()
     };
+    // One part a thread: each part counts into a table of every core.
     let bounds = aligned_bounds(n, 1, ctx.threads);
     let ranges: Vec<(usize, usize)> = bounds.windows(2).map(|b| (b[0], b[1])).collect();
     let work = |(lo, hi): (usize, usize)| -> (Vec<Counts>, Vec<Message>) {
@@ -594,7 +595,7 @@ fn messages(
         }
         (cc, msgs)
     };
-    merge_cores(par_map(ranges, work), ncores)
+    merge_cores(crate::par::map_parts(ctx.threads, ranges, work), ncores)
 }
 
 #[cfg(test)]

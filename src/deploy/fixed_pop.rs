@@ -46,7 +46,7 @@ use super::lif_fixed::{tag, untag, Lanes, State, NONZERO, SATURATED, SPIKED, WRA
 use super::mapping::{Mapping, PopMap};
 use super::quant::Quantized;
 use super::sim::{
-    aligned_bounds, par_map, ChipState, Counts, Ctx, Delivered, Emitted, Role, Soma, SpikeList,
+    aligned_bounds, parts_for, ChipState, Counts, Ctx, Delivered, Emitted, Role, Soma, SpikeList,
     StepAt, Update,
 };
 use crate::engine::pack;
@@ -414,7 +414,7 @@ fn update_pop(
     let qp = ctx.q.pops[p].as_ref().expect("checked");
     let m = ctx.map.pops[p].as_ref().expect("checked");
     let sh = step_shared(ctx, p, ps, window);
-    let bounds = aligned_bounds(ps.tracked.len(), m.sites_per_block, ctx.threads);
+    let bounds = aligned_bounds(ps.tracked.len(), m.sites_per_block, parts_for(ctx.threads));
     let bias: Vec<i64> = qp
         .bias
         .iter()
@@ -453,7 +453,7 @@ fn update_pop(
             part,
         })
     };
-    Update::merge(par_map(parts, work))
+    Update::merge(crate::par::map_parts(ctx.threads, parts, work))
 }
 
 /// The update of one part of a population (a range of its site blocks).

@@ -460,7 +460,7 @@ impl Deployment {
             .flat_map(|(i, _)| (0..inputs.len()).map(move |t| (i, t)))
             .collect();
         let threads = self.cfg.threads.clamp(1, items.len().max(1));
-        let per_thread = sim::par_map((0..threads).collect(), |k| {
+        let per_thread = crate::par::map_parts(threads, (0..threads).collect(), |k| {
             // Per chip layer: common, union, float and fixed spikes.
             let mut acc = vec![[0u64; 4]; chip.len()];
             for &(i, t) in items.iter().skip(k).step_by(threads) {

@@ -320,7 +320,7 @@ impl Mapping {
                             let ranges: Vec<&[usize]> =
                                 bounds.windows(2).map(|w| &checked[w[0]..w[1]]).collect();
                             let trial = &trial;
-                            let per_range = super::sim::par_map(ranges, |bs| {
+                            let per_range = crate::par::map_parts(threads, ranges, |bs| {
                                 let mut worst = Usage::default();
                                 for &b in bs {
                                     let u = block_usage(g, hw, trial, mapped, p, b, sharing, out);
@@ -416,7 +416,7 @@ impl Mapping {
             // Every block's use, on `threads` threads over block ranges (the same result).
             let bounds = super::sim::aligned_bounds(m.blocks(), 1, threads);
             let ranges: Vec<(usize, usize)> = bounds.windows(2).map(|w| (w[0], w[1])).collect();
-            let uses: Vec<Usage> = super::sim::par_map(ranges, |(lo, hi)| {
+            let uses: Vec<Usage> = crate::par::map_parts(threads, ranges, |(lo, hi)| {
                 (lo..hi)
                     .map(|b| block_usage(g, hw, &pops, mapped, p, b, sharing, out))
                     .collect::<Vec<_>>()
@@ -605,7 +605,7 @@ fn destination_cores(
         // Site ranges on the threads; each site's count is its own.
         let bounds = super::sim::aligned_bounds(sites, 1, threads);
         let ranges: Vec<(usize, usize)> = bounds.windows(2).map(|w| (w[0], w[1])).collect();
-        let counts = super::sim::par_map(ranges, |(lo, hi)| {
+        let counts = crate::par::map_parts(threads, ranges, |(lo, hi)| {
             let mut sbs = Vec::new();
             (lo..hi)
                 .map(|s| {

@@ -188,7 +188,7 @@ fn traffic(
             // Ranges of whole source site blocks: each flushes its own.
             let bounds = super::sim::aligned_bounds(sites, m.sites_per_block, threads);
             let ranges: Vec<(usize, usize)> = bounds.windows(2).map(|w| (w[0], w[1])).collect();
-            let edges = super::sim::par_map(ranges, |(lo, hi)| {
+            let edges = crate::par::map_parts(threads, ranges, |(lo, hi)| {
                 let mut edges: Vec<(u32, u32, u64)> = Vec::new();
                 let mut dests: Vec<usize> = Vec::new();
                 let mut acc: std::collections::BTreeMap<usize, u64> = Default::default();

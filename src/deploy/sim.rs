@@ -234,6 +234,9 @@ pub struct SpikeList {
     /// `chans[ptr[i]..ptr[i + 1]]` are the spiking channels of `sites[i]`.
     pub ptr: Vec<u32>,
     pub chans: Vec<u32>,
+    /// Threads that build the list and its quads or pairs (the results do
+    /// not depend on it).
+    threads: usize,
     /// The same spikes as channel quads (`dot4`), built at the first
     /// delivery that asks and shared by the population's other projections.
     quads: std::sync::OnceLock<super::dot4::SiteQuads>,
@@ -241,18 +244,55 @@ pub struct SpikeList {
     pairs: std::sync::OnceLock<super::pairs::SitePairs>,
 }
 
+/// Below this many spikes a list and its quads or pairs are built on one
+/// thread: a thread costs more than the work.
+const PAR_SPIKES: usize = 1 << 15;
+
 impl SpikeList {
     pub fn new(packed: Vec<u64>) -> Self {
-        let mut sites = Vec::new();
-        let mut ptr = Vec::new();
-        let mut chans = Vec::with_capacity(packed.len());
-        for &k in &packed {
-            let (s, c) = unpack(k);
-            if sites.last() != Some(&(s as u32)) {
-                sites.push(s as u32);
-                ptr.push(chans.len() as u32);
+        SpikeList::on_threads(packed, 1)
+    }
+
+    /// The list of `packed`, its CSR built on up to `threads` threads, each
+    /// over a range of whole sites, and concatenated in order.
+    pub fn on_threads(packed: Vec<u64>, threads: usize) -> Self {
+        let threads = if packed.len() < PAR_SPIKES {
+            1
+        } else {
+            threads.max(1)
+        };
+        // Range bounds moved forward to the next site boundary (and never
+        // behind the previous bound).
+        let site = |k: u64| unpack(k).0;
+        let mut bounds: Vec<usize> = (0..=threads).map(|i| packed.len() * i / threads).collect();
+        for i in 1..threads {
+            let mut b = bounds[i].max(bounds[i - 1]);
+            while b < packed.len() && b > 0 && site(packed[b]) == site(packed[b - 1]) {
+                b += 1;
             }
-            chans.push(c as u32);
+            bounds[i] = b;
+        }
+        let ranges: Vec<&[u64]> = bounds.windows(2).map(|w| &packed[w[0]..w[1]]).collect();
+        let parts = crate::par::map_parts(threads, ranges, |r| {
+            let mut sites = Vec::new();
+            let mut ptr = Vec::new();
+            let mut chans = Vec::with_capacity(r.len());
+            for &k in r {
+                let (s, c) = unpack(k);
+                if sites.last() != Some(&(s as u32)) {
+                    sites.push(s as u32);
+                    ptr.push(chans.len() as u32);
+                }
+                chans.push(c as u32);
+            }
+            (sites, ptr, chans)
+        });
+        let (mut sites, mut ptr, mut chans) = (Vec::new(), Vec::new(), Vec::new());
+        for (s, p, c) in parts {
+            let base = chans.len() as u32;
+            sites.extend(s);
+            ptr.extend(p.into_iter().map(|x| x + base));
+            chans.extend(c);
         }
         ptr.push(chans.len() as u32);
         SpikeList {
@@ -260,9 +300,15 @@ impl SpikeList {
             sites,
             ptr,
             chans,
+            threads,
             quads: std::sync::OnceLock::new(),
             pairs: std::sync::OnceLock::new(),
         }
+    }
+
+    /// Threads that build this list's quads or pairs.
+    pub(super) fn threads(&self) -> usize {
+        self.threads.max(1)
     }
 
     /// The spiking channels of every spiking site as quads (`dot4`).
@@ -622,7 +668,7 @@ fn drive<S: ChipState>(inputs: &Inputs<'_>, opts: SimOptions) -> Result<SimResul
                     }
                     // Emission times (all 0) only where the detailed timing reads them.
                     let n = if ctx.keep_messages { sp.len() } else { 0 };
-                    emitted[p] = Some((SpikeList::new(sp), vec![0; n]));
+                    emitted[p] = Some((SpikeList::on_threads(sp, ctx.threads), vec![0; n]));
                 }
                 Role::Chip => {
                     // The bias is on only in the layer's window of float steps.
@@ -647,7 +693,7 @@ fn drive<S: ChipState>(inputs: &Inputs<'_>, opts: SimOptions) -> Result<SimResul
                     if let Some(r) = rec_v.as_mut() {
                         r[p][tau] = state.voltages(&ctx, p);
                     }
-                    emitted[p] = Some((SpikeList::new(up.spikes), up.emit));
+                    emitted[p] = Some((SpikeList::on_threads(up.spikes, ctx.threads), up.emit));
                 }
                 _ => {}
             }
@@ -800,6 +846,17 @@ fn mapped_per_core(g: &SynapticGraph, map: &Mapping, roles: &[Role]) -> Vec<u64>
     out
 }
 
+/// Parts per thread of the chip run's parallel phases: the threads take
+/// them one at a time (`crate::par`), so a part whose sites hold more of
+/// the spikes than others does not leave a thread idle.
+pub(super) fn parts_for(threads: usize) -> usize {
+    if threads <= 1 {
+        1
+    } else {
+        threads * 4
+    }
+}
+
 /// Splits `0..n` items into `parts` ranges whose bounds are multiples of
 /// `align` (the last ends at `n`).
 pub(super) fn aligned_bounds(n: usize, align: usize, parts: usize) -> Vec<usize> {
@@ -808,25 +865,6 @@ pub(super) fn aligned_bounds(n: usize, align: usize, parts: usize) -> Vec<usize>
     (0..=parts)
         .map(|i| ((units * i / parts) * align).min(n))
         .collect()
-}
-
-/// Runs `work` on every part, on scoped threads when there are several,
-/// and returns the results in part order.
-pub(super) fn par_map<T: Send, R: Send>(parts: Vec<T>, work: impl Fn(T) -> R + Sync) -> Vec<R> {
-    if parts.len() <= 1 {
-        return parts.into_iter().map(work).collect();
-    }
-    let work = &work;
-    crossbeam::thread::scope(|s| {
-        let hs: Vec<_> = parts
-            .into_iter()
-            .map(|part| s.spawn(move |_| work(part)))
-            .collect();
-        hs.into_iter()
-            .map(|h| h.join().expect("deployment worker"))
-            .collect()
-    })
-    .expect("deployment worker scope")
 }
 
 /// Adds per-part per-core counts (in part order) and concatenates the messages.
@@ -934,7 +972,7 @@ fn host_readouts(
         }
         (acc, acs)
     };
-    let per_thread = par_map(groups, |is| {
+    let per_thread = crate::par::map_parts(threads, groups, |is| {
         is.into_iter()
             .map(|i| (i, step_sums(items[i])))
             .collect::<Vec<_>>()
@@ -967,4 +1005,55 @@ fn host_readouts(
         .last()
         .map_or((0, 0), |&r| (g.pops[r].grid.y, g.pops[r].grid.x));
     (HeadOutput { y: hy, x: hx, maps }, acs)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+
+    /// Built on several threads, a list and its quads and pairs are the
+    /// one-thread ones: random lists above the threshold, with runs of
+    /// sites of one channel and sites of every channel (so that a range
+    /// bound falls inside a site and moves).
+    #[test]
+    fn a_list_built_on_threads_equals_the_one_built_on_one() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        for case in 0..6 {
+            let channels = [1usize, 7, 64, 300, 64, 2][case];
+            let mut packed = Vec::new();
+            let mut site = 0usize;
+            while packed.len() < PAR_SPIKES + 5000 * case {
+                site += 1 + rng.gen_range(0..3);
+                let all = rng.gen_bool(0.2);
+                for ch in 0..channels {
+                    if all || rng.gen_bool(0.3) {
+                        packed.push(pack(site, ch));
+                    }
+                }
+            }
+            let one = SpikeList::new(packed.clone());
+            for threads in [2, 3, 5] {
+                let par = SpikeList::on_threads(packed.clone(), threads);
+                assert_eq!(
+                    (&par.sites, &par.ptr, &par.chans),
+                    (&one.sites, &one.ptr, &one.chans),
+                    "{channels} channels, {threads} threads"
+                );
+                for width in [2, 4] {
+                    assert_eq!(
+                        super::super::dot4::group_channels(&par, width),
+                        super::super::dot4::group_channels(&one, width),
+                        "{channels} channels, {threads} threads, width {width}"
+                    );
+                }
+            }
+        }
+        let empty = SpikeList::on_threads(Vec::new(), 3);
+        assert_eq!((empty.sites.len(), &empty.ptr[..]), (0, &[0u32][..]));
+        assert_eq!(
+            super::super::dot4::group_channels(&empty, 2),
+            (vec![0], vec![])
+        );
+    }
 }

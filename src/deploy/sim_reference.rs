@@ -10,8 +10,8 @@
 
 use super::lif_fixed::State;
 use super::sim::{
-    aligned_bounds, merge_cores, par_map, ChipState, Counts, Ctx, Delivered, Emitted, Message,
-    Role, Soma, StepAt, Update,
+    aligned_bounds, merge_cores, ChipState, Counts, Ctx, Delivered, Emitted, Message, Role, Soma,
+    StepAt, Update,
 };
 use crate::engine::unpack;
 
@@ -115,7 +115,7 @@ fn update_pop(ctx: &Ctx<'_>, p: usize, ps: &mut PopState, window: bool, base_ps:
         f.iter_mut().for_each(|v| *v = false);
         Update::from_blocks(blocks, first, map, soma)
     };
-    Update::merge(par_map(parts, work))
+    Update::merge(crate::par::map_parts(ctx.threads, parts, work))
 }
 
 /// Delivers the spikes `sp` through projection `j`, every synapse one by one.
@@ -207,5 +207,5 @@ fn deliver(
             }
             (cc, msgs)
         };
-    merge_cores(par_map(parts, work), ncores)
+    merge_cores(crate::par::map_parts(ctx.threads, parts, work), ncores)
 }

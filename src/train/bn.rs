@@ -11,8 +11,8 @@
 //! results do not depend on the thread count.
 
 use super::lanes;
-use super::par::{par_map, par_map_mut};
 use crate::model::network::fold_bn;
+use crate::par::{par_map, par_map_mut};
 
 /// Learnable parameters and running statistics of one BatchNorm.
 #[derive(Debug, Clone, PartialEq)]

@@ -18,10 +18,10 @@
 //! by its weight (1, 2, 0.2 in the SpikingRTNH config); the loss is their sum.
 
 use super::assign::Targets;
-use super::par::par_map;
 use crate::detect::anchors::AnchorGrid;
 use crate::detect::coder::CODE_SIZE;
 use crate::detect::iou::limit_period;
+use crate::par::par_map;
 
 /// Loss settings (OpenPCDet / SpikingRTNH defaults).
 #[derive(Debug, Clone, Copy, PartialEq)]

@@ -20,7 +20,7 @@
 //! `act` (the simulator's LIF step,
 //! surrogates, ReLU), `net`, `assign`, `loss`, `optim`,
 //! `data` (samples and flip augmentation), `state` (optimiser sidecar),
-//! `par` (deterministic parallel map), `trainer`.
+//! `trainer`; the parallel phases run on `crate::par`'s pool.
 
 pub mod act;
 pub mod assign;
@@ -32,7 +32,6 @@ pub(crate) mod lanes;
 pub mod loss;
 pub mod net;
 pub mod optim;
-pub mod par;
 pub mod shifted;
 pub mod state;
 pub mod trainer;

@@ -23,7 +23,6 @@ use super::act::{self, Surrogate};
 use super::bn::{self, BnCache, BnState};
 use super::conv::{active_rows, ConvPlan};
 use super::lanes;
-use super::par::{par_map, par_map_mut};
 use crate::error::{Error, InputProblem, Place, Result, TensorProblem};
 use crate::graph::{NodeId, PopId, SynapticGraph};
 use crate::input::VoxelFrame;
@@ -33,6 +32,7 @@ use crate::model::weights::{Tensor, TensorMap};
 use crate::neuron::{Activation, InitMode};
 use crate::ops;
 use crate::output::HeadOutput;
+use crate::par::{par_map, par_map_mut};
 
 /// BatchNorm momentum (PyTorch's default).
 pub const BN_MOMENTUM: f64 = 0.1;

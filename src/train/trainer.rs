@@ -21,7 +21,6 @@ use super::data::{load_sample, roi6, Sample};
 use super::loss::{head_loss, HeadMaps, LossConfig, LossParts};
 use super::net::{Mode, TrainNet};
 use super::optim::{learning_rate, AdamW, Schedule};
-use super::par::par_map;
 use super::state;
 use crate::data::layout::FrameRef;
 use crate::detect::anchors::generate_anchors;
@@ -29,6 +28,7 @@ use crate::error::{Error, InputProblem, Place, Result, Setting};
 use crate::model::init::random_tensors;
 use crate::model::topology::Topology;
 use crate::model::weights::{self, Tensor, TensorMap};
+use crate::par::par_map;
 
 /// Options of a training run.
 #[derive(Debug, Clone, Copy, PartialEq)]
