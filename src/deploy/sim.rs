@@ -636,7 +636,8 @@ fn drive<S: ChipState>(inputs: &Inputs<'_>, opts: SimOptions) -> Result<SimResul
     let mut retire = |p: usize, tau: usize, sp: SpikeList| {
         if let Some(sets) = sets.as_mut() {
             let pop = &g.pops[p];
-            sets[p][tau] = SpikeSet::from_packed(&sp.packed, pop.channels, pop.neurons());
+            sets[p][tau] =
+                SpikeSet::from_packed_on(&sp.packed, pop.channels, pop.neurons(), ctx.threads);
         }
         if keep[p] {
             kept[p][tau] = sp.packed;

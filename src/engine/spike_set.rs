@@ -32,6 +32,51 @@ impl SpikeSet {
         s
     }
 
+    /// `from_packed` on up to `threads` threads, each setting the words of
+    /// one range of neurons (the same set).
+    pub fn from_packed_on(
+        spikes: &[u64],
+        channels: usize,
+        neurons: usize,
+        threads: usize,
+    ) -> SpikeSet {
+        // Below this many spikes a thread costs more than the work.
+        const PAR: usize = 1 << 16;
+        if threads <= 1 || spikes.len() < PAR {
+            return SpikeSet::from_packed(spikes, channels, neurons);
+        }
+        let mut s = SpikeSet::with_room(channels, neurons, spikes.len());
+        let per = s.words.len().div_ceil(threads).max(1);
+        // The spikes ascend by neuron, so each range of words owns a range of spikes.
+        let neuron = |k: u64| {
+            let (site, ch) = unpack(k);
+            site * channels + ch
+        };
+        let mut parts = Vec::new();
+        let mut rest = spikes;
+        for (i, words) in s.words.chunks_mut(per).enumerate() {
+            let end = (i + 1) * per * 64;
+            let n = rest.partition_point(|&k| neuron(k) < end);
+            parts.push((i * per * 64, words, &rest[..n]));
+            rest = &rest[n..];
+        }
+        assert!(rest.is_empty(), "spike outside the population");
+        let lens = crate::par::map_parts(threads, parts, |(first, words, part)| {
+            let mut len = 0u64;
+            for &k in part {
+                let (site, ch) = unpack(k);
+                assert!(ch < channels, "spike outside the population");
+                let i = site * channels + ch - first;
+                let (w, bit) = (&mut words[i / 64], 1u64 << (i % 64));
+                len += u64::from(*w & bit == 0);
+                *w |= bit;
+            }
+            len
+        });
+        s.len = lens.iter().sum();
+        s
+    }
+
     /// The set of the spiking channels `chans` of each `(site, chans)`;
     /// `count` is the number of spikes in all (so that a step without any
     /// allocates nothing).
@@ -140,6 +185,25 @@ mod tests {
             SpikeSet::from_sites(c, n, 5, [(0, &[0u32, 2][..]), (21, &[1, 2]), (49, &[2])]);
         assert_eq!(by_sites, sa);
         assert_ne!(sa, sb);
+    }
+
+    /// Built on threads, a set is the one-thread set, for lists above the
+    /// threshold whose ranges of words split sites.
+    #[test]
+    fn a_set_built_on_threads_equals_the_one_built_on_one() {
+        let (c, sites) = (7, 40_000);
+        let list: Vec<u64> = (0..sites)
+            .flat_map(|s| {
+                (0..c)
+                    .filter(move |ch| (s * 31 + ch * 7) % 3 != 0)
+                    .map(move |ch| pack(s, ch))
+            })
+            .collect();
+        assert!(list.len() > 1 << 16);
+        let one = SpikeSet::from_packed(&list, c, sites * c);
+        for threads in [2, 3, 8] {
+            assert_eq!(SpikeSet::from_packed_on(&list, c, sites * c, threads), one);
+        }
     }
 
     #[test]
