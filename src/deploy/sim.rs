@@ -287,7 +287,10 @@ impl SpikeList {
             }
             (sites, ptr, chans)
         });
-        let (mut sites, mut ptr, mut chans) = (Vec::new(), Vec::new(), Vec::new());
+        let n_sites: usize = parts.iter().map(|(s, _, _)| s.len()).sum();
+        let mut sites = Vec::with_capacity(n_sites);
+        let mut ptr = Vec::with_capacity(n_sites + 1);
+        let mut chans = Vec::with_capacity(packed.len());
         for (s, p, c) in parts {
             let base = chans.len() as u32;
             sites.extend(s);

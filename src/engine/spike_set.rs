@@ -10,12 +10,23 @@
 
 use super::{pack, unpack};
 
-#[derive(Debug, Clone, PartialEq, Eq, Default)]
+#[derive(Debug, Clone, Default)]
 pub struct SpikeSet {
     channels: usize,
     words: Vec<u64>,
     len: u64,
 }
+
+/// Equal spikes: every empty set (a step that a run never filled in
+/// included) equals every other.
+impl PartialEq for SpikeSet {
+    fn eq(&self, other: &SpikeSet) -> bool {
+        self.len == other.len
+            && (self.len == 0 || (self.channels == other.channels && self.words == other.words))
+    }
+}
+
+impl Eq for SpikeSet {}
 
 impl SpikeSet {
     /// The set of `spikes` (packed, each inside the population).
@@ -181,6 +192,7 @@ mod tests {
         assert!(empty.is_empty() && empty.to_packed().is_empty());
         assert_eq!(sa.common(&empty), 0);
         assert_eq!(empty, SpikeSet::from_sites(c, n, 0, []));
+        assert_eq!(empty, SpikeSet::default());
         let by_sites =
             SpikeSet::from_sites(c, n, 5, [(0, &[0u32, 2][..]), (21, &[1, 2]), (49, &[2])]);
         assert_eq!(by_sites, sa);
