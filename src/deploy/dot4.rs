@@ -131,8 +131,8 @@ pub(super) struct SiteQuads {
 }
 
 impl SiteQuads {
-    pub fn new(sp: &SpikeList) -> SiteQuads {
-        let (ptr, q) = group_channels(sp, 4);
+    pub fn new(sp: &SpikeList, threads: usize) -> SiteQuads {
+        let (ptr, q) = group_channels(sp, 4, threads);
         SiteQuads { ptr, q }
     }
 
@@ -147,12 +147,17 @@ impl SiteQuads {
 /// by the quads (`width` 4) and the pairs (`width` 2): `(group, spike
 /// bytes)` with byte `i` 1 when channel `width group + i` spiked, strictly
 /// ascending within a site, and the offsets of each site's groups.
-pub(super) fn group_channels(sp: &SpikeList, width: u32) -> (Vec<u32>, Vec<(u32, u32)>) {
-    // Ranges of whole sites on the list's threads, concatenated in order.
-    let threads = sp.threads().min(sp.sites.len()).max(1);
-    let bounds: Vec<usize> = (0..=threads)
-        .map(|i| sp.sites.len() * i / threads)
-        .collect();
+pub(super) fn group_channels(
+    sp: &SpikeList,
+    width: u32,
+    threads: usize,
+) -> (Vec<u32>, Vec<(u32, u32)>) {
+    // Ranges of whole sites on the threads, concatenated in order.
+    let n = sp.sites.len();
+    let threads = super::sim::list_threads(sp.chans.len(), threads)
+        .min(n)
+        .max(1);
+    let bounds: Vec<usize> = (0..=threads).map(|i| n * i / threads).collect();
     let parts = crate::par::map_parts(threads, bounds.windows(2).collect(), |w| {
         let mut ptr = Vec::with_capacity(w[1] - w[0]);
         let chans = (sp.ptr[w[1]] - sp.ptr[w[0]]) as usize;
@@ -176,15 +181,7 @@ pub(super) fn group_channels(sp: &SpikeList, width: u32) -> (Vec<u32>, Vec<(u32,
         }
         (ptr, g)
     });
-    let mut ptr = Vec::with_capacity(sp.sites.len() + 1);
-    let mut g = Vec::new();
-    for (p, part) in parts {
-        let base = g.len() as u32;
-        ptr.extend(p.into_iter().map(|x| x + base));
-        g.extend(part);
-    }
-    ptr.push(g.len() as u32);
-    (ptr, g)
+    super::sim::concat_csr(parts)
 }
 
 /// Whether this CPU runs `add`.
@@ -368,7 +365,7 @@ mod tests {
             q
         };
         check_against_rows(11, &cases, 20, build, |q, k, sp, got| {
-            let quads = SiteQuads::new(sp);
+            let quads = SiteQuads::new(sp, 1);
             let of = if sp.sites.is_empty() {
                 &[][..]
             } else {

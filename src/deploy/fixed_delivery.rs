@@ -137,14 +137,14 @@ pub(super) fn deliver(
         Some(Form::Quads(q)) => {
             let rows = QuadRows {
                 q,
-                sites: sp.quads(),
+                sites: sp.quads(ctx.threads),
             };
             accumulate(ctx, pr, sp, &rows, nnz, dm, dst)
         }
         Some(Form::Pairs(p)) => {
             let rows = PairRows {
                 p,
-                sites: sp.pairs(),
+                sites: sp.pairs(ctx.threads),
             };
             accumulate(ctx, pr, sp, &rows, nnz, dm, dst)
         }

@@ -107,8 +107,8 @@ impl Site<'_> {
 }
 
 impl SitePairs {
-    pub fn new(sp: &SpikeList) -> SitePairs {
-        let (ptr, p) = group_channels(sp, 2);
+    pub fn new(sp: &SpikeList, threads: usize) -> SitePairs {
+        let (ptr, p) = group_channels(sp, 2, threads);
         SitePairs { ptr, p }
     }
 
@@ -335,7 +335,7 @@ mod tests {
             p
         };
         check_against_rows(12, &cases, 24, build, |p, k, sp, got| {
-            let sites = SitePairs::new(sp);
+            let sites = SitePairs::new(sp, 1);
             let of = if sp.sites.is_empty() {
                 Site::empty()
             } else {
@@ -368,7 +368,7 @@ mod tests {
             let m = vec![x; c_in * c_out];
             let p = Pairs::new(&m, 0, c_in, c_out, gr).expect("byte mantissas");
             let sp = SpikeList::new((0..c_in).map(|ci| crate::engine::pack(0, ci)).collect());
-            let sites = SitePairs::new(&sp);
+            let sites = SitePairs::new(&sp, 1);
             let mut got = vec![0i32; c_out];
             let mut tally = vec![0i32; p.lanes];
             // SAFETY: available() was checked above.

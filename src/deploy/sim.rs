@@ -234,9 +234,6 @@ pub struct SpikeList {
     /// `chans[ptr[i]..ptr[i + 1]]` are the spiking channels of `sites[i]`.
     pub ptr: Vec<u32>,
     pub chans: Vec<u32>,
-    /// Threads that build the list and its quads or pairs (the results do
-    /// not depend on it).
-    threads: usize,
     /// The same spikes as channel quads (`dot4`), built at the first
     /// delivery that asks and shared by the population's other projections.
     quads: std::sync::OnceLock<super::dot4::SiteQuads>,
@@ -248,6 +245,30 @@ pub struct SpikeList {
 /// thread: a thread costs more than the work.
 const PAR_SPIKES: usize = 1 << 15;
 
+/// Threads that build a list of `spikes` spikes, or its quads or pairs.
+pub(super) fn list_threads(spikes: usize, threads: usize) -> usize {
+    if spikes < PAR_SPIKES {
+        1
+    } else {
+        threads.max(1)
+    }
+}
+
+/// Concatenates CSR parts in order: each part's offsets (one per row, the
+/// first 0) move by the items before it, and the end offset follows.
+pub(super) fn concat_csr<T>(parts: Vec<(Vec<u32>, Vec<T>)>) -> (Vec<u32>, Vec<T>) {
+    let rows: usize = parts.iter().map(|(p, _)| p.len()).sum();
+    let mut ptr = Vec::with_capacity(rows + 1);
+    let mut items = Vec::with_capacity(parts.iter().map(|(_, x)| x.len()).sum());
+    for (p, part) in parts {
+        let base = items.len() as u32;
+        ptr.extend(p.into_iter().map(|x| x + base));
+        items.extend(part);
+    }
+    ptr.push(items.len() as u32);
+    (ptr, items)
+}
+
 impl SpikeList {
     pub fn new(packed: Vec<u64>) -> Self {
         SpikeList::on_threads(packed, 1)
@@ -256,11 +277,7 @@ impl SpikeList {
     /// The list of `packed`, its CSR built on up to `threads` threads, each
     /// over a range of whole sites, and concatenated in order.
     pub fn on_threads(packed: Vec<u64>, threads: usize) -> Self {
-        let threads = if packed.len() < PAR_SPIKES {
-            1
-        } else {
-            threads.max(1)
-        };
+        let threads = list_threads(packed.len(), threads);
         // Range bounds moved forward to the next site boundary (and never
         // behind the previous bound).
         let site = |k: u64| unpack(k).0;
@@ -285,44 +302,33 @@ impl SpikeList {
                 }
                 chans.push(c as u32);
             }
-            (sites, ptr, chans)
+            (sites, (ptr, chans))
         });
-        let n_sites: usize = parts.iter().map(|(s, _, _)| s.len()).sum();
-        let mut sites = Vec::with_capacity(n_sites);
-        let mut ptr = Vec::with_capacity(n_sites + 1);
-        let mut chans = Vec::with_capacity(packed.len());
-        for (s, p, c) in parts {
-            let base = chans.len() as u32;
-            sites.extend(s);
-            ptr.extend(p.into_iter().map(|x| x + base));
-            chans.extend(c);
-        }
-        ptr.push(chans.len() as u32);
+        let (sites, csr): (Vec<Vec<u32>>, Vec<_>) = parts.into_iter().unzip();
+        let (ptr, chans) = concat_csr(csr);
+        let sites = sites.concat();
         SpikeList {
             packed,
             sites,
             ptr,
             chans,
-            threads,
             quads: std::sync::OnceLock::new(),
             pairs: std::sync::OnceLock::new(),
         }
     }
 
-    /// Threads that build this list's quads or pairs.
-    pub(super) fn threads(&self) -> usize {
-        self.threads.max(1)
+    /// The spiking channels of every spiking site as quads (`dot4`),
+    /// built on up to `threads` threads.
+    pub(super) fn quads(&self, threads: usize) -> &super::dot4::SiteQuads {
+        self.quads
+            .get_or_init(|| super::dot4::SiteQuads::new(self, threads))
     }
 
-    /// The spiking channels of every spiking site as quads (`dot4`).
-    pub(super) fn quads(&self) -> &super::dot4::SiteQuads {
-        self.quads.get_or_init(|| super::dot4::SiteQuads::new(self))
-    }
-
-    /// The spiking channels of every spiking site as pairs (`pairs`).
-    pub(super) fn pairs(&self) -> &super::pairs::SitePairs {
+    /// The spiking channels of every spiking site as pairs (`pairs`),
+    /// built on up to `threads` threads.
+    pub(super) fn pairs(&self, threads: usize) -> &super::pairs::SitePairs {
         self.pairs
-            .get_or_init(|| super::pairs::SitePairs::new(self))
+            .get_or_init(|| super::pairs::SitePairs::new(self, threads))
     }
 
     /// The spiking channels of site `s` (empty if it did not spike).
@@ -1046,8 +1052,8 @@ mod tests {
                 );
                 for width in [2, 4] {
                     assert_eq!(
-                        super::super::dot4::group_channels(&par, width),
-                        super::super::dot4::group_channels(&one, width),
+                        super::super::dot4::group_channels(&par, width, threads),
+                        super::super::dot4::group_channels(&one, width, 1),
                         "{channels} channels, {threads} threads, width {width}"
                     );
                 }
@@ -1056,7 +1062,7 @@ mod tests {
         let empty = SpikeList::on_threads(Vec::new(), 3);
         assert_eq!((empty.sites.len(), &empty.ptr[..]), (0, &[0u32][..]));
         assert_eq!(
-            super::super::dot4::group_channels(&empty, 2),
+            super::super::dot4::group_channels(&empty, 2, 3),
             (vec![0], vec![])
         );
     }

@@ -77,10 +77,7 @@ impl SpikeSet {
             for &k in part {
                 let (site, ch) = unpack(k);
                 assert!(ch < channels, "spike outside the population");
-                let i = site * channels + ch - first;
-                let (w, bit) = (&mut words[i / 64], 1u64 << (i % 64));
-                len += u64::from(*w & bit == 0);
-                *w |= bit;
+                len += set(words, site * channels + ch - first);
             }
             len
         });
@@ -126,9 +123,7 @@ impl SpikeSet {
             ch < self.channels && i < neurons,
             "spike outside the population"
         );
-        let (w, bit) = (&mut self.words[i / 64], 1u64 << (i % 64));
-        self.len += u64::from(*w & bit == 0);
-        *w |= bit;
+        self.len += set(&mut self.words, i);
     }
 
     /// Spikes in the set.
@@ -162,6 +157,15 @@ impl SpikeSet {
         }
         out
     }
+}
+
+/// Sets bit `i` of `words`; 1 if it was not set before.
+#[inline(always)]
+fn set(words: &mut [u64], i: usize) -> u64 {
+    let (w, bit) = (&mut words[i / 64], 1u64 << (i % 64));
+    let new = u64::from(*w & bit == 0);
+    *w |= bit;
+    new
 }
 
 #[cfg(test)]

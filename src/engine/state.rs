@@ -332,25 +332,30 @@ impl Batch {
     }
 
     /// Packed `(site, channel)` spikes in canonical order (for the record).
-    /// The batch's spikes as a set over the population's `neurons`.
-    pub fn spike_set(&self, channels: usize, neurons: usize) -> super::SpikeSet {
-        let sites = self.parts.iter().flat_map(|part| {
+    /// Every spiking site of the batch with its spiking channels, in order.
+    pub fn spiking_sites(&self) -> impl Iterator<Item = (usize, &[u32])> {
+        self.parts.iter().flat_map(|part| {
             (0..part.ptr.len().saturating_sub(1)).map(move |l| {
                 let chans = &part.chans[part.ptr[l] as usize..part.ptr[l + 1] as usize];
                 (part.site0 + l, chans)
             })
-        });
-        super::SpikeSet::from_sites(channels, neurons, self.events as usize, sites)
+        })
+    }
+
+    /// The batch's spikes as a set over the population's `neurons`.
+    pub fn spike_set(&self, channels: usize, neurons: usize) -> super::SpikeSet {
+        super::SpikeSet::from_sites(
+            channels,
+            neurons,
+            self.events as usize,
+            self.spiking_sites(),
+        )
     }
 
     pub fn packed(&self) -> Vec<u64> {
         let mut out = Vec::with_capacity(self.events as usize);
-        for part in &self.parts {
-            for l in 0..part.ptr.len().saturating_sub(1) {
-                for &ch in &part.chans[part.ptr[l] as usize..part.ptr[l + 1] as usize] {
-                    out.push(super::pack(part.site0 + l, ch as usize));
-                }
-            }
+        for (site, chans) in self.spiking_sites() {
+            out.extend(chans.iter().map(|&ch| super::pack(site, ch as usize)));
         }
         out
     }
