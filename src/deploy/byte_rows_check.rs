@@ -1,4 +1,4 @@
-//! Test support shared by the byte-mantissa accumulations (`dot4`, `pairs`):
+//! Test support shared by the byte-mantissa accumulations (`dot4`, `rows8`):
 //! the plain reference they are compared with, the random cases that drive
 //! both, and the checks of what their constructors refuse.
 //!

@@ -73,7 +73,8 @@ impl Quads {
 }
 
 /// Byte mantissas interleaved `width` input channels at a time, shared by
-/// the VNNI quads (`width` 4) and the AVX2 pairs (`width` 2): weight `w[(g *
+/// the VNNI quads (`width` 4) and the AVX2 byte rows (`rows8`, `width` 1,
+/// one row per channel padded to `stride` outputs): weight `w[(g *
 /// stride + co) * width + i]` is channel `width g + i`'s mantissa for output
 /// `co` (outputs `c_out..stride` stay zero), and each group `g` has a tally
 /// row of `lanes` lanes of `width` bytes: 1 per channel, then its zero
@@ -143,10 +144,10 @@ impl SiteQuads {
     }
 }
 
-/// Every spiking site's channels of `sp` grouped `width` at a time, shared
-/// by the quads (`width` 4) and the pairs (`width` 2): `(group, spike
-/// bytes)` with byte `i` 1 when channel `width group + i` spiked, strictly
-/// ascending within a site, and the offsets of each site's groups.
+/// Every spiking site's channels of `sp` grouped `width` at a time (the
+/// quads' `width` is 4): `(group, spike bytes)` with byte `i` 1 when channel
+/// `width group + i` spiked, strictly ascending within a site, and the
+/// offsets of each site's groups.
 pub(super) fn group_channels(
     sp: &SpikeList,
     width: u32,
@@ -169,8 +170,8 @@ pub(super) fn group_channels(
                 let bit = 1u32 << (8 * (ci % width));
                 match g[start..].last_mut() {
                     Some(e) if e.0 == ci / width => e.1 |= bit,
-                    // `pairs::add` checks only a site's last pair against its
-                    // bounds, which needs the groups ascending.
+                    // A list's channels ascend within a site, so its groups
+                    // do too; anything else is a broken list.
                     Some(e) => {
                         assert!(e.0 < ci / width, "spiking channels not ascending");
                         g.push((ci / width, bit));

@@ -22,14 +22,15 @@
 //! CPU has (`simd::dispatch`). With AVX-512 VNNI and weights that fit
 //! bytes (`Form::Quads`), `dot4` adds four channels' rows per instruction
 //! and tallies the synaptic ops in the same pass; with AVX2 but no VNNI
-//! (`Form::Pairs`), `pairs` does the same two channels per instruction.
+//! (`Form::Rows8`), `rows8` adds byte rows one channel at a time in i16
+//! lanes with the same tally.
 //! The results do not depend on the path taken.
 
 use super::dot4::{Groups, Quads, SiteQuads, Tally};
 use super::fixed_pop::{Part, PopState};
 use super::lif_fixed::{tag, State};
 use super::mapping::PopMap;
-use super::pairs::{Pairs, SitePairs};
+use super::rows8::Rows8;
 use super::sim::{aligned_bounds, merge_cores, parts_for, Counts, Ctx, Message, SpikeList};
 use crate::engine::delivery::src_site_ranges;
 use crate::engine::unpack;
@@ -55,8 +56,8 @@ pub(super) fn stored_per_group(w: &[i32], rows: usize, c_out: usize, dm: &PopMap
 pub(super) enum Bytes {
     /// AVX-512 VNNI: four channels per instruction (`dot4`).
     Quads,
-    /// AVX2 without VNNI: two channels per instruction (`pairs`).
-    Pairs,
+    /// AVX2 without VNNI: byte rows summed in i16 lanes (`rows8`).
+    Rows8,
     /// Neither: i16 or i32 weights read channel by channel.
     None,
 }
@@ -66,8 +67,8 @@ impl Bytes {
     pub fn available() -> Bytes {
         if super::dot4::available() {
             Bytes::Quads
-        } else if super::pairs::available() {
-            Bytes::Pairs
+        } else if super::rows8::available() {
+            Bytes::Rows8
         } else {
             Bytes::None
         }
@@ -78,8 +79,8 @@ impl Bytes {
 pub(super) enum Form {
     /// Byte mantissas, four input channels per VNNI instruction (`dot4`).
     Quads(Quads),
-    /// Byte mantissas, two input channels per AVX2 instruction (`pairs`).
-    Pairs(Pairs),
+    /// Byte mantissas, one input channel at a time in i16 lanes (`rows8`).
+    Rows8(Rows8),
     /// i16 mantissas with one shift (`narrow`).
     Narrow(Vec<i16>, u32),
 }
@@ -112,7 +113,7 @@ impl Form {
         let form = match bytes {
             _ if !fits => None,
             Bytes::Quads => Quads::new(&m, shift, pr.c_in, pr.c_out, gr).map(Form::Quads),
-            Bytes::Pairs => Pairs::new(&m, shift, pr.c_in, pr.c_out, gr).map(Form::Pairs),
+            Bytes::Rows8 => Rows8::new(&m, shift, pr.c_in, pr.c_out, gr).map(Form::Rows8),
             Bytes::None => None,
         };
         Some(form.unwrap_or(Form::Narrow(m, shift)))
@@ -141,13 +142,7 @@ pub(super) fn deliver(
             };
             accumulate(ctx, pr, sp, &rows, nnz, dm, dst)
         }
-        Some(Form::Pairs(p)) => {
-            let rows = PairRows {
-                p,
-                sites: sp.pairs(ctx.threads),
-            };
-            accumulate(ctx, pr, sp, &rows, nnz, dm, dst)
-        }
+        Some(Form::Rows8(p)) => accumulate(ctx, pr, sp, &ByteRows { p }, nnz, dm, dst),
         Some(Form::Narrow(w, shift)) => {
             accumulate(ctx, pr, sp, &Rows::of(w, *shift, pr), nnz, dm, dst)
         }
@@ -259,21 +254,20 @@ impl Adder for QuadRows<'_> {
     }
 }
 
-/// Weight rows read two channels at a time (`pairs`).
-struct PairRows<'a> {
-    p: &'a Pairs,
-    sites: &'a SitePairs,
+/// Byte weight rows read one channel at a time into i16 lanes (`rows8`).
+struct ByteRows<'a> {
+    p: &'a Rows8,
 }
 
-impl Adder for PairRows<'_> {
+impl Adder for ByteRows<'_> {
     fn tally_lanes(&self) -> usize {
         self.p.lanes
     }
 
     #[inline(always)]
-    fn add(&self, acc: &mut [i32], tally: &mut [i32], k: usize, t: usize, _chans: &[u32]) {
-        // SAFETY: a `Form::Pairs` exists only when `pairs::available()`.
-        unsafe { super::pairs::add(acc, tally, self.p.offset(k), self.sites.of(t), self.p.shift) }
+    fn add(&self, acc: &mut [i32], tally: &mut [i32], k: usize, _t: usize, chans: &[u32]) {
+        // SAFETY: a `Form::Rows8` exists only when `rows8::available()`.
+        unsafe { super::rows8::add(acc, tally, self.p.offset(k), chans, self.p.shift) }
     }
 }
 

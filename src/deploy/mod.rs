@@ -9,7 +9,7 @@
 //! driver; `fixed_pop` and `fixed_delivery` the event-driven state,
 //! `sim_reference` the per-neuron reference; `simd` the run-time SIMD
 //! dispatch of its integer loops, `dot4` its VNNI accumulation,
-//! `pairs` its AVX2 byte accumulation without VNNI), `timing` (simple and detailed latency), `report`, `sanafe` (export).
+//! `rows8` its AVX2 byte accumulation without VNNI), `timing` (simple and detailed latency), `report`, `sanafe` (export).
 
 #[cfg(test)]
 mod byte_rows_check;
@@ -22,10 +22,10 @@ pub mod hw;
 pub mod lif_fixed;
 pub mod mapping;
 pub mod noc;
-pub(crate) mod pairs;
 pub mod placement;
 pub mod quant;
 pub mod report;
+mod rows8;
 pub mod sanafe;
 pub mod sim;
 pub mod sim_reference;

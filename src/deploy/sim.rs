@@ -237,15 +237,13 @@ pub struct SpikeList {
     /// The same spikes as channel quads (`dot4`), built at the first
     /// delivery that asks and shared by the population's other projections.
     quads: std::sync::OnceLock<super::dot4::SiteQuads>,
-    /// The same as channel pairs (`pairs`), shared in the same way.
-    pairs: std::sync::OnceLock<super::pairs::SitePairs>,
 }
 
-/// Below this many spikes a list and its quads or pairs are built on one
+/// Below this many spikes a list and its quads are built on one
 /// thread: a thread costs more than the work.
 const PAR_SPIKES: usize = 1 << 15;
 
-/// Threads that build a list of `spikes` spikes, or its quads or pairs.
+/// Threads that build a list of `spikes` spikes, or its quads.
 pub(super) fn list_threads(spikes: usize, threads: usize) -> usize {
     if spikes < PAR_SPIKES {
         1
@@ -313,7 +311,6 @@ impl SpikeList {
             ptr,
             chans,
             quads: std::sync::OnceLock::new(),
-            pairs: std::sync::OnceLock::new(),
         }
     }
 
@@ -322,13 +319,6 @@ impl SpikeList {
     pub(super) fn quads(&self, threads: usize) -> &super::dot4::SiteQuads {
         self.quads
             .get_or_init(|| super::dot4::SiteQuads::new(self, threads))
-    }
-
-    /// The spiking channels of every spiking site as pairs (`pairs`),
-    /// built on up to `threads` threads.
-    pub(super) fn pairs(&self, threads: usize) -> &super::pairs::SitePairs {
-        self.pairs
-            .get_or_init(|| super::pairs::SitePairs::new(self, threads))
     }
 
     /// The spiking channels of site `s` (empty if it did not spike).
@@ -1022,7 +1012,7 @@ mod tests {
     use super::*;
     use rand::{Rng, SeedableRng};
 
-    /// Built on several threads, a list and its quads and pairs are the
+    /// Built on several threads, a list and its channel groups are the
     /// one-thread ones: random lists above the threshold, with runs of
     /// sites of one channel and sites of every channel (so that a range
     /// bound falls inside a site and moves).
