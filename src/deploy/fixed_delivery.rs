@@ -497,16 +497,26 @@ pub(super) fn target_site_blocks(
     out.clear();
     let [z, y, x] = pr.src_grid.coords(s);
     let (ny, nx) = (pr.dst_grid.y, pr.dst_grid.x);
+    // The axis tables list targets ascending, and a row's runs ascend and
+    // lie inside the row, so the sites' intervals come in ascending order:
+    // their blocks are merged as they come, without a sort.
+    // Block sizes are mostly powers of two: a shift, not a division.
+    let pow2 = spb.is_power_of_two().then(|| spb.trailing_zeros());
+    let block = |site: usize| pow2.map_or_else(|| site / spb, |sh| site >> sh);
     for &(oz, _) in pr.fwd[0].of(z) {
         for &(oy, _) in pr.fwd[1].of(y) {
             let row0 = (oz as usize * ny + oy as usize) * nx;
             for &(a, b) in &runs[x] {
-                out.extend((row0 + a) / spb..=(row0 + b) / spb);
+                let (lo, hi) = (block(row0 + a), block(row0 + b));
+                let from = match out.last() {
+                    Some(&last) => lo.max(last + 1),
+                    None => lo,
+                };
+                out.extend(from..=hi);
             }
         }
     }
-    out.sort_unstable();
-    out.dedup();
+    debug_assert!(out.windows(2).all(|w| w[0] < w[1]), "blocks ascend");
 }
 
 /// Counts the messages (and hops) of every spike; keeps them with their
