@@ -1139,6 +1139,24 @@ mod issue13 {
         }
     }
 
+    /// `open` retried while it reports the lock held, for up to ten
+    /// seconds: a process that another test thread forks in the meantime
+    /// inherits the lock's descriptor until it execs, and holds the flock
+    /// with it (this made the test fail once under a loaded CI).
+    fn open_once_released<T>(
+        open: impl Fn() -> spikingrtnh::error::Result<T>,
+    ) -> spikingrtnh::error::Result<T> {
+        let start = std::time::Instant::now();
+        loop {
+            match open() {
+                Err(Error::Locked { .. }) if start.elapsed().as_secs() < 10 => {
+                    std::thread::sleep(std::time::Duration::from_millis(20));
+                }
+                r => return r,
+            }
+        }
+    }
+
     #[test]
     fn eval_output_is_keyed_by_content_and_priced_per_table() {
         use spikingrtnh::data::layout::{load_split, Layout};
@@ -1178,9 +1196,10 @@ mod issue13 {
         let first = r.run(&frames, &|_| {}).unwrap();
         drop(lock);
         // Other weights into the same --out: refused, naming what differs.
-        let err = runner(&plan, &decoder, &out, &"b".repeat(64), CostTable::default())
-            .open()
-            .unwrap_err();
+        let err = open_once_released(|| {
+            runner(&plan, &decoder, &out, &"b".repeat(64), CostTable::default()).open()
+        })
+        .unwrap_err();
         assert!(matches!(err, Error::Mismatch { .. }), "{err}");
         assert_mentions(
             &err.to_string(),
@@ -1198,7 +1217,7 @@ mod issue13 {
         )
         .unwrap();
         let again = runner(&plan, &decoder, &out, &a, loihi);
-        let _l = again.open().unwrap();
+        let _l = open_once_released(|| again.open()).unwrap();
         // Rows that disagree with the JSON are repaired by the rerun.
         let rows = again.rows_path(&frames[0].seq, &frames[0].name);
         let good_rows = std::fs::read(&rows).unwrap();
