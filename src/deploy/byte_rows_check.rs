@@ -53,6 +53,17 @@ pub(super) fn check_refusals(new: impl Fn(&[i16], u32, usize, usize, Groups) -> 
     assert!(new(&[0; 127], 0, 1, 127, zeros).is_some());
 }
 
+/// `(c_in, c_out, group size)` cases that every byte form runs: a single
+/// channel, odd channel counts, 16-lane tails, partial last groups.
+pub(super) const CASES: [(usize, usize, usize); 6] = [
+    (1, 1, 1),
+    (3, 5, 2),
+    (8, 16, 16),
+    (13, 64, 5),
+    (64, 80, 32),
+    (130, 128, 4),
+];
+
 /// Random byte mantissas: a quarter zero, an eighth each at -128 and 127,
 /// the rest uniform over a signed byte.
 fn mantissa(rng: &mut rand_chacha::ChaCha8Rng) -> i16 {

@@ -337,7 +337,7 @@ pub(super) unsafe fn add(
 
 #[cfg(test)]
 mod tests {
-    use super::super::byte_rows_check::{check_against_rows, check_refusals};
+    use super::super::byte_rows_check::{check_against_rows, check_refusals, CASES};
     use super::*;
 
     /// Random byte mantissas (some zero, some at -128 and 127) and spike
@@ -351,21 +351,12 @@ mod tests {
         if !available() {
             return;
         }
-        // Input channels, output channels and group sizes of the cases.
-        let cases = [
-            (1, 1, 1),
-            (3, 5, 2),
-            (8, 16, 16),
-            (13, 64, 5),
-            (64, 80, 32),
-            (130, 128, 4),
-        ];
         let build = |m: &[i16], c_in, c_out, gr| {
             let q = Quads::new(m, 7, c_in, c_out, gr).expect("byte mantissas");
             assert_eq!(q.shift, 7);
             q
         };
-        check_against_rows(11, &cases, 20, build, |q, k, sp, got| {
+        check_against_rows(11, &CASES, 20, build, |q, k, sp, got| {
             let quads = SiteQuads::new(sp, 1);
             let of = if sp.sites.is_empty() {
                 &[][..]

@@ -268,7 +268,7 @@ pub(super) unsafe fn add(_: &mut [i32], _: &mut [i32], _: Offset<'_>, _: &[u32],
 
 #[cfg(test)]
 mod tests {
-    use super::super::byte_rows_check::{check_against_rows, check_refusals};
+    use super::super::byte_rows_check::{check_against_rows, check_refusals, CASES};
     use super::*;
 
     /// Random byte mantissas (some zero, some at -128 and 127) and spike
@@ -283,17 +283,8 @@ mod tests {
         if !available() {
             return;
         }
-        // Input channels, output channels and group sizes of the cases.
-        let cases = [
-            (1, 1, 1),
-            (3, 5, 2),
-            (8, 16, 16),
-            (13, 64, 5),
-            (64, 80, 32),
-            (130, 128, 4),
-            (256, 256, 64),
-            (300, 200, 8),
-        ];
+        // The shared cases, every pass width, and more than 255 channels.
+        let cases = [&CASES[..], &[(256, 256, 64), (300, 200, 8)]].concat();
         let build = |m: &[i16], c_in, c_out, gr| {
             let p = Rows8::new(m, 7, c_in, c_out, gr).expect("byte mantissas");
             assert_eq!(p.shift, 7);
