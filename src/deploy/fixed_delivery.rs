@@ -266,7 +266,8 @@ impl Adder for ByteRows<'_> {
 
     #[inline(always)]
     fn add(&self, acc: &mut [i32], tally: &mut [i32], k: usize, _t: usize, chans: &[u32]) {
-        // SAFETY: a `Form::Rows8` exists only when `rows8::available()`.
+        // SAFETY: a `Form::Rows8` exists only when `rows8::available()`, and
+        // a spike list's channels ascend within a site (`SpikeList::on_threads`).
         unsafe { super::rows8::add(acc, tally, self.p.offset(k), chans, self.p.shift) }
     }
 }

@@ -273,7 +273,9 @@ impl SpikeList {
     }
 
     /// The list of `packed`, its CSR built on up to `threads` threads, each
-    /// over a range of whole sites, and concatenated in order.
+    /// over a range of whole sites, and concatenated in order. Panics unless
+    /// `packed` strictly ascends: the accumulation reads a site's channels
+    /// with one bounds check, on the last (largest) one (`rows8::add`).
     pub fn on_threads(packed: Vec<u64>, threads: usize) -> Self {
         let threads = list_threads(packed.len(), threads);
         // Range bounds moved forward to the next site boundary (and never
@@ -288,11 +290,21 @@ impl SpikeList {
             bounds[i] = b;
         }
         let ranges: Vec<&[u64]> = bounds.windows(2).map(|w| &packed[w[0]..w[1]]).collect();
+        // Each range checks its own order; these are the seams between them.
+        for &b in &bounds[1..threads] {
+            assert!(
+                b == 0 || b == packed.len() || packed[b - 1] < packed[b],
+                "spikes not strictly ascending"
+            );
+        }
         let parts = crate::par::map_parts(threads, ranges, |r| {
             let mut sites = Vec::new();
             let mut ptr = Vec::new();
             let mut chans = Vec::with_capacity(r.len());
+            let mut prev = None;
             for &k in r {
+                assert!(prev < Some(k), "spikes not strictly ascending");
+                prev = Some(k);
                 let (s, c) = unpack(k);
                 if sites.last() != Some(&(s as u32)) {
                     sites.push(s as u32);
@@ -1011,6 +1023,19 @@ fn host_readouts(
 mod tests {
     use super::*;
     use rand::{Rng, SeedableRng};
+
+    /// A list whose spikes do not strictly ascend is refused (a panic), on
+    /// one thread and at the seam between two threads' ranges.
+    #[test]
+    fn a_list_out_of_order_is_refused() {
+        let one = std::panic::catch_unwind(|| SpikeList::new(vec![pack(1, 2), pack(1, 1)]));
+        assert!(one.is_err());
+        let n = 2 * PAR_SPIKES;
+        let mut packed: Vec<u64> = (0..n).map(|s| pack(s, 0)).collect();
+        packed.swap(n / 2 - 1, n / 2);
+        let seam = std::panic::catch_unwind(|| SpikeList::on_threads(packed, 2));
+        assert!(seam.is_err());
+    }
 
     /// Built on several threads, a list and its channel groups are the
     /// one-thread ones: random lists above the threshold, with runs of
