@@ -87,15 +87,7 @@ fn pool(threads: usize) -> Option<Arc<rayon::ThreadPool>> {
 
 /// `(0..n).map(f)` on up to `threads` workers, results in item order.
 pub fn par_map<R: Send>(threads: usize, n: usize, f: impl Fn(usize) -> R + Sync + Send) -> Vec<R> {
-    let threads = threads.max(1);
-    if threads == 1 || n <= 1 {
-        return (0..n).map(f).collect();
-    }
-    match pool(threads) {
-        // One item per task, so a slow sample does not hold up the others.
-        Some(p) => p.install(|| (0..n).into_par_iter().with_max_len(1).map(f).collect()),
-        None => (0..n).map(f).collect(),
-    }
+    map_parts(threads, (0..n).collect(), f)
 }
 
 /// `f(i, &mut items[i])` for every item on up to `threads` workers,
@@ -106,25 +98,14 @@ pub fn par_map_mut<T: Send, R: Send>(
     items: &mut [T],
     f: impl Fn(usize, &mut T) -> R + Sync + Send,
 ) -> Vec<R> {
-    let threads = threads.max(1);
-    if threads == 1 || items.len() <= 1 {
-        return items.iter_mut().enumerate().map(|(i, t)| f(i, t)).collect();
-    }
-    match pool(threads) {
-        Some(p) => p.install(|| {
-            items
-                .par_iter_mut()
-                .with_max_len(1)
-                .enumerate()
-                .map(|(i, t)| f(i, t))
-                .collect()
-        }),
-        None => items.iter_mut().enumerate().map(|(i, t)| f(i, t)).collect(),
-    }
+    map_parts(threads, items.iter_mut().enumerate().collect(), |(i, t)| {
+        f(i, t)
+    })
 }
 
 /// `parts.into_iter().map(f)` on up to `threads` workers, results in part
-/// order (each part, owned, goes to one worker).
+/// order (each part, owned, goes to one worker; one part per task, so a
+/// slow part does not hold up the others).
 pub fn map_parts<T: Send, R: Send>(
     threads: usize,
     parts: Vec<T>,

@@ -331,7 +331,6 @@ impl Batch {
         (&part.chans[a..b], vals)
     }
 
-    /// Packed `(site, channel)` spikes in canonical order (for the record).
     /// Every spiking site of the batch with its spiking channels, in order.
     pub fn spiking_sites(&self) -> impl Iterator<Item = (usize, &[u32])> {
         self.parts.iter().flat_map(|part| {
@@ -352,6 +351,7 @@ impl Batch {
         )
     }
 
+    /// Packed `(site, channel)` spikes in canonical order (for the record).
     pub fn packed(&self) -> Vec<u64> {
         let mut out = Vec::with_capacity(self.events as usize);
         for (site, chans) in self.spiking_sites() {
