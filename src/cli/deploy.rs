@@ -197,7 +197,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         let chip = dep.as_ref().ok().map(|(d, _)| {
             // The chip run's state, allocated with its pages written while
             // the float run still runs (else the chip run faults them in).
-            d.prepared.warm(g, &d.roles);
+            d.warm(g);
             d.source_spikes(g, &inputs, threads)
                 .and_then(|src| d.chip_run(g, inputs.len(), &src))
         });

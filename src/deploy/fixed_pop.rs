@@ -46,7 +46,7 @@ use super::lif_fixed::{tag, untag, Lanes, State, NONZERO, SATURATED, SPIKED, WRA
 use super::mapping::{Mapping, PopMap};
 use super::quant::Quantized;
 use super::sim::{
-    aligned_bounds, parts_for, ChipState, Counts, Ctx, Delivered, Emitted, Role, Soma, SpikeList,
+    aligned_bounds, parts_for, ChipState, Counts, Ctx, Delivered, Emitted, Prev, Role, Soma,
     StepAt, Update,
 };
 use crate::engine::pack;
@@ -147,6 +147,25 @@ impl PopState {
         }
     }
 
+    /// The state of `pop` before its first step in `self`'s memory, which
+    /// `reset` left with every current zero: the vectors are cut or grown
+    /// (with zeros) to `pop`'s sizes, so only growth allocates.
+    fn reshape(mut self, pop: &crate::graph::Population) -> PopState {
+        let (s, n) = (pop.grid.sites(), pop.neurons());
+        self.c = pop.channels;
+        for f in [&mut self.tracked, &mut self.touched, &mut self.quiet] {
+            f.clear();
+            f.resize(s, false);
+        }
+        // Zeros up to the old length (`reset`); the growth is zeroed too.
+        self.x.truncate(n);
+        self.x.resize(n, 0);
+        self.v.resize(n, 0);
+        self.shared.clear();
+        self.shared.resize(pop.channels, State::default());
+        self
+    }
+
     /// Back to the state of `new` after a run: only tracked sites can hold a
     /// current (delivery tracks every site it reaches, and a released site's
     /// current is zero); `v` of untracked sites is never read.
@@ -194,9 +213,34 @@ impl PopState {
     }
 }
 
-/// Event-driven state of every on-chip population.
+/// Event-driven state of the on-chip populations: a population's state
+/// exists from its first update or delivery to its release, and then
+/// (reset) serves the next population that starts. So a run layer by
+/// layer (`sim::Schedule::Layers`) holds one population's state at a time.
 pub(super) struct EventState {
-    pub pops: Vec<Option<PopState>>,
+    pops: Vec<Option<PopState>>,
+    /// Released states, reset; the spare states of an earlier run at first.
+    pool: Vec<PopState>,
+}
+
+impl EventState {
+    /// The state of population `p`, taken from the pool (the smallest
+    /// that holds it, else the largest) or allocated at its first use.
+    fn pop(&mut self, ctx: &Ctx<'_>, p: usize) -> &mut PopState {
+        let pool = &mut self.pool;
+        self.pops[p].get_or_insert_with(|| {
+            let pop = &ctx.g.pops[p];
+            let n = pop.neurons();
+            let fits = (0..pool.len())
+                .filter(|&i| pool[i].x.capacity() >= n)
+                .min_by_key(|&i| pool[i].x.capacity());
+            let best = fits.or_else(|| (0..pool.len()).max_by_key(|&i| pool[i].x.capacity()));
+            match best {
+                Some(i) => pool.swap_remove(i).reshape(pop),
+                None => PopState::new(pop, false),
+            }
+        })
+    }
 }
 
 /// What the event-driven run prepares once per network (quantisation and
@@ -207,11 +251,11 @@ pub struct Prepared {
     nnz: Vec<Vec<u32>>,
     /// Per projection: its weights in a narrower form (`fixed_delivery::Form`), if they fit.
     forms: Vec<Option<Form>>,
-    /// States of finished runs kept for the next runs (reset when taken):
-    /// their pages are then already mapped. Empty before `warm` or the first
-    /// run; runs at once (frames on several workers) take one each, so
-    /// there are never more than the most runs that were at once.
-    spare: std::sync::Mutex<Vec<Vec<Option<PopState>>>>,
+    /// The states of finished runs (each run's, reset), kept for the next
+    /// runs: their pages are then already mapped. Empty before `warm` or
+    /// the first run; runs at once (frames on several workers) take one
+    /// each, so there are never more than the most runs that were at once.
+    spare: std::sync::Mutex<Vec<Vec<PopState>>>,
 }
 
 impl Prepared {
@@ -247,25 +291,32 @@ impl Prepared {
         }
     }
 
-    /// Allocates the state of a run of `g` now, every page written, and
-    /// adds it to the spare states, so that the next run neither allocates
-    /// nor faults it in (a caller can do this beside other work). About 8
-    /// bytes per on-chip neuron stay allocated while `self` lives.
-    pub fn warm(&self, g: &SynapticGraph, roles: &[Role]) {
-        let pops = (0..g.pops.len())
-            .map(|p| (roles[p] == Role::Chip).then(|| PopState::new(&g.pops[p], true)))
-            .collect();
+    /// Allocates the state of a run of `g` with `opts` now, every page
+    /// written, and adds it to the spare states, so that the next run
+    /// neither allocates nor faults it in (a caller can do this beside other
+    /// work). About 8 bytes per neuron of the largest on-chip population
+    /// (layer by layer, `SimOptions::layer_by_layer`), or of every one
+    /// (step by step), stay allocated while `self` lives.
+    pub fn warm(&self, g: &SynapticGraph, roles: &[Role], opts: &super::sim::SimOptions) {
+        let chip = (0..g.pops.len()).filter(|&p| roles[p] == Role::Chip);
+        let states: Vec<PopState> = if opts.layer_by_layer(g, roles) {
+            chip.max_by_key(|&p| g.pops[p].neurons())
+                .map(|p| PopState::new(&g.pops[p], true))
+                .into_iter()
+                .collect()
+        } else {
+            chip.map(|p| PopState::new(&g.pops[p], true)).collect()
+        };
         self.spare
             .lock()
             .unwrap_or_else(|e| e.into_inner())
-            .push(pops);
+            .push(states);
     }
 
-    /// A spare state, reset, if there is one.
-    fn take_spare(&self) -> Option<Vec<Option<PopState>>> {
-        let mut pops = self.spare.lock().unwrap_or_else(|e| e.into_inner()).pop()?;
-        pops.iter_mut().flatten().for_each(PopState::reset);
-        Some(pops)
+    /// The states of a finished run, if there is one (reset).
+    fn take_spare(&self) -> Vec<PopState> {
+        let mut spare = self.spare.lock().unwrap_or_else(|e| e.into_inner());
+        spare.pop().unwrap_or_default()
     }
 }
 
@@ -294,32 +345,40 @@ struct SharedStep {
 
 impl ChipState for EventState {
     fn new(ctx: &Ctx<'_>) -> Self {
-        if let Some(pops) = ctx.prepared.take_spare() {
-            return EventState { pops };
+        EventState {
+            pops: (0..ctx.g.pops.len()).map(|_| None).collect(),
+            pool: ctx.prepared.take_spare(),
         }
-        let pops = (0..ctx.g.pops.len())
-            .map(|p| (ctx.roles[p] == Role::Chip).then(|| PopState::new(&ctx.g.pops[p], false)))
-            .collect();
-        EventState { pops }
     }
 
-    fn finish(self, ctx: &Ctx<'_>) {
-        // Kept for the next run (reset when taken).
+    fn release(&mut self, ctx: &Ctx<'_>, p: usize) {
+        if let Some(mut ps) = self.pops[p].take() {
+            debug_assert_eq!(ctx.roles[p], Role::Chip);
+            ps.reset();
+            self.pool.push(ps);
+        }
+    }
+
+    fn finish(mut self, ctx: &Ctx<'_>) {
+        // Kept for the next run, reset.
+        for p in 0..self.pops.len() {
+            self.release(ctx, p);
+        }
         ctx.prepared
             .spare
             .lock()
             .unwrap_or_else(|e| e.into_inner())
-            .push(self.pops);
+            .push(self.pool);
     }
 
     fn update(&mut self, ctx: &Ctx<'_>, p: usize, at: &StepAt<'_>) -> Update {
-        let ps = self.pops[p].as_mut().expect("chip state");
+        let ps = self.pop(ctx, p);
         update_pop(ctx, p, ps, at.window, at.base_ps, at.prev)
     }
 
     fn deliver(&mut self, ctx: &Ctx<'_>, j: usize, (sp, emit): &Emitted) -> Delivered {
         let d = ctx.g.projs[j].dst.index();
-        let ps = self.pops[d].as_mut().expect("chip");
+        let ps = self.pop(ctx, d);
         let prep = ctx.prepared;
         let form = prep.forms[j].as_ref();
         super::fixed_delivery::deliver(ctx, j, sp, emit, &prep.nnz[j], form, ps)
@@ -376,11 +435,11 @@ fn step_shared(ctx: &Ctx<'_>, p: usize, ps: &mut PopState, window: bool) -> Shar
 
 /// Whether neuron (site `o`, channel `co`) of `p` received a spike through
 /// a stored (non-zero) synapse in the previous step's delivery.
-fn had_input(ctx: &Ctx<'_>, p: usize, o: usize, co: usize, prev: &[Option<SpikeList>]) -> bool {
+fn had_input(ctx: &Ctx<'_>, p: usize, o: usize, co: usize, prev: Prev<'_>) -> bool {
     let g = ctx.g;
     for &j in &g.pops[p].incoming {
         let pr = &g.projs[j];
-        let (Some(sp), Some(qj)) = (prev[pr.src.index()].as_ref(), ctx.q.projs[j].as_ref()) else {
+        let (Some(sp), Some(qj)) = (prev.of(pr.src.index()), ctx.q.projs[j].as_ref()) else {
             continue;
         };
         let [z, y, x] = pr.dst_grid.coords(o);
@@ -409,7 +468,7 @@ fn update_pop(
     ps: &mut PopState,
     window: bool,
     base_ps: &[u64],
-    prev: &[Option<SpikeList>],
+    prev: Prev<'_>,
 ) -> Update {
     let qp = ctx.q.pops[p].as_ref().expect("checked");
     let m = ctx.map.pops[p].as_ref().expect("checked");
@@ -461,7 +520,7 @@ struct UpdatePart<'a, 'b> {
     ctx: &'a Ctx<'a>,
     p: usize,
     c: usize,
-    prev: &'a [Option<SpikeList>],
+    prev: Prev<'a>,
     base_ps: &'a [u64],
     sh: &'a SharedStep,
     /// Per channel: the shared tagged voltage after this step.

@@ -303,6 +303,23 @@ impl Deployment {
             .collect())
     }
 
+    /// The options of the chip run of a frame.
+    fn sim_options(&self) -> SimOptions {
+        SimOptions {
+            threads: self.cfg.threads,
+            chip_steps: None,
+            record_spike_sets: true,
+            detailed_latency: self.cfg.timing == TimingModel::Detailed,
+            ..SimOptions::default()
+        }
+    }
+
+    /// Allocates the next chip run's state now, its pages written
+    /// (`sim::Prepared::warm`), so that a caller can do it beside other work.
+    pub fn warm(&self, g: &SynapticGraph) {
+        self.prepared.warm(g, &self.roles, &self.sim_options());
+    }
+
     /// The fixed-point chip run of one frame of `float_steps` steps, driven
     /// by the sources' spikes.
     pub fn chip_run(
@@ -311,7 +328,6 @@ impl Deployment {
         float_steps: usize,
         sources: &[Source],
     ) -> Result<SimResult> {
-        let detailed = self.cfg.timing == TimingModel::Detailed;
         sim::run_prepared(
             g,
             &self.cfg.hw,
@@ -320,13 +336,7 @@ impl Deployment {
             &self.roles,
             sources,
             float_steps,
-            SimOptions {
-                threads: self.cfg.threads,
-                chip_steps: None,
-                record_spike_sets: true,
-                detailed_latency: detailed,
-                ..SimOptions::default()
-            },
+            self.sim_options(),
             &self.prepared,
         )
     }

@@ -23,6 +23,21 @@
 //! Counts of step `tau` are what happens in step `tau`: messages, hops and
 //! synaptic ops belong to the step that sends them.
 //!
+//! Schedule: the driver executes updates `(population, step)` and
+//! deliveries `(projection, step)` in one of two orders (`Schedule`), with
+//! the same results: step by step (every update of a step in population
+//! order, then every delivery of its spikes), or layer by layer (each
+//! population through every step, its update and then the deliveries of
+//! its sources' spikes of that step into it). A population's state sees
+//! the same sequence either way, since only its own updates and the
+//! deliveries into it touch it, and its sources are done before it starts.
+//! Layer by layer holds one population's state at a time, but every
+//! population's spike lists until its last destination is done; step by
+//! step holds every state and two steps' lists. Messages are kept (for the
+//! detailed timing) only step by step, so that one step's are held. A spike
+//! list leaves the run's working set after its last reader, a state after
+//! its last update or delivery.
+//!
 //! Two implementations of the chip's state follow this contract: `fixed_pop`
 //! and `fixed_delivery` (the run, event-driven: only sites that received
 //! input and have not yet returned to the shared state hold state, the
@@ -93,6 +108,42 @@ pub struct SimOptions {
     /// Run the per-neuron reference (`sim_reference`) instead of the
     /// event-driven state (the same results, far slower; for tests).
     pub per_neuron: bool,
+    /// The order in which the run goes through populations and steps.
+    pub schedule: Schedule,
+}
+
+/// The order of a run's work; the results do not depend on it.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub enum Schedule {
+    /// Layer by layer unless messages are kept (`record_messages`,
+    /// `detailed_latency`): those are worked out step by step, so that
+    /// only one step's messages are held.
+    #[default]
+    Auto,
+    /// Step by step: every population's update in a step, then every
+    /// delivery of that step's spikes. All on-chip state is held at once.
+    Steps,
+    /// Layer by layer: each population through every step (its update,
+    /// then the deliveries of its sources' spikes of that step into it),
+    /// so that one population's state is held at a time and its memory
+    /// serves the next. Every population's spikes are held until its last
+    /// destination is done, and with kept messages so are every step's.
+    /// Step by step where an on-chip population comes before one of its
+    /// sources.
+    Layers,
+}
+
+impl SimOptions {
+    /// Whether the run keeps every message (for the detailed timing or
+    /// for the caller).
+    pub fn keeps_messages(&self) -> bool {
+        self.record_messages || self.detailed_latency
+    }
+
+    /// Whether a run of `g` with these options goes layer by layer.
+    pub fn layer_by_layer(&self, g: &SynapticGraph, roles: &[Role]) -> bool {
+        layer_by_layer(g, roles, self.schedule, self.keeps_messages())
+    }
 }
 
 impl Default for SimOptions {
@@ -106,6 +157,7 @@ impl Default for SimOptions {
             record_messages: false,
             detailed_latency: false,
             per_neuron: false,
+            schedule: Schedule::Auto,
         }
     }
 }
@@ -501,7 +553,22 @@ pub(super) struct StepAt<'a> {
     /// Each core's soma time so far in the step (ps).
     pub base_ps: &'a [u64],
     /// The spikes of the previous step (delivered into this step's input).
-    pub prev: &'a [Option<SpikeList>],
+    pub prev: Prev<'a>,
+}
+
+/// Every population's spikes of the step before the one being updated.
+#[derive(Clone, Copy)]
+pub(super) struct Prev<'a> {
+    lists: &'a [Vec<Option<Emitted>>],
+    tau: Option<usize>,
+}
+
+impl<'a> Prev<'a> {
+    /// The spikes of `pop` in the previous step (`None` in the first step,
+    /// or for a population without spikes there).
+    pub fn of(&self, pop: usize) -> Option<&'a SpikeList> {
+        self.lists[pop].get(self.tau?)?.as_ref().map(|e| &e.0)
+    }
 }
 
 /// The state of the on-chip populations in one implementation.
@@ -514,6 +581,9 @@ pub(super) trait ChipState: Sized {
     fn deliver(&mut self, ctx: &Ctx<'_>, j: usize, em: &Emitted) -> Delivered;
     /// The voltage of every neuron of `p`.
     fn voltages(&self, ctx: &Ctx<'_>, p: usize) -> Vec<i32>;
+    /// Population `p`'s state is touched no more in this run (its memory
+    /// may serve a later population).
+    fn release(&mut self, _ctx: &Ctx<'_>, _p: usize) {}
     /// The end of the run (the state may be kept for another).
     fn finish(self, _ctx: &Ctx<'_>) {}
 }
@@ -578,7 +648,147 @@ struct Inputs<'a> {
     prepared: &'a Prepared,
 }
 
-/// Runs `S` through every chip step.
+/// One action of a run: what the driver executes, in its schedule's order.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Act {
+    /// Population `p` in chip step `tau`: a source emits its given spikes,
+    /// an on-chip population is updated.
+    Update { p: usize, tau: usize },
+    /// The spikes of projection `j`'s source in chip step `tau`, delivered
+    /// through `j` into its (on-chip) destination.
+    Deliver { j: usize, tau: usize },
+    /// Chip step `tau` is complete: its counts (and detailed latency) are
+    /// summed up.
+    EndStep { tau: usize },
+}
+
+/// Whether `schedule` runs layer by layer on `g`: it must be asked for (or
+/// be `Auto` without kept messages), and every on-chip population's
+/// sources must come before it.
+fn layer_by_layer(
+    g: &SynapticGraph,
+    roles: &[Role],
+    schedule: Schedule,
+    keep_messages: bool,
+) -> bool {
+    let asked = match schedule {
+        Schedule::Auto => !keep_messages,
+        Schedule::Steps => false,
+        Schedule::Layers => true,
+    };
+    asked
+        && (0..g.pops.len())
+            .filter(|&p| roles[p] == Role::Chip)
+            .all(|p| {
+                g.pops[p]
+                    .incoming
+                    .iter()
+                    .all(|&j| g.projs[j].src.index() < p)
+            })
+}
+
+/// The actions of a run of `chip_steps` steps, in step order (every update
+/// of a step, then every delivery of its spikes, in population order) or
+/// layer by layer (each population through every step: its update, then the
+/// deliveries of its sources' spikes of that step into it).
+fn schedule(g: &SynapticGraph, roles: &[Role], chip_steps: usize, layers: bool) -> Vec<Act> {
+    let np = g.pops.len();
+    let active = |p: usize| matches!(roles[p], Role::Source | Role::Chip);
+    let into_chip = |j: usize| roles[g.projs[j].dst.index()] == Role::Chip;
+    let mut acts = Vec::new();
+    if layers {
+        for p in (0..np).filter(|&p| active(p)) {
+            // The deliveries into `p` in step order's order: by source, then
+            // by the source's list of projections.
+            let mut incoming: Vec<(usize, usize, usize)> = Vec::new();
+            if roles[p] == Role::Chip {
+                for s in (0..p).filter(|&s| active(s)) {
+                    for (k, &j) in g.pops[s].outgoing.iter().enumerate() {
+                        if g.projs[j].dst.index() == p {
+                            incoming.push((s, k, j));
+                        }
+                    }
+                }
+            }
+            for tau in 0..chip_steps {
+                acts.push(Act::Update { p, tau });
+                acts.extend(incoming.iter().map(|&(_, _, j)| Act::Deliver { j, tau }));
+            }
+        }
+        acts.extend((0..chip_steps).map(|tau| Act::EndStep { tau }));
+    } else {
+        for tau in 0..chip_steps {
+            acts.extend(
+                (0..np)
+                    .filter(|&p| active(p))
+                    .map(|p| Act::Update { p, tau }),
+            );
+            for p in (0..np).filter(|&p| active(p)) {
+                for &j in g.pops[p].outgoing.iter().filter(|&&j| into_chip(j)) {
+                    acts.push(Act::Deliver { j, tau });
+                }
+            }
+            acts.push(Act::EndStep { tau });
+        }
+    }
+    acts
+}
+
+/// What is read or touched for the last time at each action of a schedule.
+struct LastUses {
+    /// The spike lists `(pop, step)`: a population's list of a step is read
+    /// by the deliveries of that step and by its destinations' updates of
+    /// the next step.
+    lists: Vec<Vec<(usize, usize)>>,
+    /// The populations whose state is touched for the last time.
+    states: Vec<Vec<usize>>,
+}
+
+/// The `LastUses` of `acts`.
+fn last_uses(g: &SynapticGraph, roles: &[Role], acts: &[Act]) -> LastUses {
+    let mut list_last = std::collections::HashMap::new();
+    let mut state_last = vec![usize::MAX; g.pops.len()];
+    for (i, a) in acts.iter().enumerate() {
+        match *a {
+            Act::Update { p, tau } => {
+                list_last.insert((p, tau), i);
+                if roles[p] == Role::Chip {
+                    state_last[p] = i;
+                    if tau > 0 {
+                        for &j in &g.pops[p].incoming {
+                            let s = g.projs[j].src.index();
+                            if matches!(roles[s], Role::Source | Role::Chip) {
+                                list_last.insert((s, tau - 1), i);
+                            }
+                        }
+                    }
+                }
+            }
+            Act::Deliver { j, tau } => {
+                list_last.insert((g.projs[j].src.index(), tau), i);
+                state_last[g.projs[j].dst.index()] = i;
+            }
+            Act::EndStep { .. } => {}
+        }
+    }
+    let mut lists = vec![Vec::new(); acts.len()];
+    for (k, i) in list_last {
+        lists[i].push(k);
+    }
+    // The map's order is arbitrary; retiring in a fixed order keeps every
+    // run's allocations alike (the results do not depend on it).
+    lists.iter_mut().for_each(|l| l.sort_unstable());
+    let mut states = vec![Vec::new(); acts.len()];
+    for (p, &i) in state_last.iter().enumerate() {
+        if i != usize::MAX {
+            states[i].push(p);
+        }
+    }
+    LastUses { lists, states }
+}
+
+/// Runs `S` through every chip step, in the order of `opts.schedule`
+/// (`schedule`; the results do not depend on it).
 fn drive<S: ChipState>(inputs: &Inputs<'_>, opts: SimOptions) -> Result<SimResult> {
     let Inputs {
         g,
@@ -603,7 +813,7 @@ fn drive<S: ChipState>(inputs: &Inputs<'_>, opts: SimOptions) -> Result<SimResul
         map,
         roles,
         threads: opts.threads.max(1),
-        keep_messages: opts.record_messages || opts.detailed_latency,
+        keep_messages: opts.keeps_messages(),
         soma_ps: SomaPs {
             active: ps(lat.neuron_access + lat.neuron_update_active),
             inactive: ps(lat.neuron_access + lat.neuron_update_inactive),
@@ -619,6 +829,9 @@ fn drive<S: ChipState>(inputs: &Inputs<'_>, opts: SimOptions) -> Result<SimResul
             .collect(),
         prepared,
     };
+    let layers = layer_by_layer(g, roles, opts.schedule, ctx.keep_messages);
+    let acts = schedule(g, roles, chip_steps, layers);
+    let last = last_uses(g, roles, &acts);
     let mut state = S::new(&ctx);
     let mapped_per_core = mapped_per_core(g, map, roles);
     let mut rec_v = opts
@@ -635,7 +848,7 @@ fn drive<S: ChipState>(inputs: &Inputs<'_>, opts: SimOptions) -> Result<SimResul
         .collect();
     // `[pop][chip step]` spikes kept after the run: every population's when
     // recording, else those the host readouts need. A step's list moves in
-    // when the next step replaces it in `prev` (no copy).
+    // when it is read no more (no copy).
     let keep: Vec<bool> = (0..np)
         .map(|p| opts.record_spikes || needed_by_host[p])
         .collect();
@@ -643,7 +856,7 @@ fn drive<S: ChipState>(inputs: &Inputs<'_>, opts: SimOptions) -> Result<SimResul
     let mut sets = opts
         .record_spike_sets
         .then(|| vec![vec![SpikeSet::default(); chip_steps]; np]);
-    // A step's spikes leave `prev` into what the run keeps of them.
+    // A step's spikes leave `lists` into what the run keeps of them.
     let mut retire = |p: usize, tau: usize, sp: SpikeList| {
         if let Some(sets) = sets.as_mut() {
             let pop = &g.pops[p];
@@ -654,113 +867,116 @@ fn drive<S: ChipState>(inputs: &Inputs<'_>, opts: SimOptions) -> Result<SimResul
             kept[p][tau] = sp.packed;
         }
     };
-    let mut steps = Vec::with_capacity(chip_steps);
+    // Per chip step: each core's counts, its soma time so far in the step
+    // (ps, for emission times) and the step's messages.
+    let mut per_core: Vec<Vec<Counts>> = (0..chip_steps)
+        .map(|_| {
+            mapped_per_core
+                .iter()
+                .map(|&n| Counts {
+                    neurons_mapped: n,
+                    ..Counts::default()
+                })
+                .collect()
+        })
+        .collect();
+    let mut soma_ps = vec![vec![0u64; ncores]; chip_steps];
+    let mut messages: Vec<Vec<Message>> = vec![Vec::new(); chip_steps];
+    // `[pop][chip step]`: the spikes emitted, held until read no more.
+    let mut lists: Vec<Vec<Option<Emitted>>> = vec![vec![None; chip_steps]; np];
+    let mut steps: Vec<Option<StepCounts>> = vec![None; chip_steps];
     let (mut wraps, mut sats, mut released) = (0u64, 0u64, 0u64);
-    let mut prev: Vec<Option<SpikeList>> = vec![None; np];
-    for tau in 0..chip_steps {
-        let mut per_core = vec![Counts::default(); ncores];
-        for (c, &n) in per_core.iter_mut().zip(&mapped_per_core) {
-            c.neurons_mapped = n;
-        }
-        // Soma time (ps) of each core so far in this step, for emission times.
-        let mut soma_ps = vec![0u64; ncores];
-        // 1. Updates.
-        let mut emitted: Vec<Option<Emitted>> = vec![None; np];
-        for p in 0..np {
-            match roles[p] {
-                Role::Source => {
-                    let s = sources.iter().find(|s| s.pop == p);
-                    let sp = match s {
-                        Some(s) if tau < float_steps => s.spikes[tau].clone(),
-                        _ => Vec::new(),
-                    };
-                    for &k in &sp {
-                        let (site, ch) = unpack(k);
-                        per_core[map.core_of(p, site, ch)].source_spikes += 1;
+    for (i, &act) in acts.iter().enumerate() {
+        match act {
+            Act::Update { p, tau } if roles[p] == Role::Source => {
+                let s = sources.iter().find(|s| s.pop == p);
+                let sp = match s {
+                    Some(s) if tau < float_steps => s.spikes[tau].clone(),
+                    _ => Vec::new(),
+                };
+                for &k in &sp {
+                    let (site, ch) = unpack(k);
+                    per_core[tau][map.core_of(p, site, ch)].source_spikes += 1;
+                }
+                // Emission times (all 0) only where the detailed timing reads them.
+                let n = if ctx.keep_messages { sp.len() } else { 0 };
+                lists[p][tau] = Some((SpikeList::on_threads(sp, ctx.threads), vec![0; n]));
+            }
+            Act::Update { p, tau } => {
+                // The bias is on only in the layer's window of float steps.
+                let window = tau >= depth[p] && tau < depth[p] + float_steps;
+                let at = StepAt {
+                    window,
+                    base_ps: &soma_ps[tau],
+                    prev: Prev {
+                        lists: &lists,
+                        tau: tau.checked_sub(1),
+                    },
+                };
+                let up = state.update(&ctx, p, &at);
+                for (core, cnt, t) in up.cores {
+                    let cc = &mut per_core[tau][core];
+                    cc.neuron_updates_active += cnt.neuron_updates_active;
+                    cc.neuron_updates_inactive += cnt.neuron_updates_inactive;
+                    cc.spikes += cnt.spikes;
+                    // Populations sharing a core follow each other on its soma.
+                    soma_ps[tau][core] = t;
+                }
+                wraps += up.wraps;
+                sats += up.sats;
+                released += up.released;
+                if let Some(r) = rec_v.as_mut() {
+                    r[p][tau] = state.voltages(&ctx, p);
+                }
+                lists[p][tau] = Some((SpikeList::on_threads(up.spikes, ctx.threads), up.emit));
+            }
+            Act::Deliver { j, tau } => {
+                let em = lists[g.projs[j].src.index()][tau]
+                    .as_ref()
+                    .expect("a source's list is held until its last reader");
+                if !em.0.packed.is_empty() {
+                    let (cores, msgs) = state.deliver(&ctx, j, em);
+                    for (a, b) in per_core[tau].iter_mut().zip(&cores) {
+                        a.add(b);
                     }
-                    // Emission times (all 0) only where the detailed timing reads them.
-                    let n = if ctx.keep_messages { sp.len() } else { 0 };
-                    emitted[p] = Some((SpikeList::on_threads(sp, ctx.threads), vec![0; n]));
+                    messages[tau].extend(msgs);
                 }
-                Role::Chip => {
-                    // The bias is on only in the layer's window of float steps.
-                    let window = tau >= depth[p] && tau < depth[p] + float_steps;
-                    let at = StepAt {
-                        window,
-                        base_ps: &soma_ps,
-                        prev: &prev,
-                    };
-                    let up = state.update(&ctx, p, &at);
-                    for (core, cnt, t) in up.cores {
-                        let cc = &mut per_core[core];
-                        cc.neuron_updates_active += cnt.neuron_updates_active;
-                        cc.neuron_updates_inactive += cnt.neuron_updates_inactive;
-                        cc.spikes += cnt.spikes;
-                        // Populations sharing a core follow each other on its soma.
-                        soma_ps[core] = t;
+            }
+            Act::EndStep { tau } => {
+                let per_core = std::mem::take(&mut per_core[tau]);
+                let mut total = Counts::default();
+                for c in &per_core {
+                    total.add(c);
+                }
+                let mut step = StepCounts {
+                    total,
+                    per_core,
+                    messages: std::mem::take(&mut messages[tau]),
+                    detailed: None,
+                };
+                if opts.detailed_latency {
+                    step.detailed = Some(super::timing::detailed(hw, map, &step));
+                    if !opts.record_messages {
+                        step.messages = Vec::new();
                     }
-                    wraps += up.wraps;
-                    sats += up.sats;
-                    released += up.released;
-                    if let Some(r) = rec_v.as_mut() {
-                        r[p][tau] = state.voltages(&ctx, p);
-                    }
-                    emitted[p] = Some((SpikeList::on_threads(up.spikes, ctx.threads), up.emit));
                 }
-                _ => {}
+                steps[tau] = Some(step);
             }
         }
-        // 2. Delivery of this step's spikes.
-        let mut messages = Vec::new();
-        for (p, em) in emitted.iter().enumerate() {
-            let Some(em) = em.as_ref() else {
-                continue;
-            };
-            if em.0.packed.is_empty() {
-                continue;
-            }
-            for &j in &g.pops[p].outgoing {
-                if roles[g.projs[j].dst.index()] != Role::Chip {
-                    continue;
-                }
-                let (cores, msgs) = state.deliver(&ctx, j, em);
-                for (a, b) in per_core.iter_mut().zip(&cores) {
-                    a.add(b);
-                }
-                messages.extend(msgs);
+        for &(p, tau) in &last.lists[i] {
+            if let Some((sp, _)) = lists[p][tau].take() {
+                retire(p, tau, sp);
             }
         }
-        let mut total = Counts::default();
-        for c in &per_core {
-            total.add(c);
+        for &p in &last.states[i] {
+            state.release(&ctx, p);
         }
-        for p in 0..np {
-            let now = emitted[p].take().map(|(sp, _)| sp);
-            // Step tau - 1's spikes are read no more (`prev` serves one step).
-            if let Some(old) = std::mem::replace(&mut prev[p], now) {
-                retire(p, tau - 1, old);
-            }
-        }
-        let mut step = StepCounts {
-            total,
-            per_core,
-            messages,
-            detailed: None,
-        };
-        if opts.detailed_latency {
-            step.detailed = Some(super::timing::detailed(hw, map, &step));
-            if !opts.record_messages {
-                step.messages = Vec::new();
-            }
-        }
-        steps.push(step);
     }
     state.finish(&ctx);
-    for (p, last) in prev.into_iter().enumerate() {
-        if let Some(sp) = last {
-            retire(p, chip_steps - 1, sp);
-        }
-    }
+    let steps: Vec<StepCounts> = steps
+        .into_iter()
+        .map(|s| s.expect("every step ends"))
+        .collect();
     let steps_of = (float_steps, chip_steps);
     let (head, host_acs) = host_readouts(g, roles, &depth, &kept, steps_of, opts.threads);
     Ok(SimResult {

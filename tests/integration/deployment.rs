@@ -696,6 +696,73 @@ mod exact {
             record_messages: true,
             detailed_latency: true,
             per_neuron,
+            schedule: sim::Schedule::Auto,
+        }
+    }
+
+    /// A run layer by layer (one population's state at a time) gives every
+    /// spike, potential and count of the run step by step, for both state
+    /// implementations, at 1 and 3 threads, and with more chip steps than
+    /// the network's depth needs.
+    #[test]
+    fn a_run_layer_by_layer_equals_one_step_by_step() {
+        let (g, inputs, cfg) = varied_micro();
+        let dep = Deployment::new(&g, cfg.clone()).expect("deploy");
+        let run = dep.run(&g, &inputs).expect("run");
+        let sources = dep.sources_of(&run.float);
+        let run_sim = |o: SimOptions| {
+            let (q, m) = (&dep.quant, &dep.mapping);
+            sim::run(&g, &cfg.hw, q, m, &dep.roles, &sources, inputs.len(), o)
+        };
+        for (per_neuron, threads, chip_steps) in [
+            (true, 1, None),
+            (false, 1, None),
+            (false, 3, None),
+            (false, 2, Some(12)),
+        ] {
+            let label = format!("per neuron {per_neuron}, {threads} threads, {chip_steps:?}");
+            let steps = SimOptions {
+                schedule: sim::Schedule::Steps,
+                ..sim_opts(threads, per_neuron, chip_steps)
+            };
+            let layers = SimOptions {
+                record_messages: false,
+                detailed_latency: false,
+                schedule: sim::Schedule::Layers,
+                ..steps
+            };
+            assert!(layers.layer_by_layer(&g, &dep.roles) && !steps.layer_by_layer(&g, &dep.roles));
+            let (want, got) = (
+                run_sim(steps).expect("steps"),
+                run_sim(layers).expect("layers"),
+            );
+            assert!(
+                want.steps.iter().map(|s| s.total.spikes).sum::<u64>() > 1000,
+                "{label}"
+            );
+            assert_eq!(got.spikes, want.spikes, "{label}: spikes");
+            assert_eq!(got.spike_sets, want.spike_sets, "{label}: spike sets");
+            assert_eq!(got.potentials, want.potentials, "{label}: potentials");
+            assert_eq!(got.steps.len(), want.steps.len(), "{label}");
+            for (t, (a, b)) in got.steps.iter().zip(&want.steps).enumerate() {
+                assert_eq!(a.per_core, b.per_core, "{label}, step {t}: per-core counts");
+                assert_eq!(a.total, b.total, "{label}, step {t}");
+                assert!(a.messages.is_empty() && a.detailed.is_none(), "{label}");
+            }
+            let figures = |r: &sim::SimResult| {
+                (
+                    r.current_wraps,
+                    r.voltage_saturations,
+                    r.host_acs,
+                    r.released_sites,
+                )
+            };
+            assert_eq!(
+                figures(&got),
+                figures(&want),
+                "{label}: overflows, host ACs, releases"
+            );
+            assert_eq!(got.head, want.head, "{label}: head");
         }
     }
 
@@ -819,7 +886,7 @@ mod exact {
             sim::run_prepared(&g, &cfg.hw, q, m, r, &sources, steps, cut, &reused.prepared)
                 .expect("cut run");
             let warmed = Deployment::new(&g, cfg).expect("deploy");
-            warmed.prepared.warm(&g, &warmed.roles);
+            warmed.warm(&g);
             for (label, dep) in [("reused", &reused), ("warmed", &warmed)] {
                 let got = dep.run(&g, &inputs_b).expect("run b");
                 assert_eq!(
