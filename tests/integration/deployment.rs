@@ -644,6 +644,47 @@ mod exact {
         (g, inputs, cfg)
     }
 
+    /// `varied_micro` deployed, with its float run's source spikes.
+    struct MicroChip {
+        g: SynapticGraph,
+        cfg: DeployConfig,
+        dep: Deployment,
+        sources: Vec<Source>,
+        float_steps: usize,
+    }
+
+    impl MicroChip {
+        fn new() -> Self {
+            let (g, inputs, cfg) = varied_micro();
+            let dep = Deployment::new(&g, cfg.clone()).expect("deploy");
+            let run = dep.run(&g, &inputs).expect("run");
+            let sources = dep.sources_of(&run.float);
+            MicroChip {
+                g,
+                cfg,
+                dep,
+                sources,
+                float_steps: inputs.len(),
+            }
+        }
+
+        /// The chip run with options `o`.
+        fn run(&self, o: SimOptions) -> spikingrtnh::error::Result<sim::SimResult> {
+            let (d, steps) = (&self.dep, self.float_steps);
+            let (q, m) = (&d.quant, &d.mapping);
+            sim::run(
+                &self.g,
+                &self.cfg.hw,
+                q,
+                m,
+                &d.roles,
+                &self.sources,
+                steps,
+                o,
+            )
+        }
+    }
+
     fn topo_ref() -> Topology {
         Topology::from_toml(MICRO, "spikingrtnh-micro.toml").expect("micro")
     }
@@ -706,14 +747,9 @@ mod exact {
     /// the network's depth needs.
     #[test]
     fn a_run_layer_by_layer_equals_one_step_by_step() {
-        let (g, inputs, cfg) = varied_micro();
-        let dep = Deployment::new(&g, cfg.clone()).expect("deploy");
-        let run = dep.run(&g, &inputs).expect("run");
-        let sources = dep.sources_of(&run.float);
-        let run_sim = |o: SimOptions| {
-            let (q, m) = (&dep.quant, &dep.mapping);
-            sim::run(&g, &cfg.hw, q, m, &dep.roles, &sources, inputs.len(), o)
-        };
+        let micro = MicroChip::new();
+        let (g, dep) = (&micro.g, &micro.dep);
+        let run_sim = |o: SimOptions| micro.run(o);
         for (per_neuron, threads, chip_steps) in [
             (true, 1, None),
             (false, 1, None),
@@ -731,7 +767,7 @@ mod exact {
                 schedule: sim::Schedule::Layers,
                 ..steps
             };
-            assert!(layers.layer_by_layer(&g, &dep.roles) && !steps.layer_by_layer(&g, &dep.roles));
+            assert!(layers.layer_by_layer(g, &dep.roles) && !steps.layer_by_layer(g, &dep.roles));
             let (want, got) = (
                 run_sim(steps).expect("steps"),
                 run_sim(layers).expect("layers"),
@@ -768,14 +804,9 @@ mod exact {
 
     #[test]
     fn event_driven_run_equals_the_per_neuron_reference() {
-        let (g, inputs, cfg) = varied_micro();
-        let dep = Deployment::new(&g, cfg.clone()).expect("deploy");
-        let run = dep.run(&g, &inputs).expect("run");
-        let sources = dep.sources_of(&run.float);
-        let run_sim = |o: SimOptions| {
-            let (q, m) = (&dep.quant, &dep.mapping);
-            sim::run(&g, &cfg.hw, q, m, &dep.roles, &sources, inputs.len(), o)
-        };
+        let micro = MicroChip::new();
+        let dep = &micro.dep;
+        let run_sim = |o: SimOptions| micro.run(o);
         let want = run_sim(sim_opts(1, true, None)).expect("reference");
         let spikes: u64 = want.steps.iter().map(|s| s.total.spikes).sum();
         let inactive: u64 = want
