@@ -127,9 +127,8 @@ pub enum Schedule {
     /// then the deliveries of its sources' spikes of that step into it),
     /// so that one population's state is held at a time and its memory
     /// serves the next. Every population's spikes are held until its last
-    /// destination is done, and with kept messages so are every step's.
-    /// Step by step where an on-chip population comes before one of its
-    /// sources.
+    /// destination is done, and kept messages until the run ends. Step by
+    /// step where an on-chip population comes before one of its sources.
     Layers,
 }
 
@@ -700,19 +699,17 @@ fn schedule(g: &SynapticGraph, roles: &[Role], chip_steps: usize, layers: bool) 
         for p in (0..np).filter(|&p| active(p)) {
             // The deliveries into `p` in step order's order: by source, then
             // by the source's list of projections.
-            let mut incoming: Vec<(usize, usize, usize)> = Vec::new();
-            if roles[p] == Role::Chip {
-                for s in (0..p).filter(|&s| active(s)) {
-                    for (k, &j) in g.pops[s].outgoing.iter().enumerate() {
-                        if g.projs[j].dst.index() == p {
-                            incoming.push((s, k, j));
-                        }
-                    }
-                }
-            }
+            let incoming: Vec<usize> = match roles[p] {
+                Role::Chip => (0..p)
+                    .filter(|&s| active(s))
+                    .flat_map(|s| g.pops[s].outgoing.iter().copied())
+                    .filter(|&j| g.projs[j].dst.index() == p)
+                    .collect(),
+                _ => Vec::new(),
+            };
             for tau in 0..chip_steps {
                 acts.push(Act::Update { p, tau });
-                acts.extend(incoming.iter().map(|&(_, _, j)| Act::Deliver { j, tau }));
+                acts.extend(incoming.iter().map(|&j| Act::Deliver { j, tau }));
             }
         }
         acts.extend((0..chip_steps).map(|tau| Act::EndStep { tau }));
@@ -746,7 +743,7 @@ struct LastUses {
 
 /// The `LastUses` of `acts`.
 fn last_uses(g: &SynapticGraph, roles: &[Role], acts: &[Act]) -> LastUses {
-    let mut list_last = std::collections::HashMap::new();
+    let mut list_last = std::collections::BTreeMap::new();
     let mut state_last = vec![usize::MAX; g.pops.len()];
     for (i, a) in acts.iter().enumerate() {
         match *a {
@@ -771,13 +768,11 @@ fn last_uses(g: &SynapticGraph, roles: &[Role], acts: &[Act]) -> LastUses {
             Act::EndStep { .. } => {}
         }
     }
+    // In key order, so that lists retire in the same order in every run.
     let mut lists = vec![Vec::new(); acts.len()];
     for (k, i) in list_last {
         lists[i].push(k);
     }
-    // The map's order is arbitrary; retiring in a fixed order keeps every
-    // run's allocations alike (the results do not depend on it).
-    lists.iter_mut().for_each(|l| l.sort_unstable());
     let mut states = vec![Vec::new(); acts.len()];
     for (p, &i) in state_last.iter().enumerate() {
         if i != usize::MAX {
