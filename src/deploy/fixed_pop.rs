@@ -157,8 +157,7 @@ impl PopState {
             f.clear();
             f.resize(s, false);
         }
-        // Zeros up to the old length (`reset`); the growth is zeroed too.
-        self.x.truncate(n);
+        // Zeros up to the old length (`reset`); `resize` cuts, or zeroes the growth.
         self.x.resize(n, 0);
         self.v.resize(n, 0);
         self.shared.clear();

@@ -824,7 +824,7 @@ fn drive<S: ChipState>(inputs: &Inputs<'_>, opts: SimOptions) -> Result<SimResul
             .collect(),
         prepared,
     };
-    let layers = layer_by_layer(g, roles, opts.schedule, ctx.keep_messages);
+    let layers = opts.layer_by_layer(g, roles);
     let acts = schedule(g, roles, chip_steps, layers);
     let last = last_uses(g, roles, &acts);
     let mut state = S::new(&ctx);
