@@ -448,6 +448,9 @@ thread_local! {
     /// Per presynaptic site: how many of a block's sites it reaches, and the
     /// sites counted (reset after each use).
     static REACH: std::cell::RefCell<(Vec<u32>, Vec<usize>)> = const { std::cell::RefCell::new((Vec::new(), Vec::new())) };
+    static SHARED_REACH: std::cell::RefCell<ShareScratch> = std::cell::RefCell::new(ShareScratch::default());
+    /// `block_usage`'s kernel offsets in use.
+    static USED_K: std::cell::RefCell<Vec<bool>> = const { std::cell::RefCell::new(Vec::new()) };
 }
 
 /// What block `b` of population `p` uses; `out` is `destination_cores` of `p`.
@@ -483,10 +486,13 @@ fn block_usage(
             continue;
         }
         if sharing {
-            let mut used_k = vec![false; pr.kernel.volume()];
-            u.input_axons += shared_reach(pr, s0, s1, &mut used_k);
+            let k_used = USED_K.with_borrow_mut(|used_k| {
+                used_k.clear();
+                used_k.resize(pr.kernel.volume(), false);
+                u.input_axons += shared_reach(pr, s0, s1, used_k);
+                used_k.iter().filter(|&&b| b).count()
+            });
             let windows = (u.neurons as usize).div_ceil(c.compartment_window) as u64;
-            let k_used = used_k.iter().filter(|&&b| b).count();
             u.synapse_bits +=
                 windows * (k_used * pr.c_in) as u64 * list_bits(c, cg as u64, index_bits);
             continue;
@@ -541,39 +547,66 @@ fn block_usage(
 /// is the union over the block's rows of each source row's x set.
 fn shared_reach(pr: &Projection, s0: usize, s1: usize, used_k: &mut [bool]) -> u64 {
     let (nx, words) = (pr.dst_grid.x, pr.src_grid.x.div_ceil(64));
-    // Per source row reached: its x sources as a bitmap.
-    let mut rows: Vec<(usize, Vec<u64>)> = Vec::new();
-    let mut xs = vec![0u64; words];
-    let mut kx_used = vec![false; pr.kernel.size[2]];
-    let mut s = s0;
-    while s < s1 {
-        let [z, y, xa] = pr.dst_grid.coords(s);
-        let xb = (nx - 1).min(xa + (s1 - s) - 1);
-        xs.fill(0);
-        kx_used.fill(false);
-        for x in xa..=xb {
-            for &(ix, kx) in pr.inv[2].of(x) {
-                xs[ix as usize / 64] |= 1 << (ix % 64);
-                kx_used[kx as usize] = true;
-            }
-        }
-        for &(iz, kz) in pr.inv[0].of(z) {
-            for &(iy, ky) in pr.inv[1].of(y) {
-                let r = iz as usize * pr.src_grid.y + iy as usize;
-                match rows.iter_mut().find(|e| e.0 == r) {
-                    Some(e) => e.1.iter_mut().zip(&xs).for_each(|(a, b)| *a |= b),
-                    None => rows.push((r, xs.clone())),
+    // Per-thread scratch, so that the thousands of blocks a partition
+    // checks do not each allocate (the threads' allocations contended).
+    SHARED_REACH.with_borrow_mut(|sc| {
+        let ShareScratch {
+            rows,
+            bits,
+            xs,
+            kx_used,
+        } = sc;
+        // Per source row reached: its id in `rows`, its x sources as a
+        // bitmap of `words` words in `bits`.
+        rows.clear();
+        bits.clear();
+        xs.clear();
+        xs.resize(words, 0);
+        kx_used.clear();
+        kx_used.resize(pr.kernel.size[2], false);
+        let mut s = s0;
+        while s < s1 {
+            let [z, y, xa] = pr.dst_grid.coords(s);
+            let xb = (nx - 1).min(xa + (s1 - s) - 1);
+            xs.fill(0);
+            kx_used.fill(false);
+            for x in xa..=xb {
+                for &(ix, kx) in pr.inv[2].of(x) {
+                    xs[ix as usize / 64] |= 1 << (ix % 64);
+                    kx_used[kx as usize] = true;
                 }
-                for kx in (0..kx_used.len()).filter(|&kx| kx_used[kx]) {
-                    used_k[pr.k_index(kz, ky, kx as u32)] = true;
+            }
+            for &(iz, kz) in pr.inv[0].of(z) {
+                for &(iy, ky) in pr.inv[1].of(y) {
+                    let r = iz as usize * pr.src_grid.y + iy as usize;
+                    match rows.iter().position(|&e| e == r) {
+                        Some(i) => bits[i * words..(i + 1) * words]
+                            .iter_mut()
+                            .zip(xs.iter())
+                            .for_each(|(a, b)| *a |= b),
+                        None => {
+                            rows.push(r);
+                            bits.extend_from_slice(xs);
+                        }
+                    }
+                    for kx in (0..kx_used.len()).filter(|&kx| kx_used[kx]) {
+                        used_k[pr.k_index(kz, ky, kx as u32)] = true;
+                    }
                 }
             }
+            s += xb - xa + 1;
         }
-        s += xb - xa + 1;
-    }
-    rows.iter()
-        .flat_map(|(_, b)| b.iter().map(|w| w.count_ones() as u64))
-        .sum()
+        bits.iter().map(|w| w.count_ones() as u64).sum()
+    })
+}
+
+/// `shared_reach`'s per-thread scratch.
+#[derive(Default)]
+struct ShareScratch {
+    rows: Vec<usize>,
+    bits: Vec<u64>,
+    xs: Vec<u64>,
+    kx_used: Vec<bool>,
 }
 
 /// Prefix sums over the sites of population `p` of their destination cores:

@@ -191,12 +191,18 @@ fn traffic(
             let edges = crate::par::map_parts(threads, ranges, |(lo, hi)| {
                 let mut edges: Vec<(u32, u32, u64)> = Vec::new();
                 let mut dests: Vec<usize> = Vec::new();
-                let mut acc: std::collections::BTreeMap<usize, u64> = Default::default();
+                // Per destination site block: the source block's sites that
+                // reach it; `hit` lists the blocks with a non-zero count.
+                let mut acc = vec![0u64; dm.site_blocks];
+                let mut hit: Vec<usize> = Vec::new();
                 for s in lo..hi {
                     let spb = dm.sites_per_block;
                     super::fixed_delivery::target_site_blocks(pr, &runs, s, spb, &mut dests);
                     for &sb in &dests {
-                        *acc.entry(sb).or_default() += 1;
+                        if acc[sb] == 0 {
+                            hit.push(sb);
+                        }
+                        acc[sb] += 1;
                     }
                     // Flush at the end of each site block of the source.
                     if s + 1 == sites || (s + 1) % m.sites_per_block == 0 {
@@ -206,14 +212,17 @@ fn traffic(
                             let nch =
                                 ((c0 + m.channels_per_block).min(g.pops[p].channels) - c0) as u64;
                             let a = m.first_block + sb_src * m.channel_groups + gs;
-                            for (&sb, &k) in &acc {
+                            for &sb in &hit {
+                                let k = acc[sb];
                                 for gd in 0..dm.channel_groups {
                                     let b = dm.first_block + sb * dm.channel_groups + gd;
                                     edges.push((a as u32, b as u32, k * nch));
                                 }
                             }
                         }
-                        acc.clear();
+                        for sb in hit.drain(..) {
+                            acc[sb] = 0;
+                        }
                     }
                 }
                 edges
