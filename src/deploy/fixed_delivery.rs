@@ -549,22 +549,49 @@ fn messages(
         let mut msgs = Vec::new();
         if !ctx.keep_messages {
             // Every spike of a site reaches the same site blocks, and every
-            // spike of one of its channel groups leaves from the same core.
-            let mut sbs: Vec<usize> = Vec::new();
+            // spike of one of its channel groups leaves from the same core:
+            // per site, its destination cores (with their positions) once,
+            // each receiving the site's spikes; per channel group, its
+            // spikes times the destinations and their summed distances.
+            // (`Ctx::count_messages` per pair, summed in another order.)
+            let (mut sbs, mut prev_sbs): (Vec<usize>, Vec<usize>) = (Vec::new(), Vec::new());
+            let mut dests: Vec<(usize, [i64; 4])> = Vec::new();
             for i in lo..hi {
                 let site = sp.sites[i] as usize;
                 target_site_blocks(pr, &runs, site, spb, &mut sbs);
-                let chans = &sp.chans[sp.ptr[i] as usize..sp.ptr[i + 1] as usize];
-                for run in chans.chunk_by(|a, b| {
-                    *a as usize / src.channels_per_block == *b as usize / src.channels_per_block
-                }) {
-                    let src_core = map.core_of(pr.src.index(), site, run[0] as usize);
+                // Neighbouring sites mostly reach the same blocks.
+                if sbs != prev_sbs || i == lo {
+                    dests.clear();
                     for &sb in &sbs {
                         for grp in 0..groups {
                             let core = map.block_core[dm.first_block + sb * groups + grp];
-                            ctx.count_messages(&mut cc, src_core, core, run.len() as u64);
+                            dests.push((core, ctx.core_xy[core]));
                         }
                     }
+                    std::mem::swap(&mut sbs, &mut prev_sbs);
+                }
+                let (a0, a1) = (sp.ptr[i] as usize, sp.ptr[i + 1] as usize);
+                for &(core, _) in &dests {
+                    cc[core].messages_in += (a1 - a0) as u64;
+                }
+                let nd = dests.len() as u64;
+                for run in sp.chans[a0..a1].chunk_by(|a, b| {
+                    *a as usize / src.channels_per_block == *b as usize / src.channels_per_block
+                }) {
+                    let src_core = map.core_of(pr.src.index(), site, run[0] as usize);
+                    let p = ctx.core_xy[src_core];
+                    let (mut ew, mut ns, mut chip) = (0u64, 0u64, 0u64);
+                    for (_, q) in &dests {
+                        ew += p[0].abs_diff(q[0]);
+                        ns += p[1].abs_diff(q[1]);
+                        chip += p[2].abs_diff(q[2]) + p[3].abs_diff(q[3]);
+                    }
+                    let n = run.len() as u64;
+                    let s = &mut cc[src_core];
+                    s.messages_out += n * nd;
+                    s.hops_ew += n * ew;
+                    s.hops_ns += n * ns;
+                    s.chip_hops += n * chip;
                 }
             }
             return (cc, msgs);

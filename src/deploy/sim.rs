@@ -348,26 +348,37 @@ impl SpikeList {
                 "spikes not strictly ascending"
             );
         }
-        let parts = crate::par::map_parts(threads, ranges, |r| {
+        // One channel per spike, so each range writes its own slice of the
+        // final `chans` in place (no per-range lists to concatenate: on the
+        // wide frame that copy wrote 150 MB of fresh pages a second time).
+        let mut chans = vec![0u32; packed.len()];
+        let mut slices = Vec::with_capacity(threads);
+        let mut rest = &mut chans[..];
+        for w in bounds.windows(2) {
+            let (head, tail) = rest.split_at_mut(w[1] - w[0]);
+            slices.push((w[0], ranges[slices.len()], head));
+            rest = tail;
+        }
+        let parts = crate::par::map_parts(threads, slices, |(base, r, out)| {
             let mut sites = Vec::new();
             let mut ptr = Vec::new();
-            let mut chans = Vec::with_capacity(r.len());
             let mut prev = None;
-            for &k in r {
+            for (i, (&k, c)) in r.iter().zip(out.iter_mut()).enumerate() {
                 assert!(prev < Some(k), "spikes not strictly ascending");
                 prev = Some(k);
-                let (s, c) = unpack(k);
+                let (s, ch) = unpack(k);
                 if sites.last() != Some(&(s as u32)) {
                     sites.push(s as u32);
-                    ptr.push(chans.len() as u32);
+                    ptr.push((base + i) as u32);
                 }
-                chans.push(c as u32);
+                *c = ch as u32;
             }
-            (sites, (ptr, chans))
+            (sites, ptr)
         });
-        let (sites, csr): (Vec<Vec<u32>>, Vec<_>) = parts.into_iter().unzip();
-        let (ptr, chans) = concat_csr(csr);
+        let (sites, ptr): (Vec<Vec<u32>>, Vec<Vec<u32>>) = parts.into_iter().unzip();
         let sites = sites.concat();
+        let mut ptr = ptr.concat();
+        ptr.push(chans.len() as u32);
         SpikeList {
             packed,
             sites,
