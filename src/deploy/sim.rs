@@ -64,7 +64,7 @@ use super::mapping::Mapping;
 use super::quant::Quantized;
 use crate::engine::{pack, unpack, SpikeSet};
 use crate::error::{Error, Result};
-use crate::graph::{PopKind, SynapticGraph};
+use crate::graph::{PopKind, Projection, SynapticGraph};
 use crate::output::{HeadOutput, ReadoutMap};
 
 /// What a population is in a deployment.
@@ -1117,6 +1117,65 @@ pub(super) fn merge_cores(
     (cores, msgs)
 }
 
+/// A projection's weight rows padded with zeros to `cp` lanes, a multiple
+/// of 8 (`[kernel offset][c_in][cp]`), for `add_rows_in_order`.
+struct PaddedRows {
+    w: Vec<f32>,
+    cp: usize,
+    c_in: usize,
+}
+
+impl PaddedRows {
+    fn of(pr: &Projection) -> PaddedRows {
+        let (c, cp) = (pr.c_out, pr.c_out.next_multiple_of(8));
+        let mut w = vec![0.0f32; pr.weight.len() / c.max(1) * cp];
+        for (dst, src) in w.chunks_exact_mut(cp).zip(pr.weight.chunks_exact(c.max(1))) {
+            dst[..c].copy_from_slice(src);
+        }
+        PaddedRows {
+            w,
+            cp,
+            c_in: pr.c_in,
+        }
+    }
+}
+
+/// Adds to `acc` (one target's currents) the weight rows of kernel offset
+/// `kk` for each spike of `spikes` (one site's), one spike after another:
+/// the currents held in `B` registers of eight lanes, each summed in the
+/// same order as adding row after row into memory (the padding lanes add
+/// zeros and are not stored).
+#[inline]
+fn add_rows_in_order<const B: usize>(acc: &mut [f32], w: &PaddedRows, kk: usize, spikes: &[u64]) {
+    let c = acc.len();
+    debug_assert!(w.cp == 8 * B && c <= w.cp);
+    let mut r = [[0.0f32; 8]; B];
+    for (l, &a) in acc.iter().enumerate() {
+        r[l / 8][l % 8] = a;
+    }
+    for &k in spikes {
+        let at = (kk * w.c_in + unpack(k).1) * w.cp;
+        for (j, blk) in r.iter_mut().enumerate() {
+            let w8: &[f32; 8] = w.w[at + 8 * j..at + 8 * j + 8].try_into().expect("8 lanes");
+            for (x, &v) in blk.iter_mut().zip(w8) {
+                *x += v;
+            }
+        }
+    }
+    for (l, a) in acc.iter_mut().enumerate() {
+        *a = r[l / 8][l % 8];
+    }
+}
+
+/// `add_rows_in_order` for any width: row after row into memory.
+fn add_rows_in_memory(acc: &mut [f32], pr: &Projection, kk: usize, spikes: &[u64]) {
+    for &k in spikes {
+        for (a, w) in acc.iter_mut().zip(pr.row(kk, unpack(k).1)) {
+            *a += w;
+        }
+    }
+}
+
 /// The host's readouts: float gather of the aligned spikes, time-averaged;
 /// the readouts on `threads` threads (each sums in the canonical order).
 fn host_readouts(
@@ -1177,31 +1236,42 @@ fn host_readouts(
                 continue;
             }
             // The spikes come site by site: a site's (target, kernel
-            // offset) list is worked out once for all its channels (the
-            // additions keep their order).
-            let (mut last, mut targets) = (usize::MAX, Vec::new());
-            for &k in &spikes[pr.src.index()][tau] {
-                let (site, ci) = unpack(k);
-                if site != last {
-                    last = site;
-                    targets.clear();
-                    let [z, y, x] = pr.src_grid.coords(site);
-                    for &(oz, kz) in pr.fwd[0].of(z) {
-                        for &(oy, ky) in pr.fwd[1].of(y) {
-                            for &(ox, kx) in pr.fwd[2].of(x) {
-                                let o = pr.dst_grid.site(oz as usize, oy as usize, ox as usize);
-                                targets.push((o, pr.k_index(kz, ky, kx)));
-                            }
+            // offset) list is worked out once for all its channels, and
+            // each target's currents stay in registers over them. Per
+            // current the additions keep their order (spike after spike),
+            // since a site reaches each target through one kernel offset.
+            let sp = &spikes[pr.src.index()][tau];
+            let padded = PaddedRows::of(pr);
+            let mut targets = Vec::new();
+            let mut i = 0;
+            while i < sp.len() {
+                let site = unpack(sp[i]).0;
+                let mut e = i + 1;
+                while e < sp.len() && unpack(sp[e]).0 == site {
+                    e += 1;
+                }
+                targets.clear();
+                let [z, y, x] = pr.src_grid.coords(site);
+                for &(oz, kz) in pr.fwd[0].of(z) {
+                    for &(oy, ky) in pr.fwd[1].of(y) {
+                        for &(ox, kx) in pr.fwd[2].of(x) {
+                            let o = pr.dst_grid.site(oz as usize, oy as usize, ox as usize);
+                            targets.push((o, pr.k_index(kz, ky, kx)));
                         }
                     }
                 }
                 for &(o, kk) in &targets {
-                    let row = pr.row(kk, ci);
-                    for (a, w) in acc[o * c..(o + 1) * c].iter_mut().zip(row) {
-                        *a += w;
+                    let (a, s) = (&mut acc[o * c..(o + 1) * c], &sp[i..e]);
+                    match padded.cp / 8 {
+                        1 => add_rows_in_order::<1>(a, &padded, kk, s),
+                        2 => add_rows_in_order::<2>(a, &padded, kk, s),
+                        3 => add_rows_in_order::<3>(a, &padded, kk, s),
+                        4 => add_rows_in_order::<4>(a, &padded, kk, s),
+                        _ => add_rows_in_memory(a, pr, kk, s),
                     }
-                    acs += c as u64;
+                    acs += (c * (e - i)) as u64;
                 }
+                i = e;
             }
         }
         (acc, acs)
