@@ -334,16 +334,26 @@ pub fn quantize(
         let incoming: Vec<usize> = pop.incoming.clone();
         let (mut wmax, mut wmin) = (0.0f64, 0.0f64);
         for &j in &incoming {
-            for (i, &w) in g.projs[j].weight.iter().enumerate() {
-                if !w.is_finite() {
-                    return Err(err(format!(
-                        "weight {i} of projection `{}` is {w}",
-                        g.projs[j].name
-                    )));
-                }
-                wmax = wmax.max(w as f64);
-                wmin = wmin.min(w as f64);
+            let ws = &g.projs[j].weight;
+            // One pass without an early exit (it vectorises); the position
+            // of a bad weight is looked up only when there is one. The
+            // extremes of finite f32 weights are exact in f64.
+            let (mx, mn, bad) = ws.iter().fold((0.0f32, 0.0f32, false), |(a, b, bad), &w| {
+                (a.max(w), b.min(w), bad | !w.is_finite())
+            });
+            if bad {
+                let (i, w) = ws
+                    .iter()
+                    .enumerate()
+                    .find(|(_, w)| !w.is_finite())
+                    .expect("a weight that is not finite");
+                return Err(err(format!(
+                    "weight {i} of projection `{}` is {w}",
+                    g.projs[j].name
+                )));
             }
+            wmax = wmax.max(mx as f64);
+            wmin = wmin.min(mn as f64);
         }
         if let Some(b) = pop.bias.iter().find(|b| !b.is_finite()) {
             return Err(err(format!("bias {b} is not finite")));

@@ -1148,5 +1148,16 @@ mod exact {
             .expect_err("bias")
             .to_string();
         assert!(e.contains("conv1_0") && e.contains("bias"), "{e}");
+        // A weight that is not finite is named by its index and projection.
+        for bad in [f32::NAN, f32::INFINITY] {
+            let mut nan = g.clone();
+            let j = nan.pops[p].incoming[0];
+            nan.projs[j].weight[5] = bad;
+            let e = Deployment::new(&nan, config("loihi1.toml", 1))
+                .expect_err("not finite")
+                .to_string();
+            let want = format!("weight 5 of projection `{}` is {bad}", nan.projs[j].name);
+            assert!(e.contains(&want), "{e}");
+        }
     }
 }
