@@ -324,7 +324,8 @@ impl SpikeList {
     }
 
     /// The list of `packed`, its CSR built on up to `threads` threads, each
-    /// over a range of whole sites, and concatenated in order. Panics unless
+    /// over a range of whole sites (its channels written in place, its sites
+    /// and offsets concatenated in order). Panics unless
     /// `packed` strictly ascends: the accumulation reads a site's channels
     /// with one bounds check, on the last (largest) one (`rows8::add`).
     pub fn on_threads(packed: Vec<u64>, threads: usize) -> Self {
