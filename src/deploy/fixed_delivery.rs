@@ -163,16 +163,16 @@ pub(super) fn deliver(
 /// quantised weights are `m << (6 + exp)` with 9-bit `m`): the accumulation
 /// then reads half the bytes. `None` when some weight does not fit.
 pub(super) fn narrow(w: &[i32]) -> Option<(Vec<i16>, u32)> {
-    let shift = w
-        .iter()
-        .filter(|&&x| x != 0)
-        .map(|x| x.trailing_zeros())
-        .min()
-        .unwrap_or(0);
-    w.iter()
-        .map(|&x| i16::try_from(x >> shift).ok())
-        .collect::<Option<Vec<i16>>>()
-        .map(|m| (m, shift))
+    // Passes without an early exit, so that they vectorise: the lowest set
+    // bit of the OR of the weights is the fewest trailing zeros of a
+    // non-zero one, and an arithmetic shift keeps the order, so the
+    // extremes tell whether every mantissa fits.
+    let (or, lo, hi) = w.iter().fold((0i32, 0i32, 0i32), |(o, lo, hi), &x| {
+        (o | x, lo.min(x), hi.max(x))
+    });
+    let shift = if or == 0 { 0 } else { or.trailing_zeros() };
+    let fits = |x: i32| i16::try_from(x >> shift).is_ok();
+    (fits(lo) && fits(hi)).then(|| (w.iter().map(|&x| (x >> shift) as i16).collect(), shift))
 }
 
 /// A weight as read by the accumulation: its current is `row << shift`.
@@ -647,6 +647,11 @@ mod tests {
         }
         assert_eq!(narrow(&[0, 0]), Some((vec![0, 0], 0)));
         assert_eq!(narrow(&[1 << 20, 1]), None);
+        assert_eq!(narrow(&[-(1 << 20), 1]), None);
+        assert_eq!(
+            narrow(&[i16::MIN as i32 * 4, i16::MAX as i32 * 4]),
+            Some((vec![i16::MIN, i16::MAX], 2))
+        );
         assert_eq!(narrow(&[i32::MIN]), Some((vec![-1], 31)));
     }
 }
