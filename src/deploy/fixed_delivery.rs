@@ -554,13 +554,14 @@ fn messages(
             // each receiving the site's spikes; per channel group, its
             // spikes times the destinations and their summed distances.
             // (`Ctx::count_messages` per pair, summed in another order.)
+            // `dests` are always the cores of `prev_sbs` (none of none).
             let (mut sbs, mut prev_sbs): (Vec<usize>, Vec<usize>) = (Vec::new(), Vec::new());
             let mut dests: Vec<(usize, [i64; 4])> = Vec::new();
             for i in lo..hi {
                 let site = sp.sites[i] as usize;
                 target_site_blocks(pr, &runs, site, spb, &mut sbs);
                 // Neighbouring sites mostly reach the same blocks.
-                if sbs != prev_sbs || i == lo {
+                if sbs != prev_sbs {
                     dests.clear();
                     for &sb in &sbs {
                         for grp in 0..groups {

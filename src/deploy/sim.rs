@@ -351,7 +351,7 @@ impl SpikeList {
         }
         // One channel per spike, so each range writes its own slice of the
         // final `chans` in place (no per-range lists to concatenate: on the
-        // wide frame that copy wrote 150 MB of fresh pages a second time).
+        // wide frame that copy wrote 150 MB a second time).
         let mut chans = vec![0u32; packed.len()];
         let mut slices = Vec::with_capacity(threads);
         let mut rest = &mut chans[..];
