@@ -1127,17 +1127,22 @@ struct PaddedRows {
 }
 
 impl PaddedRows {
-    fn of(pr: &Projection) -> PaddedRows {
+    /// `pr`'s rows, when they fit `add_rows_in_order`'s registers (at most
+    /// 32 lanes).
+    fn of(pr: &Projection) -> Option<PaddedRows> {
         let (c, cp) = (pr.c_out, pr.c_out.next_multiple_of(8));
-        let mut w = vec![0.0f32; pr.weight.len() / c.max(1) * cp];
-        for (dst, src) in w.chunks_exact_mut(cp).zip(pr.weight.chunks_exact(c.max(1))) {
+        if c == 0 || cp > 32 {
+            return None;
+        }
+        let mut w = vec![0.0f32; pr.weight.len() / c * cp];
+        for (dst, src) in w.chunks_exact_mut(cp).zip(pr.weight.chunks_exact(c)) {
             dst[..c].copy_from_slice(src);
         }
-        PaddedRows {
+        Some(PaddedRows {
             w,
             cp,
             c_in: pr.c_in,
-        }
+        })
     }
 }
 
@@ -1224,6 +1229,17 @@ fn host_readouts(
         load[k] += costs[i];
         groups[k].push(i);
     }
+    // Each readout projection's rows padded once, for every step's sums.
+    let padded: Vec<Option<PaddedRows>> = g
+        .projs
+        .iter()
+        .map(|pr| {
+            readouts
+                .contains(&pr.dst.index())
+                .then(|| PaddedRows::of(pr))
+                .flatten()
+        })
+        .collect();
     // The sums of one float step of one readout, and their synaptic ACs.
     let step_sums = |(r, t): (usize, usize)| -> (Vec<f32>, u64) {
         let pop = &g.pops[r];
@@ -1242,7 +1258,6 @@ fn host_readouts(
             // current the additions keep their order (spike after spike),
             // since a site reaches each target through one kernel offset.
             let sp = &spikes[pr.src.index()][tau];
-            let padded = PaddedRows::of(pr);
             let mut targets = Vec::new();
             let mut i = 0;
             while i < sp.len() {
@@ -1263,12 +1278,12 @@ fn host_readouts(
                 }
                 for &(o, kk) in &targets {
                     let (a, s) = (&mut acc[o * c..(o + 1) * c], &sp[i..e]);
-                    match padded.cp / 8 {
-                        1 => add_rows_in_order::<1>(a, &padded, kk, s),
-                        2 => add_rows_in_order::<2>(a, &padded, kk, s),
-                        3 => add_rows_in_order::<3>(a, &padded, kk, s),
-                        4 => add_rows_in_order::<4>(a, &padded, kk, s),
-                        _ => add_rows_in_memory(a, pr, kk, s),
+                    match padded[j].as_ref().map(|w| (w, w.cp / 8)) {
+                        Some((w, 1)) => add_rows_in_order::<1>(a, w, kk, s),
+                        Some((w, 2)) => add_rows_in_order::<2>(a, w, kk, s),
+                        Some((w, 3)) => add_rows_in_order::<3>(a, w, kk, s),
+                        Some((w, _)) => add_rows_in_order::<4>(a, w, kk, s),
+                        None => add_rows_in_memory(a, pr, kk, s),
                     }
                     acs += (c * (e - i)) as u64;
                 }
