@@ -566,6 +566,7 @@ fn update_part(x: UpdatePart<'_, '_>) -> Update {
     let mut soma = Soma::default();
     let mut untracked = 0u64;
     let mut flags = vec![0u8; c];
+    let mut active = vec![0u32; groups];
     // When no shared trajectory fires, an untracked site adds the same
     // counts and soma time to its block's groups and emits nothing: runs of
     // them are added at once (`pending`: first group's block index and
@@ -623,11 +624,26 @@ fn update_part(x: UpdatePart<'_, '_>) -> Update {
         add_untracked(&mut blocks, std::mem::take(&mut pending));
         let n = l * c..(l + 1) * c;
         let (xl, v) = (&mut xs[n.clone()], &mut v[n]);
-        // A quiet site without input keeps its pending current (zero) unread.
-        match (x.decay_only.filter(|_| qu[l] && !to[l]), x.lanes) {
-            (Some(k), _) => k.decay_only(v, &mut flags),
-            (None, Some(k)) => qu[l] = !k.step(xl, v, x.bias32, &mut flags),
-            (None, None) => {
+        // A quiet site without input keeps its pending current (zero)
+        // unread, and none of its lanes spikes, wraps or saturates: the
+        // decay counts its updated lanes per group itself.
+        if let Some(k) = x.decay_only.filter(|_| qu[l] && !to[l]) {
+            if k.decay_only(v, x.sv, cpb, &mut active) {
+                tr[l] = false;
+                soma.released += 1;
+            }
+            for (gi, &act) in active.iter().enumerate() {
+                let (act, all) = (act as u64, (cpb.min(c - gi * cpb)) as u64);
+                let (cc, t) = &mut blocks[bb + gi];
+                cc.neuron_updates_active += act;
+                cc.neuron_updates_inactive += all - act;
+                *t += act * lat.active + (all - act) * lat.inactive;
+            }
+            continue;
+        }
+        match x.lanes {
+            Some(k) => qu[l] = !k.step(xl, v, x.bias32, &mut flags),
+            None => {
                 qp.lif.step_folded(xl, v, x.bias, &mut flags);
                 qu[l] = false;
             }

@@ -286,22 +286,33 @@ impl Lanes {
     }
 
     /// `step` of lanes whose u, pending current and bias are all zero,
-    /// when `decays_quietly` (bit for bit: voltage and flags equal, u and
-    /// the pending current stay zero). Every stored v is at most the
-    /// threshold (a voltage above it spiked and was reset), and a decay
-    /// only moves v toward zero, so no lane spikes, wraps or saturates: v
-    /// decays, and a lane counts as updated when its v was non-zero. Only
-    /// the tagged voltages `e` (every tag zero) are read and written.
+    /// when `decays_quietly`, fused with what the update reads of it (bit
+    /// for bit: the voltages equal the step's, u and the pending current
+    /// stay zero). Every stored v is at most the threshold (a voltage above
+    /// it spiked and was reset), and a decay only moves v toward zero, so no
+    /// lane spikes, wraps or saturates: v decays, and a lane counts as
+    /// updated when its v was non-zero. Only the tagged voltages `e` (every
+    /// tag zero) are read and written; no flags are. Per group of `size`
+    /// lanes, the updated lanes go to `active`; the result is whether the
+    /// new voltages equal `sv` (the shared trajectories').
     #[inline(always)]
-    pub fn decay_only(&self, e: &mut [i32], flags: &mut [u8]) {
-        let flags = &mut flags[..e.len()];
-        for i in 0..e.len() {
-            let e0 = e[i];
-            let v0 = untag(e0);
-            debug_assert!(e0 & 1 == 0 && v0 <= self.threshold && v0 >= -self.lim);
-            e[i] = tag(self.decay(v0, self.dv_keep), false);
-            flags[i] = (e0 != 0) as u8 * NONZERO;
+    pub fn decay_only(&self, e: &mut [i32], sv: &[i32], size: usize, active: &mut [u32]) -> bool {
+        let sv = &sv[..e.len()];
+        debug_assert!(active.len() >= e.len().div_ceil(size));
+        let mut diff = 0i32;
+        for ((eg, sg), a) in e.chunks_mut(size).zip(sv.chunks(size)).zip(active) {
+            let mut n = 0u32;
+            for (e, &s) in eg.iter_mut().zip(sg) {
+                let e0 = *e;
+                debug_assert!(e0 & 1 == 0 && untag(e0) <= self.threshold && untag(e0) >= -self.lim);
+                n += u32::from(e0 != 0);
+                let e1 = tag(self.decay(untag(e0), self.dv_keep), false);
+                *e = e1;
+                diff |= e1 ^ s;
+            }
+            *a = n;
         }
+        diff == 0
     }
 }
 
@@ -475,8 +486,9 @@ mod tests {
         assert!(lif().lanes(1 << 29).is_none());
     }
 
-    /// `decay_only` equals the full lane step with u, pending current and bias zero,
-    /// on every stored voltage (from -lim up to the threshold, edges
+    /// `decay_only` equals the full lane step with u, pending current and bias zero
+    /// (its voltages, its per-group updated lanes, and whether they match
+    /// the shared voltages), on every stored voltage (from -lim up to the threshold, edges
     /// included), for several decays and non-negative thresholds; a
     /// negative threshold does not allow it.
     #[test]
@@ -507,9 +519,27 @@ mod tests {
                 let e: Vec<i32> = v.iter().map(|&v| tag(v, false)).collect();
                 let (mut x1, mut e1, mut f1) = (zeros.clone(), e.clone(), vec![0u8; n]);
                 assert!(!k.step(&mut x1, &mut e1, &zeros, &mut f1));
-                let (mut e2, mut f2) = (e.clone(), vec![0u8; n]);
-                k.decay_only(&mut e2, &mut f2);
-                assert_eq!((e1, f1), (e2, f2), "dv {dv} vth {vth}");
+                assert!(f1.iter().all(|&f| f & !NONZERO == 0), "dv {dv} vth {vth}");
+                let size = rng.gen_range(1..=n);
+                let want: Vec<u32> = f1
+                    .chunks(size)
+                    .map(|g| g.iter().filter(|&&f| f & NONZERO != 0).count() as u32)
+                    .collect();
+                // The shared voltages: the step's own, or off by one in one lane.
+                let mut sv = e1.clone();
+                let off = rng.gen_bool(0.5).then(|| rng.gen_range(0..n));
+                if let Some(i) = off {
+                    sv[i] = sv[i].wrapping_add(2);
+                }
+                let (mut e2, mut a2) = (e.clone(), vec![u32::MAX; n]);
+                let same = k.decay_only(&mut e2, &sv, size, &mut a2);
+                assert_eq!(e1, e2, "dv {dv} vth {vth}");
+                assert_eq!(
+                    &a2[..want.len()],
+                    &want[..],
+                    "dv {dv} vth {vth} size {size}"
+                );
+                assert_eq!(same, off.is_none(), "dv {dv} vth {vth}");
                 assert!(x1.iter().all(|&x| x == 0));
             }
         }
