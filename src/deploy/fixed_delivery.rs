@@ -30,6 +30,7 @@ use super::dot4::{Groups, Quads, SiteQuads, Tally};
 use super::fixed_pop::{Part, PopState};
 use super::lif_fixed::{tag, State};
 use super::mapping::PopMap;
+use super::quant::QuantProj;
 use super::rows8::Rows8;
 use super::sim::{aligned_bounds, merge_cores, parts_for, Counts, Ctx, Message, SpikeList};
 use crate::engine::delivery::src_site_ranges;
@@ -37,15 +38,17 @@ use crate::engine::unpack;
 use crate::graph::Projection;
 
 /// Stored (non-zero) synapses per (weight row, destination channel group):
-/// `rows` rows of `c_out` weights.
-pub(super) fn stored_per_group(w: &[i32], rows: usize, c_out: usize, dm: &PopMap) -> Vec<u32> {
+/// `rows` rows of `c_out` weights of `q`.
+pub(super) fn stored_per_group(q: &QuantProj, rows: usize, c_out: usize, dm: &PopMap) -> Vec<u32> {
+    let shift = q.shift;
     (0..rows)
         .flat_map(|r| {
-            let row = &w[r * c_out..(r + 1) * c_out];
+            let row = &q.mantissa[r * c_out..(r + 1) * c_out];
             (0..dm.channel_groups).map(move |grp| {
                 let c0 = grp * dm.channels_per_block;
                 let c1 = (c0 + dm.channels_per_block).min(c_out);
-                row[c0..c1].iter().filter(|&&v| v != 0).count() as u32
+                let stored = row[c0..c1].iter().map(|&m| QuantProj::current(m, shift) != 0);
+                stored.filter(|&s| s).count() as u32
             })
         })
         .collect()
@@ -83,15 +86,19 @@ pub(super) enum Form {
     Rows8(Rows8),
     /// i16 mantissas with one shift (`narrow`).
     Narrow(Vec<i16>, u32),
+    /// The weights in current units, when they do not narrow.
+    Wide(Vec<i32>),
 }
 
 impl Form {
     /// The narrowest form of projection `pr`'s weights `w` into `dm`:
     /// byte mantissas (in the layout of `bytes`) when every mantissa fits a
     /// byte and a block's tally cannot overflow i32, else i16 mantissas
-    /// when they fit, else `None` (the i32 weights themselves).
-    pub fn of(w: &[i32], pr: &Projection, dm: &PopMap, bytes: Bytes) -> Option<Form> {
-        let (m, shift) = narrow(w)?;
+    /// when they fit, else the i32 weights themselves.
+    pub fn of(q: &QuantProj, pr: &Projection, dm: &PopMap, bytes: Bytes) -> Form {
+        let Some((m, shift)) = narrow(q.weights()) else {
+            return Form::Wide(q.weights().collect());
+        };
         let gr = Groups {
             groups: dm.channel_groups,
             size: dm.channels_per_block,
@@ -116,40 +123,35 @@ impl Form {
             Bytes::Rows8 => Rows8::new(&m, shift, pr.c_in, pr.c_out, gr).map(Form::Rows8),
             Bytes::None => None,
         };
-        Some(form.unwrap_or(Form::Narrow(m, shift)))
+        form.unwrap_or(Form::Narrow(m, shift))
     }
 }
 
 /// Delivers `sp` (of `j`'s source) through projection `j` into `dst`;
-/// `nnz` is `stored_per_group` of `j`'s weights, `form` their narrower
-/// form when there is one.
+/// `nnz` is `stored_per_group` of `j`'s weights, `form` the form the
+/// accumulation reads them in.
 pub(super) fn deliver(
     ctx: &Ctx<'_>,
     j: usize,
     sp: &SpikeList,
     emit: &[u64],
     nnz: &[u32],
-    form: Option<&Form>,
+    form: &Form,
     dst: &mut PopState,
 ) -> (Vec<Counts>, Vec<Message>) {
     let pr = &ctx.g.projs[j];
     let dm = ctx.map.pops[pr.dst.index()].as_ref().expect("mapped");
     let ops = match form {
-        Some(Form::Quads(q)) => {
+        Form::Quads(q) => {
             let rows = QuadRows {
                 q,
                 sites: sp.quads(ctx.threads),
             };
             accumulate(ctx, pr, sp, &rows, nnz, dm, dst)
         }
-        Some(Form::Rows8(p)) => accumulate(ctx, pr, sp, &ByteRows { p }, nnz, dm, dst),
-        Some(Form::Narrow(w, shift)) => {
-            accumulate(ctx, pr, sp, &Rows::of(w, *shift, pr), nnz, dm, dst)
-        }
-        None => {
-            let w = &ctx.q.projs[j].as_ref().expect("quantised").weight;
-            accumulate(ctx, pr, sp, &Rows::of(w, 0, pr), nnz, dm, dst)
-        }
+        Form::Rows8(p) => accumulate(ctx, pr, sp, &ByteRows { p }, nnz, dm, dst),
+        Form::Narrow(w, shift) => accumulate(ctx, pr, sp, &Rows::of(w, *shift, pr), nnz, dm, dst),
+        Form::Wide(w) => accumulate(ctx, pr, sp, &Rows::of(w, 0, pr), nnz, dm, dst),
     };
     let (mut cores, msgs) = messages(ctx, pr, sp, emit, nnz, dm);
     for (b, &n) in ops.iter().enumerate() {
@@ -162,17 +164,17 @@ pub(super) fn deliver(
 /// projection, when every weight is such a mantissa times `2^shift` (the
 /// quantised weights are `m << (6 + exp)` with 9-bit `m`): the accumulation
 /// then reads half the bytes. `None` when some weight does not fit.
-pub(super) fn narrow(w: &[i32]) -> Option<(Vec<i16>, u32)> {
+pub(super) fn narrow(w: impl Iterator<Item = i32> + Clone) -> Option<(Vec<i16>, u32)> {
     // Passes without an early exit, so that they vectorise: the lowest set
     // bit of the OR of the weights is the fewest trailing zeros of a
     // non-zero one, and an arithmetic shift keeps the order, so the
     // extremes tell whether every mantissa fits.
-    let (or, lo, hi) = w.iter().fold((0i32, 0i32, 0i32), |(o, lo, hi), &x| {
+    let (or, lo, hi) = w.clone().fold((0i32, 0i32, 0i32), |(o, lo, hi), x| {
         (o | x, lo.min(x), hi.max(x))
     });
     let shift = if or == 0 { 0 } else { or.trailing_zeros() };
     let fits = |x: i32| i16::try_from(x >> shift).is_ok();
-    (fits(lo) && fits(hi)).then(|| (w.iter().map(|&x| (x >> shift) as i16).collect(), shift))
+    (fits(lo) && fits(hi)).then(|| (w.map(|x| (x >> shift) as i16).collect(), shift))
 }
 
 /// A weight as read by the accumulation: its current is `row << shift`.
@@ -640,19 +642,19 @@ mod tests {
     #[test]
     fn narrow_weights_are_exact_or_refused() {
         let w = [-256 << 9, 0, 255 << 9, 3 << 10, -1 << 9];
-        let (m, shift) = narrow(&w).expect("fits");
+        let (m, shift) = narrow(w.iter().copied()).expect("fits");
         assert_eq!(shift, 9);
         assert_eq!(m, vec![-256, 0, 255, 6, -1]);
         for (&x, &y) in w.iter().zip(&m) {
             assert_eq!(y.current(shift), x);
         }
-        assert_eq!(narrow(&[0, 0]), Some((vec![0, 0], 0)));
-        assert_eq!(narrow(&[1 << 20, 1]), None);
-        assert_eq!(narrow(&[-(1 << 20), 1]), None);
+        assert_eq!(narrow([0, 0].into_iter()), Some((vec![0, 0], 0)));
+        assert_eq!(narrow([1 << 20, 1].into_iter()), None);
+        assert_eq!(narrow([-(1 << 20), 1].into_iter()), None);
         assert_eq!(
-            narrow(&[i16::MIN as i32 * 4, i16::MAX as i32 * 4]),
+            narrow([i16::MIN as i32 * 4, i16::MAX as i32 * 4].into_iter()),
             Some((vec![i16::MIN, i16::MAX], 2))
         );
-        assert_eq!(narrow(&[i32::MIN]), Some((vec![-1], 31)));
+        assert_eq!(narrow([i32::MIN].into_iter()), Some((vec![-1], 31)));
     }
 }

@@ -44,7 +44,7 @@
 use super::fixed_delivery::{stored_per_group, Bytes, Form};
 use super::lif_fixed::{tag, untag, Lanes, State, NONZERO, SATURATED, SPIKED, WRAPPED};
 use super::mapping::{Mapping, PopMap};
-use super::quant::Quantized;
+use super::quant::{QuantProj, Quantized};
 use super::sim::{
     aligned_bounds, parts_for, ChipState, Counts, Ctx, Delivered, Emitted, Prev, Role, Soma,
     StepAt, Update,
@@ -261,11 +261,11 @@ impl Prepared {
     /// The stored-synapse counts and weight forms of every projection into
     /// an on-chip population of `g`, quantised as `q` and mapped as `map`.
     pub fn new(g: &SynapticGraph, q: &Quantized, map: &Mapping, roles: &[Role]) -> Prepared {
-        let into_chip = |j: usize| -> Option<(&[i32], &PopMap)> {
+        let into_chip = |j: usize| -> Option<(&QuantProj, &PopMap)> {
             let d = g.projs[j].dst.index();
-            let w = &q.projs[j].as_ref()?.weight;
+            let w = q.projs[j].as_ref()?;
             let dm = map.pops[d].as_ref()?;
-            (roles.get(d) == Some(&Role::Chip)).then_some((&w[..], dm))
+            (roles.get(d) == Some(&Role::Chip)).then_some((w, dm))
         };
         let nnz = (0..g.projs.len())
             .map(|j| match into_chip(j) {
@@ -280,7 +280,7 @@ impl Prepared {
         let forms = (0..g.projs.len())
             .map(|j| {
                 let (w, dm) = into_chip(j)?;
-                Form::of(w, &g.projs[j], dm, bytes)
+                Some(Form::of(w, &g.projs[j], dm, bytes))
             })
             .collect();
         Prepared {
@@ -321,7 +321,11 @@ impl Prepared {
 
 impl std::fmt::Debug for Prepared {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        let forms = self.forms.iter().filter(|x| x.is_some()).count();
+        let forms = self
+            .forms
+            .iter()
+            .filter(|x| x.as_ref().is_some_and(|f| !matches!(f, Form::Wide(_))))
+            .count();
         write!(
             f,
             "Prepared {{ projections: {}, narrow forms: {forms} }}",
@@ -379,7 +383,7 @@ impl ChipState for EventState {
         let d = ctx.g.projs[j].dst.index();
         let ps = self.pop(ctx, d);
         let prep = ctx.prepared;
-        let form = prep.forms[j].as_ref();
+        let form = prep.forms[j].as_ref().expect("a projection into the chip has a form");
         super::fixed_delivery::deliver(ctx, j, sp, emit, &prep.nnz[j], form, ps)
     }
 
@@ -448,7 +452,7 @@ fn had_input(ctx: &Ctx<'_>, p: usize, o: usize, co: usize, prev: Prev<'_>) -> bo
                     let s = pr.src_grid.site(iz as usize, iy as usize, ix as usize);
                     let k = pr.k_index(kz, ky, kx);
                     for &ci in sp.channels_of(s) {
-                        if qj.weight[(k * pr.c_in + ci as usize) * pr.c_out + co] != 0 {
+                        if qj.weight((k * pr.c_in + ci as usize) * pr.c_out + co) != 0 {
                             return true;
                         }
                     }

@@ -103,12 +103,37 @@ pub struct QuantPop {
     pub current_per_unit: f64,
 }
 
-/// A quantised projection: stored weights in current units, delivery layout.
+/// A quantised projection: its Lava mantissas (after truncation) in the
+/// delivery layout, and the shift that makes a mantissa a stored weight in
+/// current units (`weight`). The i32 weights are not kept: the run reads
+/// narrower forms made from the mantissas, and the wide copy would be the
+/// largest array of a deployment.
 #[derive(Debug, Clone)]
 pub struct QuantProj {
-    pub weight: Vec<i32>,
-    /// The Lava mantissas (after truncation), same layout.
     pub mantissa: Vec<i16>,
+    /// The weight exponent plus 6: `m << shift`, `>> -shift` when negative.
+    pub shift: i32,
+}
+
+impl QuantProj {
+    /// Mantissa `m`'s stored weight at `shift`, in current units.
+    #[inline(always)]
+    pub fn current(m: i16, shift: i32) -> i32 {
+        let (left, right) = (shift.max(0) as u32, (-shift).max(0) as u32);
+        ((m as i32) << left) >> right
+    }
+
+    /// Stored weight `i` in current units.
+    #[inline]
+    pub fn weight(&self, i: usize) -> i32 {
+        Self::current(self.mantissa[i], self.shift)
+    }
+
+    /// The stored weights in current units, in order (lazily).
+    pub fn weights(&self) -> impl Iterator<Item = i32> + Clone + '_ {
+        let shift = self.shift;
+        self.mantissa.iter().map(move |&m| Self::current(m, shift))
+    }
 }
 
 /// The quantisation report of one layer.
@@ -179,8 +204,7 @@ fn mantissa(w: f32, scale: f64, step: i64, lava_truncation: bool, weight_bits: u
 }
 
 /// `mantissa` for a whole layer: `round(w * scale / step) * step` half
-/// away from zero, Lava's clip and drop (`truncate_weight`), and the
-/// current `m << shift` (`>>` when negative).
+/// away from zero and Lava's clip and drop (`truncate_weight`).
 #[derive(Debug, Clone, Copy)]
 struct Rounding {
     scale: f64,
@@ -189,7 +213,6 @@ struct Rounding {
     /// The stored grid (a power of two; 1 with `lava_truncation`).
     step: i32,
     weight_bits: u32,
-    shift: i32,
 }
 
 /// What `Rounding::apply` saw.
@@ -208,19 +231,18 @@ struct RoundingStats {
 const ROUNDING_CHUNK: usize = 1024;
 
 impl Rounding {
-    /// The mantissas and currents of `w` into `mants` and `ws` (as long as
-    /// `w`), its clip, zero and error figures added to `st`. Lane-wise work in a
+    /// The mantissas of `w` into `mants` (as long as `w`), its clip, zero
+    /// and error figures added to `st`. Lane-wise work in a
     /// loop the compiler vectorises; only the f64 error sum runs in weight
     /// order after it, so the sum is the same to the bit as one pass. Every
     /// value is clamped to 2^20 grid steps before the i32 conversion: a
     /// larger one is clipped whatever its exact value (to the same
     /// mantissa), and the clamp keeps `x * step` inside i32.
-    fn apply(&self, w: &[f32], mants: &mut [i16], ws: &mut [i32], st: &mut RoundingStats) {
+    fn apply(&self, w: &[f32], mants: &mut [i16], st: &mut RoundingStats) {
         super::simd::dispatch(Apply {
             r: *self,
             w,
             mants,
-            ws,
             st,
         })
     }
@@ -231,7 +253,6 @@ struct Apply<'a> {
     r: Rounding,
     w: &'a [f32],
     mants: &'a mut [i16],
-    ws: &'a mut [i32],
     st: &'a mut RoundingStats,
 }
 
@@ -240,25 +261,14 @@ impl super::simd::Kernel for Apply<'_> {
 
     #[inline(always)]
     fn run(self) {
-        let Apply {
-            r,
-            w,
-            mants,
-            ws,
-            st,
-        } = self;
+        let Apply { r, w, mants, st } = self;
         let inv_step = 1.0 / r.step as f64; // exact: a power of two
         let lim = (1 << 20) as f64;
         let drop = (9i32 - r.weight_bits as i32).max(0) as u32;
-        let (left, right) = (r.shift.max(0) as u32, (-r.shift).max(0) as u32);
         let mut err = [0.0f64; ROUNDING_CHUNK];
-        for ((w, m), c) in w
-            .chunks(ROUNDING_CHUNK)
-            .zip(mants.chunks_mut(ROUNDING_CHUNK))
-            .zip(ws.chunks_mut(ROUNDING_CHUNK))
-        {
+        for (w, m) in w.chunks(ROUNDING_CHUNK).zip(mants.chunks_mut(ROUNDING_CHUNK)) {
             let (mut clipped, mut zero) = (0u32, 0u32);
-            for (((&w, m), c), e) in w.iter().zip(m.iter_mut()).zip(c.iter_mut()).zip(&mut err) {
+            for ((&w, m), e) in w.iter().zip(m.iter_mut()).zip(&mut err) {
                 let x = (w as f64 * r.scale * inv_step).clamp(-lim, lim);
                 let t = x as i32;
                 let f = x - t as f64;
@@ -268,7 +278,6 @@ impl super::simd::Kernel for Apply<'_> {
                 zero += u32::from(w != 0.0 && mm == 0);
                 *e = (w as f64 - mm as f64 * r.unscale).abs();
                 *m = mm as i16;
-                *c = (mm << left) >> right;
             }
             st.n += w.len() as u64;
             st.clipped += clipped as u64;
@@ -467,24 +476,22 @@ pub fn quantize(
             unscale: unscale_p,
             step: if opts.lava_truncation { 1 } else { step as i32 },
             weight_bits: wb,
-            shift,
         };
         for &j in &incoming {
             let pr = &g.projs[j];
             let mut mants = vec![0i16; pr.weight.len()];
-            let mut ws = vec![0i32; pr.weight.len()];
-            rounding.apply(&pr.weight, &mut mants, &mut ws, &mut st);
+            rounding.apply(&pr.weight, &mut mants, &mut st);
             // Worst case: every presynaptic input of one postsynaptic channel active.
             let mut per_co = vec![0i64; pr.c_out];
-            for row in ws.chunks(pr.c_out.max(1)) {
-                for (s, &w) in per_co.iter_mut().zip(row) {
-                    *s += (w as i64).abs();
+            for row in mants.chunks(pr.c_out.max(1)) {
+                for (s, &m) in per_co.iter_mut().zip(row) {
+                    *s += (QuantProj::current(m, shift) as i64).abs();
                 }
             }
             worst += per_co.into_iter().max().unwrap_or(0);
             projs[j] = Some(QuantProj {
-                weight: ws,
                 mantissa: mants,
+                shift,
             });
         }
         let lif_fixed = FixedLif::new(f, du, dv, vth);
@@ -567,7 +574,8 @@ mod tests {
 
     /// The lane-wise rounding equals the per-weight rule (`round_half_away`
     /// on i64, `truncate_weight`) on weights at and beside the grid's
-    /// halves, huge and tiny ones, for every weight width and shift.
+    /// halves, huge and tiny ones, for every weight width, and the current
+    /// of a mantissa the per-weight shift, for every shift.
     #[test]
     fn rounding_equals_the_per_weight_rule() {
         use super::{mantissa, Rounding, RoundingStats};
@@ -591,14 +599,13 @@ mod tests {
                 unscale: pow2(-p),
                 step: if lava { 1 } else { step as i32 },
                 weight_bits: wb,
-                shift,
             };
-            let (mut m, mut c) = (vec![0i16; w.len()], vec![0i32; w.len()]);
+            let mut m = vec![0i16; w.len()];
             let mut st = RoundingStats {
                 esum: 0.25,
                 ..RoundingStats::default()
             };
-            r.apply(&w, &mut m, &mut c, &mut st);
+            r.apply(&w, &mut m, &mut st);
             let mut want = RoundingStats {
                 esum: 0.25,
                 ..RoundingStats::default()
@@ -611,7 +618,7 @@ mod tests {
                     mm >> -shift
                 } as i32;
                 assert_eq!(
-                    (m[i] as i64, c[i]),
+                    (m[i] as i64, super::QuantProj::current(m[i], shift)),
                     (mm, cur),
                     "{x:e} p {p} wb {wb} lava {lava}"
                 );

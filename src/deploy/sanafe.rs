@@ -194,7 +194,7 @@ pub fn export(dir: &Path, g: &SynapticGraph, dep: &Deployment, run: &FrameRun) -
                                 let o = pr.dst_grid.site(oz as usize, oy as usize, ox as usize);
                                 let k = pr.k_index(kz, ky, kx);
                                 for co in 0..pr.c_out {
-                                    let wv = qp.weight[(k * pr.c_in + ci) * pr.c_out + co];
+                                    let wv = qp.weight((k * pr.c_in + ci) * pr.c_out + co);
                                     if wv != 0 {
                                         writeln!(
                                             out,

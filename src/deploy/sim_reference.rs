@@ -130,7 +130,8 @@ fn deliver(
     let pr = &g.projs[j];
     let p = pr.src.index();
     let dm = map.pops[pr.dst.index()].as_ref().expect("mapped");
-    let w = &ctx.q.projs[j].as_ref().expect("quantised").weight;
+    let qw = ctx.q.projs[j].as_ref().expect("quantised");
+    let w: Vec<i32> = qw.weights().collect();
     let c_out = pr.c_out;
     let ncores = map.cores.len();
     let bounds = aligned_bounds(pr.dst_grid.sites(), dm.sites_per_block, ctx.threads);
@@ -147,7 +148,7 @@ fn deliver(
         }
     }
     // Stored synapses per (kernel offset, input channel, destination channel group).
-    let nnz = super::fixed_delivery::stored_per_group(w, pr.kernel.volume() * pr.c_in, c_out, dm);
+    let nnz = super::fixed_delivery::stored_per_group(qw, pr.kernel.volume() * pr.c_in, c_out, dm);
     let work =
         |(lo, hi, a, f): (usize, usize, &mut [i32], &mut [bool])| -> (Vec<Counts>, Vec<Message>) {
             let mut cc = vec![Counts::default(); ncores];
