@@ -47,7 +47,9 @@ pub(super) fn stored_per_group(q: &QuantProj, rows: usize, c_out: usize, dm: &Po
             (0..dm.channel_groups).map(move |grp| {
                 let c0 = grp * dm.channels_per_block;
                 let c1 = (c0 + dm.channels_per_block).min(c_out);
-                let stored = row[c0..c1].iter().map(|&m| QuantProj::current(m, shift) != 0);
+                let stored = row[c0..c1]
+                    .iter()
+                    .map(|&m| QuantProj::current(m, shift) != 0);
                 stored.filter(|&s| s).count() as u32
             })
         })

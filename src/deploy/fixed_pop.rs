@@ -383,7 +383,9 @@ impl ChipState for EventState {
         let d = ctx.g.projs[j].dst.index();
         let ps = self.pop(ctx, d);
         let prep = ctx.prepared;
-        let form = prep.forms[j].as_ref().expect("a projection into the chip has a form");
+        let form = prep.forms[j]
+            .as_ref()
+            .expect("a projection into the chip has a form");
         super::fixed_delivery::deliver(ctx, j, sp, emit, &prep.nnz[j], form, ps)
     }
 

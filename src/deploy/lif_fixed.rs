@@ -241,14 +241,53 @@ impl FixedLif {
     }
 }
 
-impl Lanes {
-    /// `sign(x) * ((|x| * keep) >> bits)` without a 64-bit product:
-    /// `|x| = h * 2^bits + l` gives `h * keep + ((l * keep) >> bits)` exactly.
+/// How a decay scales `|x|` (`Lanes::decay`): the general product, or a
+/// shift when the kept fraction is a power of two (SpikingRTNH's du clears
+/// u, keep 0, and its dv keeps a quarter), so that the lane loops are
+/// compiled once per form with the form's few instructions.
+trait Keep: Copy {
+    fn scale(self, a: i32, bits: u32) -> i32;
+}
+
+/// `(|x| * keep) >> bits` without a 64-bit product: `|x| = h * 2^bits +
+/// l` gives `h * keep + ((l * keep) >> bits)` exactly.
+#[derive(Clone, Copy)]
+struct Mul(i32);
+
+impl Keep for Mul {
     #[inline(always)]
-    fn decay(&self, x: i32, keep: i32) -> i32 {
-        let a = x.abs();
-        let mask = (1i32 << self.decay_bits) - 1;
-        let m = (a >> self.decay_bits) * keep + (((a & mask) * keep) >> self.decay_bits);
+    fn scale(self, a: i32, bits: u32) -> i32 {
+        let mask = (1i32 << bits) - 1;
+        (a >> bits) * self.0 + (((a & mask) * self.0) >> bits)
+    }
+}
+
+/// `keep = 2^(bits - s)` (or 0, as `s = 31`): then `(|x| * keep) >> bits`
+/// is `|x| >> s` exactly, every reachable |x| being below 2^31.
+#[derive(Clone, Copy)]
+struct Shr(u32);
+
+impl Keep for Shr {
+    #[inline(always)]
+    fn scale(self, a: i32, _bits: u32) -> i32 {
+        a >> self.0
+    }
+}
+
+/// The shift `s` with `keep = 2^(bits - s)`, 31 for `keep = 0`, if any.
+fn keep_shift(keep: i32, bits: u32) -> Option<u32> {
+    match keep {
+        0 => Some(31),
+        k if k > 0 && (k as u32).is_power_of_two() => Some(bits - k.trailing_zeros()),
+        _ => None,
+    }
+}
+
+impl Lanes {
+    /// `sign(x) * ((|x| * keep) >> bits)`, `keep` in the form `k`.
+    #[inline(always)]
+    fn decay<K: Keep>(&self, x: i32, k: K) -> i32 {
+        let m = k.scale(x.abs(), self.decay_bits);
         // The sign without a branch (a branch keeps the loop scalar): s is 0 or -1.
         let s = x >> 31;
         (m ^ s) - s
@@ -260,6 +299,27 @@ impl Lanes {
     /// u is non-zero.
     #[inline(always)]
     pub fn step(&self, x: &mut [i32], e: &mut [i32], bias: &[i32], flags: &mut [u8]) -> bool {
+        let b = self.decay_bits;
+        let (ku, kv) = (self.du_keep, self.dv_keep);
+        match (keep_shift(ku, b), keep_shift(kv, b)) {
+            (Some(su), Some(sv)) => self.step_in(Shr(su), Shr(sv), x, e, bias, flags),
+            (Some(su), None) => self.step_in(Shr(su), Mul(kv), x, e, bias, flags),
+            (None, Some(sv)) => self.step_in(Mul(ku), Shr(sv), x, e, bias, flags),
+            (None, None) => self.step_in(Mul(ku), Mul(kv), x, e, bias, flags),
+        }
+    }
+
+    /// `step` with the decays of u and v in the forms `ku` and `kv`.
+    #[inline(always)]
+    fn step_in<U: Keep, V: Keep>(
+        &self,
+        ku: U,
+        kv: V,
+        x: &mut [i32],
+        e: &mut [i32],
+        bias: &[i32],
+        flags: &mut [u8],
+    ) -> bool {
         let n = x.len();
         let (e, bias, flags) = (&mut e[..n], &bias[..n], &mut flags[..n]);
         let mut any_u = 0i32;
@@ -268,12 +328,12 @@ impl Lanes {
             let v0 = untag(e0);
             // This step's u: the pending current after the wrap.
             let w = (x0 << self.wrap_shift) >> self.wrap_shift;
-            let raw = self.decay(v0, self.dv_keep) + w + b;
+            let raw = self.decay(v0, kv) + w + b;
             let vc = raw.clamp(-self.lim, self.lim);
             let spiked = vc > self.threshold;
             any_u |= (w != 0) as i32;
             e[i] = tag(if spiked { 0 } else { vc }, w != 0);
-            x[i] = self.decay(w, self.du_keep);
+            x[i] = self.decay(w, ku);
             flags[i] = lane_flags(spiked, w != x0, vc != raw, ((e0 & 1) | x0 | v0 | b) != 0);
         }
         any_u != 0
@@ -297,6 +357,22 @@ impl Lanes {
     /// new voltages equal `sv` (the shared trajectories').
     #[inline(always)]
     pub fn decay_only(&self, e: &mut [i32], sv: &[i32], size: usize, active: &mut [u32]) -> bool {
+        match keep_shift(self.dv_keep, self.decay_bits) {
+            Some(s) => self.decay_only_in(Shr(s), e, sv, size, active),
+            None => self.decay_only_in(Mul(self.dv_keep), e, sv, size, active),
+        }
+    }
+
+    /// `decay_only` with the decay of v in the form `kv`.
+    #[inline(always)]
+    fn decay_only_in<V: Keep>(
+        &self,
+        kv: V,
+        e: &mut [i32],
+        sv: &[i32],
+        size: usize,
+        active: &mut [u32],
+    ) -> bool {
         let sv = &sv[..e.len()];
         debug_assert!(active.len() >= e.len().div_ceil(size));
         let mut diff = 0i32;
@@ -306,7 +382,7 @@ impl Lanes {
                 let e0 = *e;
                 debug_assert!(e0 & 1 == 0 && untag(e0) <= self.threshold && untag(e0) >= -self.lim);
                 n += u32::from(e0 != 0);
-                let e1 = tag(self.decay(untag(e0), self.dv_keep), false);
+                let e1 = tag(self.decay(untag(e0), kv), false);
                 *e = e1;
                 diff |= e1 ^ s;
             }

@@ -266,7 +266,10 @@ impl super::simd::Kernel for Apply<'_> {
         let lim = (1 << 20) as f64;
         let drop = (9i32 - r.weight_bits as i32).max(0) as u32;
         let mut err = [0.0f64; ROUNDING_CHUNK];
-        for (w, m) in w.chunks(ROUNDING_CHUNK).zip(mants.chunks_mut(ROUNDING_CHUNK)) {
+        for (w, m) in w
+            .chunks(ROUNDING_CHUNK)
+            .zip(mants.chunks_mut(ROUNDING_CHUNK))
+        {
             let (mut clipped, mut zero) = (0u32, 0u32);
             for ((&w, m), e) in w.iter().zip(m.iter_mut()).zip(&mut err) {
                 let x = (w as f64 * r.scale * inv_step).clamp(-lim, lim);
