@@ -220,6 +220,8 @@ pub(super) struct EventState {
     pops: Vec<Option<PopState>>,
     /// Released states, reset; the spare states of an earlier run at first.
     pool: Vec<PopState>,
+    /// Per population: the rest of its run, once worked out (`Tail`).
+    tails: Vec<Option<Tail>>,
 }
 
 impl EventState {
@@ -346,15 +348,198 @@ struct SharedStep {
     saturated: Vec<bool>,
 }
 
+/// The rest of a population's run, worked out at once in the first step
+/// from which neither input nor bias can reach it (`StepAt::tail`) and in
+/// which every tracked site is quiet: every remaining step of every
+/// tracked site is then `Lanes::decay_only`, and the shared trajectories
+/// only decay too (no neuron spikes, wraps or saturates). A tracked site's
+/// voltages are read once and decayed through all the steps in a buffer,
+/// instead of from memory once per step. A site released in step k (its
+/// voltages equal the shared ones) is counted by its own lanes from then
+/// on as well: they stay equal to the shared trajectories, whose counts an
+/// untracked site adds, so every count, soma time and release equals the
+/// step-by-step update's.
+struct Tail {
+    /// Index of the next step in `steps`.
+    next: usize,
+    /// The population's first block.
+    first: usize,
+    /// Per step: per block, its counts and the soma ps it adds to its
+    /// core's; and the sites released.
+    steps: Vec<(Vec<(Counts, u64)>, u64)>,
+}
+
+impl Tail {
+    /// The update of the next step, the soma times on top of `base_ps`.
+    fn next(&mut self, map: &Mapping, base_ps: &[u64]) -> Update {
+        let (blocks, released) = std::mem::take(&mut self.steps[self.next]);
+        self.next += 1;
+        let blocks = blocks
+            .into_iter()
+            .enumerate()
+            .map(|(b, (cc, t))| (cc, base_ps[map.block_core[self.first + b]] + t))
+            .collect();
+        let soma = Soma {
+            released,
+            ..Soma::default()
+        };
+        Update {
+            from_tail: true,
+            ..Update::from_blocks(blocks, self.first, map, soma)
+        }
+    }
+}
+
+/// `Tail` of `p` for its last `n` steps, if every tracked site is quiet
+/// and untouched, the lanes are exact and a decay cannot cross the
+/// threshold; else `None` (and nothing changed).
+fn quiet_tail(ctx: &Ctx<'_>, p: usize, ps: &mut PopState, n: usize) -> Option<Tail> {
+    let qp = ctx.q.pops[p].as_ref().expect("checked");
+    let m = ctx.map.pops[p].as_ref().expect("checked");
+    let lanes = qp.lif.lanes(0).filter(|k| k.decays_quietly())?;
+    let busy = |((&t, &q), &to): ((&bool, &bool), &bool)| (t && !q) || to;
+    if ps.tracked.iter().zip(&ps.quiet).zip(&ps.touched).any(busy) {
+        return None;
+    }
+    // The shared trajectories through the steps, without bias; kept only
+    // if none of them spikes, wraps or saturates (a quiet decay cannot).
+    let shared0 = ps.shared.clone();
+    let mut shs = Vec::with_capacity(n);
+    let mut svs = Vec::with_capacity(n);
+    for _ in 0..n {
+        let sh = step_shared(ctx, p, ps, false);
+        let calm = sh.group.iter().all(|g| g.2 == 0)
+            && !sh.wrapped.iter().chain(&sh.saturated).any(|&x| x);
+        if !calm {
+            ps.shared = shared0;
+            return None;
+        }
+        svs.push(
+            ps.shared
+                .iter()
+                .map(|s| tag(s.v, false))
+                .collect::<Vec<i32>>(),
+        );
+        shs.push(sh);
+    }
+    let (spb, c) = (m.sites_per_block, ps.c);
+    let bounds = aligned_bounds(ps.tracked.len(), spb, parts_for(ctx.threads));
+    let (_, parts) = ps.parts(&bounds);
+    let (shs, svs) = (&shs[..], &svs[..]);
+    let work = |part: Part<'_>| {
+        super::simd::dispatch(TailPart {
+            m,
+            c,
+            lat: ctx.soma_ps,
+            lanes,
+            shs,
+            svs,
+            part,
+        })
+    };
+    let mut steps: Vec<(Vec<(Counts, u64)>, u64)> = vec![(Vec::new(), 0); n];
+    for part in crate::par::map_parts(ctx.threads, parts, work) {
+        for ((blocks, released), (b, r)) in steps.iter_mut().zip(part) {
+            blocks.extend(b);
+            *released += r;
+        }
+    }
+    Some(Tail {
+        next: 0,
+        first: m.first_block,
+        steps,
+    })
+}
+
+/// The tail of one part (a range of whole site blocks), compiled for the
+/// CPU's SIMD: per step, its blocks' counts and soma ps, and its released sites.
+struct TailPart<'a, 'b> {
+    m: &'a PopMap,
+    c: usize,
+    lat: super::sim::SomaPs,
+    lanes: Lanes,
+    shs: &'a [SharedStep],
+    svs: &'a [Vec<i32>],
+    part: Part<'b>,
+}
+
+impl super::simd::Kernel for TailPart<'_, '_> {
+    type Output = Vec<(Vec<(Counts, u64)>, u64)>;
+
+    #[inline(always)]
+    fn run(self) -> Self::Output {
+        let TailPart {
+            m,
+            c,
+            lat,
+            lanes,
+            shs,
+            svs,
+            part,
+        } = self;
+        let (spb, groups, cpb) = (m.sites_per_block, m.channel_groups, m.channels_per_block);
+        let sites = part.tracked.len();
+        let nb = sites.div_ceil(spb) * groups;
+        let mut out = vec![(vec![(Counts::default(), 0u64); nb], 0u64); shs.len()];
+        let mut untracked = vec![0u64; sites.div_ceil(spb)];
+        let mut row = vec![0i32; c];
+        let mut active = vec![0u32; groups];
+        for l in 0..sites {
+            let sb = l / spb;
+            if !part.tracked[l] {
+                untracked[sb] += 1;
+                continue;
+            }
+            let v = &mut part.v[l * c..(l + 1) * c];
+            row.copy_from_slice(v);
+            let mut tracked = true;
+            for ((blocks, released), sv) in out.iter_mut().zip(svs) {
+                let same = lanes.decay_only(&mut row, sv, cpb, &mut active);
+                for (gi, &act) in active.iter().enumerate() {
+                    let (act, all) = (act as u64, (cpb.min(c - gi * cpb)) as u64);
+                    let (cc, t) = &mut blocks[sb * groups + gi];
+                    cc.neuron_updates_active += act;
+                    cc.neuron_updates_inactive += all - act;
+                    *t += act * lat.active + (all - act) * lat.inactive;
+                }
+                if tracked && same {
+                    // Released: untracked from the next step on, its
+                    // voltages (those of this step) no longer read.
+                    tracked = false;
+                    *released += 1;
+                    part.tracked[l] = false;
+                    v.copy_from_slice(&row);
+                }
+            }
+            if tracked {
+                v.copy_from_slice(&row);
+            }
+        }
+        for ((blocks, _), sh) in out.iter_mut().zip(shs) {
+            for (sb, &k) in untracked.iter().enumerate().filter(|x| *x.1 > 0) {
+                for (gi, &(act, inact, _, t)) in sh.group.iter().enumerate() {
+                    let (cc, bt) = &mut blocks[sb * groups + gi];
+                    cc.neuron_updates_active += k * act;
+                    cc.neuron_updates_inactive += k * inact;
+                    *bt += k * t;
+                }
+            }
+        }
+        out
+    }
+}
+
 impl ChipState for EventState {
     fn new(ctx: &Ctx<'_>) -> Self {
         EventState {
             pops: (0..ctx.g.pops.len()).map(|_| None).collect(),
             pool: ctx.prepared.take_spare(),
+            tails: (0..ctx.g.pops.len()).map(|_| None).collect(),
         }
     }
 
     fn release(&mut self, ctx: &Ctx<'_>, p: usize) {
+        self.tails[p] = None;
         if let Some(mut ps) = self.pops[p].take() {
             debug_assert_eq!(ctx.roles[p], Role::Chip);
             ps.reset();
@@ -375,7 +560,15 @@ impl ChipState for EventState {
     }
 
     fn update(&mut self, ctx: &Ctx<'_>, p: usize, at: &StepAt<'_>) -> Update {
+        if let Some(t) = self.tails[p].as_mut() {
+            return t.next(ctx.map, at.base_ps);
+        }
         let ps = self.pop(ctx, p);
+        if let Some(mut t) = at.tail.and_then(|n| quiet_tail(ctx, p, ps, n)) {
+            let up = t.next(ctx.map, at.base_ps);
+            self.tails[p] = Some(t);
+            return up;
+        }
         update_pop(ctx, p, ps, at.window, at.base_ps, at.prev)
     }
 

@@ -272,6 +272,9 @@ pub struct SimResult {
     /// Times a tracked site went back to its channels' shared trajectories
     /// (`fixed_pop`; always 0 in the per-neuron reference). Changes no count.
     pub released_sites: u64,
+    /// Population steps worked out at once in a quiet tail (`fixed_pop`'s
+    /// `Tail`; 0 in the reference and step by step). Changes no count.
+    pub quiet_tail_steps: u64,
     pub float_steps: usize,
 }
 
@@ -504,6 +507,8 @@ pub(super) struct Update {
     pub wraps: u64,
     pub sats: u64,
     pub released: u64,
+    /// Worked out ahead, in a population's quiet tail.
+    pub from_tail: bool,
 }
 
 impl Update {
@@ -527,6 +532,7 @@ impl Update {
             wraps: soma.wraps,
             sats: soma.sats,
             released: soma.released,
+            from_tail: false,
         }
     }
 
@@ -545,6 +551,7 @@ impl Update {
             out.wraps += r.wraps;
             out.sats += r.sats;
             out.released += r.released;
+            out.from_tail |= r.from_tail;
         }
         out
     }
@@ -565,6 +572,12 @@ pub(super) struct StepAt<'a> {
     pub base_ps: &'a [u64],
     /// The spikes of the previous step (delivered into this step's input).
     pub prev: Prev<'a>,
+    /// `Some(n)` when neither input nor bias can reach the population in
+    /// any of the run's last `n` steps, this one included (known layer by
+    /// layer, where every source has run through every step first), and
+    /// no step's potentials are recorded: a state may then work those
+    /// steps out at once (`fixed_pop`'s quiet tail).
+    pub tail: Option<usize>,
 }
 
 /// Every population's spikes of the step before the one being updated.
@@ -892,7 +905,7 @@ fn drive<S: ChipState>(inputs: &Inputs<'_>, opts: SimOptions) -> Result<SimResul
     // `[pop][chip step]`: the spikes emitted, held until read no more.
     let mut lists: Vec<Vec<Option<Emitted>>> = vec![vec![None; chip_steps]; np];
     let mut steps: Vec<Option<StepCounts>> = vec![None; chip_steps];
-    let (mut wraps, mut sats, mut released) = (0u64, 0u64, 0u64);
+    let (mut wraps, mut sats, mut released, mut tail_steps) = (0u64, 0u64, 0u64, 0u64);
     for (i, &act) in acts.iter().enumerate() {
         match act {
             Act::Update { p, tau } if roles[p] == Role::Source => {
@@ -912,6 +925,19 @@ fn drive<S: ChipState>(inputs: &Inputs<'_>, opts: SimOptions) -> Result<SimResul
             Act::Update { p, tau } => {
                 // The bias is on only in the layer's window of float steps.
                 let window = tau >= depth[p] && tau < depth[p] + float_steps;
+                // Layer by layer, the lists that will feed this and every
+                // later step of `p` exist: the deliveries into this step
+                // were made, and those of this step's spikes on are to come.
+                let quiet_rest = layers
+                    && rec_v.is_none()
+                    && tau >= depth[p] + float_steps
+                    && g.pops[p].incoming.iter().all(|&j| {
+                        let q = g.projs[j].src.index();
+                        !matches!(roles[q], Role::Source | Role::Chip)
+                            || lists[q][tau..]
+                                .iter()
+                                .all(|l| l.as_ref().is_some_and(|(sp, _)| sp.packed.is_empty()))
+                    });
                 let at = StepAt {
                     window,
                     base_ps: &soma_ps[tau],
@@ -919,6 +945,7 @@ fn drive<S: ChipState>(inputs: &Inputs<'_>, opts: SimOptions) -> Result<SimResul
                         lists: &lists,
                         tau: tau.checked_sub(1),
                     },
+                    tail: quiet_rest.then_some(chip_steps - tau),
                 };
                 let up = state.update(&ctx, p, &at);
                 for (core, cnt, t) in up.cores {
@@ -932,6 +959,7 @@ fn drive<S: ChipState>(inputs: &Inputs<'_>, opts: SimOptions) -> Result<SimResul
                 wraps += up.wraps;
                 sats += up.sats;
                 released += up.released;
+                tail_steps += u64::from(up.from_tail);
                 if let Some(r) = rec_v.as_mut() {
                     r[p][tau] = state.voltages(&ctx, p);
                 }
@@ -997,6 +1025,7 @@ fn drive<S: ChipState>(inputs: &Inputs<'_>, opts: SimOptions) -> Result<SimResul
         current_wraps: wraps,
         voltage_saturations: sats,
         released_sites: released,
+        quiet_tail_steps: tail_steps,
         float_steps,
     })
 }

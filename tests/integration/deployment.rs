@@ -802,6 +802,74 @@ mod exact {
         }
     }
 
+    /// Layer by layer and without recorded potentials, a population's last
+    /// steps without input or bias are worked out at once (its quiet tail):
+    /// every spike, per-core count, release and head equals the run step
+    /// by step, at 1, 2 and 3 threads, with more chip steps than the
+    /// network's depth needs (longer tails), and with the messages and
+    /// detailed latency (whose emission times start from the soma time
+    /// that a tail leaves on a shared core).
+    #[test]
+    fn a_quiet_tail_worked_out_at_once_equals_the_run_step_by_step() {
+        let micro = MicroChip::new();
+        let run_sim = |o: SimOptions| micro.run(o);
+        for (threads, chip_steps, timed) in [
+            (1, None, false),
+            (3, None, false),
+            (2, Some(12), false),
+            (2, None, true),
+            (1, Some(12), true),
+        ] {
+            let label = format!("{threads} threads, {chip_steps:?}, detailed {timed}");
+            let steps = SimOptions {
+                schedule: sim::Schedule::Steps,
+                ..sim_opts(threads, false, chip_steps)
+            };
+            let tail = SimOptions {
+                record_potentials: false,
+                record_messages: timed,
+                detailed_latency: timed,
+                schedule: sim::Schedule::Layers,
+                ..steps
+            };
+            let (want, got) = (
+                run_sim(steps).expect("steps"),
+                run_sim(tail).expect("layers"),
+            );
+            assert_eq!(want.quiet_tail_steps, 0, "{label}");
+            assert!(
+                got.quiet_tail_steps >= 3,
+                "{label}: {}",
+                got.quiet_tail_steps
+            );
+            assert!(got.released_sites > 0, "{label}: releases");
+            assert_eq!(got.spikes, want.spikes, "{label}: spikes");
+            assert_eq!(got.spike_sets, want.spike_sets, "{label}: spike sets");
+            for (t, (a, b)) in got.steps.iter().zip(&want.steps).enumerate() {
+                assert_eq!(a.per_core, b.per_core, "{label}, step {t}: per-core counts");
+                assert_eq!(a.total, b.total, "{label}, step {t}");
+                if timed {
+                    let (mut ma, mut mb) = (a.messages.clone(), b.messages.clone());
+                    ma.sort();
+                    mb.sort();
+                    assert_eq!(ma, mb, "{label}, step {t}: messages");
+                    assert_eq!(a.detailed, b.detailed, "{label}, step {t}: latency");
+                }
+            }
+            let figures = |r: &sim::SimResult| {
+                (
+                    r.current_wraps,
+                    r.voltage_saturations,
+                    r.host_acs,
+                    r.released_sites,
+                    r.steps.len(),
+                )
+            };
+            assert_eq!(figures(&got), figures(&want), "{label}: figures");
+            assert_eq!(got.head, want.head, "{label}: head");
+        }
+    }
+
     #[test]
     fn event_driven_run_equals_the_per_neuron_reference() {
         let micro = MicroChip::new();
