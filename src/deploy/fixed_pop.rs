@@ -20,6 +20,13 @@
 //!   quiet site's update is a decay of v alone (`Lanes::decay_only`, for a
 //!   non-negative threshold): no lane can spike, wrap or saturate, so u and
 //!   the input current are neither read nor written;
+//! * a population's *quiet tail*: from the first step in which the driver
+//!   knows that no input and no bias can reach it any more
+//!   (`StepAt::tail`, layer by layer) and every tracked site is quiet,
+//!   every remaining step is worked out at once (`Tail`), each tracked
+//!   site's voltages decayed through all of them in a buffer; a site
+//!   released on the way is counted by its own lanes, which stay equal to
+//!   the shared trajectories, so the counts are the step-by-step ones;
 //! * the untracked neurons of a core are counted by arithmetic: per site,
 //!   the shared trajectory's outcome of each of the core's channels (updated
 //!   or not, spike or not). When a shared trajectory fires, every untracked
