@@ -54,7 +54,7 @@ use super::mapping::{Mapping, PopMap};
 use super::quant::{QuantProj, Quantized};
 use super::sim::{
     aligned_bounds, parts_for, ChipState, Counts, Ctx, Delivered, Emitted, Prev, Role, Soma,
-    StepAt, Update,
+    SomaPs, StepAt, Update,
 };
 use crate::engine::pack;
 use crate::graph::SynapticGraph;
@@ -355,6 +355,19 @@ struct SharedStep {
     saturated: Vec<bool>,
 }
 
+/// Adds one quiet site's decay (`Lanes::decay_only`: `active[gi]` updated
+/// lanes in channel group `gi` of `cpb` of the `c` channels, the rest
+/// inactive, none spiking) to its site block's groups `blocks`.
+#[inline(always)]
+fn add_quiet(blocks: &mut [(Counts, u64)], active: &[u32], cpb: usize, c: usize, lat: SomaPs) {
+    for (gi, ((cc, t), &act)) in blocks.iter_mut().zip(active).enumerate() {
+        let (act, all) = (act as u64, (cpb.min(c - gi * cpb)) as u64);
+        cc.neuron_updates_active += act;
+        cc.neuron_updates_inactive += all - act;
+        *t += act * lat.active + (all - act) * lat.inactive;
+    }
+}
+
 /// The rest of a population's run, worked out at once in the first step
 /// from which neither input nor bias can reach it (`StepAt::tail`) and in
 /// which every tracked site is quiet: every remaining step of every
@@ -463,7 +476,7 @@ fn quiet_tail(ctx: &Ctx<'_>, p: usize, ps: &mut PopState, n: usize) -> Option<Ta
 struct TailPart<'a, 'b> {
     m: &'a PopMap,
     c: usize,
-    lat: super::sim::SomaPs,
+    lat: SomaPs,
     lanes: Lanes,
     shs: &'a [SharedStep],
     svs: &'a [Vec<i32>],
@@ -502,13 +515,13 @@ impl super::simd::Kernel for TailPart<'_, '_> {
             let mut tracked = true;
             for ((blocks, released), sv) in out.iter_mut().zip(svs) {
                 let same = lanes.decay_only(&mut row, sv, cpb, &mut active);
-                for (gi, &act) in active.iter().enumerate() {
-                    let (act, all) = (act as u64, (cpb.min(c - gi * cpb)) as u64);
-                    let (cc, t) = &mut blocks[sb * groups + gi];
-                    cc.neuron_updates_active += act;
-                    cc.neuron_updates_inactive += all - act;
-                    *t += act * lat.active + (all - act) * lat.inactive;
-                }
+                add_quiet(
+                    &mut blocks[sb * groups..(sb + 1) * groups],
+                    &active,
+                    cpb,
+                    c,
+                    lat,
+                );
                 if tracked && same {
                     // Released: untracked from the next step on, its
                     // voltages (those of this step) no longer read.
@@ -838,13 +851,7 @@ fn update_part(x: UpdatePart<'_, '_>) -> Update {
                 tr[l] = false;
                 soma.released += 1;
             }
-            for (gi, &act) in active.iter().enumerate() {
-                let (act, all) = (act as u64, (cpb.min(c - gi * cpb)) as u64);
-                let (cc, t) = &mut blocks[bb + gi];
-                cc.neuron_updates_active += act;
-                cc.neuron_updates_inactive += all - act;
-                *t += act * lat.active + (all - act) * lat.inactive;
-            }
+            add_quiet(&mut blocks[bb..bb + groups], &active, cpb, c, lat);
             continue;
         }
         match x.lanes {

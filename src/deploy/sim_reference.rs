@@ -9,6 +9,7 @@
 //! mapped neurons times the steps), so it serves small networks in tests.
 
 use super::lif_fixed::State;
+use super::quant::QuantProj;
 use super::sim::{
     aligned_bounds, merge_cores, ChipState, Counts, Ctx, Delivered, Emitted, Message, Role, Soma,
     StepAt, Update,
@@ -131,7 +132,6 @@ fn deliver(
     let p = pr.src.index();
     let dm = map.pops[pr.dst.index()].as_ref().expect("mapped");
     let qw = ctx.q.projs[j].as_ref().expect("quantised");
-    let w: Vec<i32> = qw.weights().collect();
     let c_out = pr.c_out;
     let ncores = map.cores.len();
     let bounds = aligned_bounds(pr.dst_grid.sites(), dm.sites_per_block, ctx.threads);
@@ -171,13 +171,14 @@ fn deliver(
                             }
                             let kk = pr.k_index(kz, ky, kx);
                             let r = kk * pr.c_in + ci;
-                            let row = &w[r * c_out..(r + 1) * c_out];
+                            let row = &qw.mantissa[r * c_out..(r + 1) * c_out];
                             let base = (o - lo) * c_out;
-                            for ((av, fv), &wv) in a[base..base + c_out]
+                            for ((av, fv), &m) in a[base..base + c_out]
                                 .iter_mut()
                                 .zip(&mut f[base..base + c_out])
                                 .zip(row)
                             {
+                                let wv = QuantProj::current(m, qw.shift);
                                 *av = av.wrapping_add(wv);
                                 *fv |= wv != 0;
                             }
