@@ -222,6 +222,38 @@ mod tests {
         }
     }
 
+    /// Lists in any order and with repeats give the set of their distinct
+    /// spikes, each counted once: a bit set twice is one spike.
+    #[test]
+    fn repeats_and_any_order_count_each_spike_once() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        for (c, sites) in [(3usize, 50usize), (64, 9), (5, 300)] {
+            let n = c * sites;
+            for _ in 0..30 {
+                let len = rng.gen_range(0..3 * n);
+                let list: Vec<u64> = (0..len)
+                    .map(|_| pack(rng.gen_range(0..sites), rng.gen_range(0..c)))
+                    .collect();
+                let mut want = list.clone();
+                want.sort_unstable();
+                want.dedup();
+                let set = SpikeSet::from_packed(&list, c, n);
+                assert_eq!(set.len(), want.len() as u64);
+                assert_eq!(set.to_packed(), want);
+                // The same spikes one site entry each, in the list's order.
+                let one_each: Vec<(usize, [u32; 1])> = list
+                    .iter()
+                    .map(|&k| (unpack(k).0, [unpack(k).1 as u32]))
+                    .collect();
+                let entries = one_each.iter().map(|(s, ch)| (*s, &ch[..]));
+                let by_sites = SpikeSet::from_sites(c, n, list.len(), entries);
+                assert_eq!(by_sites.len(), want.len() as u64);
+                assert_eq!(by_sites, set);
+            }
+        }
+    }
+
     #[test]
     #[should_panic(expected = "outside the population")]
     fn a_spike_outside_the_population_is_refused() {
