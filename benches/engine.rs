@@ -9,6 +9,15 @@
 //!   sites with a quarter of their presynaptic channels spiking, one call
 //!   per site (as the push delivery makes them).
 //!
+//! * `deploy/wide/T3-bti0.9/*`: on the same wide frame at T = 3 and r =
+//!   0.9, `float` is the float event engine as `deploy` runs it (spike sets
+//!   recorded for the fidelity), `frame` the whole deployment of the frame
+//!   on Loihi 2 as the `deploy` command runs it (quantisation, mapping and
+//!   the fixed-point chip run beside the float run, then the figures:
+//!   `deploy::frame::deploy_frame`). Their ratio is the issue's "deploy at
+//!   most 2x the float engine" without the process start and the
+//!   checkpoint read, which both commands share.
+//!
 //! Each bench's throughput is its synaptic events (ACs, counted by one run
 //! before timing), so criterion prints synaptic events per second; the
 //! share of the compute limit (ACs / (threads x f32 adds per cycle x clock),
@@ -176,5 +185,40 @@ fn bench(c: &mut Criterion) {
     g.finish();
 }
 
-criterion_group!(benches, kernels, bench);
+/// The deployment of one wide frame beside the float run it is compared with.
+fn deploy(c: &mut Criterion) {
+    use spikingrtnh::deploy::frame::{deploy_frame, float_run, DeployConfig};
+    use spikingrtnh::deploy::hw::Hardware;
+    use spikingrtnh::deploy::timing::TimingModel;
+    let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let (wide, pts) = plan(
+        include_str!("../models/spikingrtnh-wide.toml"),
+        "wide",
+        0.03,
+    );
+    let hw = Hardware::from_str_at(
+        include_str!("../models/hw/loihi2.toml"),
+        std::path::Path::new("models/hw/loihi2.toml"),
+    )
+    .expect("hardware file parses");
+    let inputs =
+        input::step_inputs(&wide.topology.geometry, &pts, 3, Some(0.9), "bench").expect("inputs");
+    let g = &wide.graph;
+    let mut grp = c.benchmark_group("deploy/wide/T3-bti0.9");
+    grp.sample_size(10)
+        .measurement_time(Duration::from_secs(40))
+        .warm_up_time(Duration::from_secs(1));
+    grp.bench_function("float", |b| {
+        b.iter(|| float_run(g, &inputs, threads).expect("float run"))
+    });
+    grp.bench_function("frame", |b| {
+        b.iter(|| {
+            let cfg = DeployConfig::new(hw.clone(), TimingModel::Simple, threads);
+            deploy_frame(g, cfg, &inputs, threads).expect("deployment")
+        })
+    });
+    grp.finish();
+}
+
+criterion_group!(benches, kernels, bench, deploy);
 criterion_main!(benches);

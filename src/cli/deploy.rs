@@ -7,7 +7,7 @@ use std::time::Instant;
 use anyhow::{bail, Context};
 
 use spikingrtnh::data::points::read_points;
-use spikingrtnh::deploy::frame::{float_run, DeployConfig, Deployment};
+use spikingrtnh::deploy::frame::{deploy_frame, DeployConfig, Deployment};
 use spikingrtnh::deploy::hw::Hardware;
 use spikingrtnh::deploy::placement::Placement;
 use spikingrtnh::deploy::quant::ScaleRule;
@@ -185,34 +185,14 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         },
     };
     let inputs = plan.inputs(&points, &opts, &a.files.points.display().to_string())?;
-    // The float run does not depend on the deployment: it runs beside the
-    // quantisation and mapping, and then beside the chip run, which needs
-    // only the host sources' spikes (`Deployment::source_spikes`), so that
-    // neither leaves a core idle in its serial parts. The deployment's
-    // error, if any, still comes first.
-    let g = &plan.graph;
-    let (dep, float, chip) = std::thread::scope(|s| {
-        let float = s.spawn(|| float_run(g, &inputs, threads));
-        let dep = Deployment::new(g, cfg).map(|d| (d, t0.elapsed().as_secs_f64()));
-        let chip = dep.as_ref().ok().map(|(d, _)| {
-            // The chip run's state, allocated with its pages written while
-            // the float run still runs (else the chip run faults them in).
-            d.warm(g);
-            d.source_spikes(g, &inputs, threads)
-                .and_then(|src| d.chip_run(g, inputs.len(), &src))
-        });
-        let float = float.join().expect("the float run panicked");
-        (dep, float, chip)
-    });
-    let (dep, t_map) = dep.with_context(|| {
-        format!(
-            "deploying {} on {}",
-            a.files.model.display(),
-            a.hw.display()
-        )
-    })?;
-    let chip = chip.expect("a deployment")?;
-    let run = dep.finish(g, &inputs, float?, chip)?;
+    let (dep, t_map, run) =
+        deploy_frame(&plan.graph, cfg, &inputs, threads).with_context(|| {
+            format!(
+                "deploying {} on {}",
+                a.files.model.display(),
+                a.hw.display()
+            )
+        })?;
     let t_run = t0.elapsed().as_secs_f64();
     let decoder = plan.decoder()?;
     let thr = decoder.spec().eval_score_threshold;

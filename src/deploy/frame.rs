@@ -202,6 +202,41 @@ pub fn float_run(g: &SynapticGraph, inputs: &[VoxelFrame], threads: usize) -> Re
     )
 }
 
+/// One frame deployed as `spikingrtnh deploy` runs it: the deployment of
+/// `g` under `cfg`, its chip run of `inputs` and the float run they are
+/// compared with, and the seconds from the call until the mapping was done.
+///
+/// The float run does not depend on the deployment, so it runs on its own
+/// thread beside the quantisation and mapping, and then beside the chip
+/// run, which needs only the host sources' spikes (`source_spikes`):
+/// neither leaves a core idle in its serial parts. The deployment's error,
+/// if any, comes first, then the chip run's, then the float run's.
+pub fn deploy_frame(
+    g: &SynapticGraph,
+    cfg: DeployConfig,
+    inputs: &[VoxelFrame],
+    threads: usize,
+) -> Result<(Deployment, f64, FrameRun)> {
+    let t0 = std::time::Instant::now();
+    let (dep, float, chip) = std::thread::scope(|s| {
+        let float = s.spawn(|| float_run(g, inputs, threads));
+        let dep = Deployment::new(g, cfg).map(|d| (d, t0.elapsed().as_secs_f64()));
+        let chip = dep.as_ref().ok().map(|(d, _)| {
+            // The chip run's state, allocated with its pages written while
+            // the float run still runs (else the chip run faults them in).
+            d.warm(g);
+            d.source_spikes(g, inputs, threads)
+                .and_then(|src| d.chip_run(g, inputs.len(), &src))
+        });
+        let float = float.join().expect("the float run panicked");
+        (dep, float, chip)
+    });
+    let (dep, t_map) = dep?;
+    let chip = chip.expect("a deployment")?;
+    let run = dep.finish(g, inputs, float?, chip)?;
+    Ok((dep, t_map, run))
+}
+
 impl Deployment {
     /// Roles, quantisation and mapping of `g`.
     pub fn new(g: &SynapticGraph, cfg: DeployConfig) -> Result<Self> {
