@@ -16,7 +16,9 @@
 //!   the fixed-point chip run beside the float run, then the figures:
 //!   `deploy::frame::deploy_frame`). Their ratio is the issue's "deploy at
 //!   most 2x the float engine" without the process start and the
-//!   checkpoint read, which both commands share.
+//!   checkpoint read, which both commands share. `setup` (quantisation,
+//!   mapping, placement) and `chip` (the chip run alone, driven by the
+//!   sources' spikes) time the frame's chip side in parts.
 //!
 //! Each bench's throughput is its synaptic events (ACs, counted by one run
 //! before timing), so criterion prints synaptic events per second; the
@@ -187,7 +189,7 @@ fn bench(c: &mut Criterion) {
 
 /// The deployment of one wide frame beside the float run it is compared with.
 fn deploy(c: &mut Criterion) {
-    use spikingrtnh::deploy::frame::{deploy_frame, float_run, DeployConfig};
+    use spikingrtnh::deploy::frame::{deploy_frame, float_run, DeployConfig, Deployment};
     use spikingrtnh::deploy::hw::Hardware;
     use spikingrtnh::deploy::timing::TimingModel;
     let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
@@ -211,11 +213,21 @@ fn deploy(c: &mut Criterion) {
     grp.bench_function("float", |b| {
         b.iter(|| float_run(g, &inputs, threads).expect("float run"))
     });
+    let cfg = || DeployConfig::new(hw.clone(), TimingModel::Simple, threads);
     grp.bench_function("frame", |b| {
-        b.iter(|| {
-            let cfg = DeployConfig::new(hw.clone(), TimingModel::Simple, threads);
-            deploy_frame(g, cfg, &inputs, threads).expect("deployment")
-        })
+        b.iter(|| deploy_frame(g, cfg(), &inputs, threads).expect("deployment"))
+    });
+    // The frame's two chip-side parts alone, for comparing changes to them
+    // without the float run's noise: the setup, and the chip run driven by
+    // the sources' spikes (its state warmed and pooled, as `deploy` has it).
+    grp.bench_function("setup", |b| {
+        b.iter(|| Deployment::new(g, cfg()).expect("deployment"))
+    });
+    let dep = Deployment::new(g, cfg()).expect("deployment");
+    dep.warm(g);
+    let src = dep.source_spikes(g, &inputs, threads).expect("sources");
+    grp.bench_function("chip", |b| {
+        b.iter(|| dep.chip_run(g, inputs.len(), &src).expect("chip run"))
     });
     grp.finish();
 }
