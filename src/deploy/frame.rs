@@ -228,7 +228,10 @@ pub fn deploy_frame(
             d.source_spikes(g, inputs, threads)
                 .and_then(|src| d.chip_run(g, inputs.len(), &src))
         });
-        let float = float.join().expect("the float run panicked");
+        // A panic of the float run (a bug, never user data) goes on as itself.
+        let float = float
+            .join()
+            .unwrap_or_else(|e| std::panic::resume_unwind(e));
         (dep, float, chip)
     });
     let (dep, t_map) = dep?;

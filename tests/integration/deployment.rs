@@ -526,6 +526,18 @@ mod exact {
             serde_json::to_string(&got.totals).unwrap(),
             serde_json::to_string(&want.totals).unwrap()
         );
+        // As the command runs it (`deploy_frame`: the float run on its own
+        // thread beside the setup and the chip run), the same report.
+        let (_, _, framed) =
+            spikingrtnh::deploy::frame::deploy_frame(&g, varied_micro().2, &inputs, 2)
+                .expect("deploy_frame");
+        assert_eq!(framed.sim.spike_sets, want.sim.spike_sets);
+        assert_eq!(framed.sim.head, want.sim.head);
+        assert_eq!(framed.float.head, float.head);
+        assert_eq!(
+            serde_json::to_string(&framed.totals).unwrap(),
+            serde_json::to_string(&want.totals).unwrap()
+        );
         // One source spike fewer: other spikes drove the chip.
         let mut other = sources.clone();
         let step = other[0]
