@@ -368,6 +368,18 @@ fn add_quiet(blocks: &mut [(Counts, u64)], active: &[u32], cpb: usize, c: usize,
     }
 }
 
+/// Adds `n` untracked sites' shared outcome without spikes (`group`: per
+/// channel group, its updated and not updated lanes, spikes and soma ps;
+/// `SharedStep::group`) to their site block's groups `blocks`.
+#[inline(always)]
+fn add_untracked(blocks: &mut [(Counts, u64)], group: &[(u64, u64, u64, u64)], n: u64) {
+    for ((cc, bt), &(act, inact, _, t)) in blocks.iter_mut().zip(group) {
+        cc.neuron_updates_active += n * act;
+        cc.neuron_updates_inactive += n * inact;
+        *bt += n * t;
+    }
+}
+
 /// The rest of a population's run, worked out at once in the first step
 /// from which neither input nor bias can reach it (`StepAt::tail`) and in
 /// which every tracked site is quiet: every remaining step of every
@@ -537,12 +549,7 @@ impl super::simd::Kernel for TailPart<'_, '_> {
         }
         for ((blocks, _), sh) in out.iter_mut().zip(shs) {
             for (sb, &k) in untracked.iter().enumerate().filter(|x| *x.1 > 0) {
-                for (gi, &(act, inact, _, t)) in sh.group.iter().enumerate() {
-                    let (cc, bt) = &mut blocks[sb * groups + gi];
-                    cc.neuron_updates_active += k * act;
-                    cc.neuron_updates_inactive += k * inact;
-                    *bt += k * t;
-                }
+                add_untracked(&mut blocks[sb * groups..(sb + 1) * groups], &sh.group, k);
             }
         }
         out
@@ -792,13 +799,8 @@ fn update_part(x: UpdatePart<'_, '_>) -> Update {
     // count), before the next tracked site of the block reads the block's
     // time for its emission times, and at the block's end.
     let shared_fires = sh.group.iter().any(|g| g.2 > 0);
-    let add_untracked = |blocks: &mut [(Counts, u64)], (bb, n): (usize, u64)| {
-        for (gi, &(act, inact, _, t)) in sh.group.iter().enumerate() {
-            let (cc, bt) = &mut blocks[bb + gi];
-            cc.neuron_updates_active += n * act;
-            cc.neuron_updates_inactive += n * inact;
-            *bt += n * t;
-        }
+    let add_pending = |blocks: &mut [(Counts, u64)], (bb, n): (usize, u64)| {
+        add_untracked(&mut blocks[bb..bb + groups], &sh.group, n);
     };
     let mut pending = (0usize, 0u64);
     // Emission times only feed the detailed timing's messages.
@@ -815,7 +817,7 @@ fn update_part(x: UpdatePart<'_, '_>) -> Update {
             untracked += 1;
             if !shared_fires {
                 if pending.0 != bb {
-                    add_untracked(&mut blocks, pending);
+                    add_pending(&mut blocks, pending);
                     pending = (bb, 0);
                 }
                 pending.1 += 1;
@@ -840,7 +842,7 @@ fn update_part(x: UpdatePart<'_, '_>) -> Update {
             }
             continue;
         }
-        add_untracked(&mut blocks, std::mem::take(&mut pending));
+        add_pending(&mut blocks, std::mem::take(&mut pending));
         let n = l * c..(l + 1) * c;
         let (xl, v) = (&mut xs[n.clone()], &mut v[n]);
         // A quiet site without input keeps its pending current (zero)
@@ -929,7 +931,7 @@ fn update_part(x: UpdatePart<'_, '_>) -> Update {
             }
         }
     }
-    add_untracked(&mut blocks, pending);
+    add_pending(&mut blocks, pending);
     // Every untracked neuron of a channel had the shared outcome.
     for ch in 0..c {
         soma.wraps += untracked * sh.wrapped[ch] as u64;
