@@ -1,27 +1,36 @@
 //! The accumulation's weight rows added one presynaptic channel at a time
-//! with AVX2 and no VNNI: byte rows sign-extended into i16 lanes
-//! (`vpmovsxbw`) and summed there (`vpaddw`) over a site's spiking
-//! channels, then widened into the i32 currents.
+//! with AVX2 and no VNNI: 32-byte loads of byte rows summed as i16 lanes
+//! (`vpaddw`), beside their odd bytes (`vpsraw` by 8), over a site's
+//! spiking channels, then split into even and odd lanes and widened into
+//! the i32 currents.
 //!
 //! Contract: `Rows8::new` keeps a projection's stored weights as signed
 //! 8-bit mantissas with one shift (as `dot4::Quads` does, from
 //! `fixed_delivery::narrow`'s mantissas), laid out per kernel offset as
-//! `[c_in][c_pad]`, `c_pad` being `c_out` rounded up to 16 (the padding is
-//! zero), and beside them one tally row per channel of `dot4`'s kind (`[1,
+//! `[c_in][c_pad]`, `c_pad` being `c_out` rounded up to 32 (the padding is
+//! zero). Within each 32-byte chunk of a row, byte `2j` holds lane `j`
+//! plus 128 (as an unsigned byte) and byte `2j + 1` lane `16 + j`. Beside
+//! them is one tally row per channel of `dot4`'s kind (`[1,
 //! zeros of group 0, zeros of group 1, ...]`, each entry at most 127,
-//! padded to 16 lanes; `dot4::Tally`). `add` reads the site's spiking
+//! padded to 16 lanes; `dot4::Tally`, summed by sign extension). `add` reads the site's spiking
 //! channels straight from the `SpikeList` (no regrouping), sums their rows
 //! in i16 lanes, and at most every 255 channels widens the sums to i32,
 //! shifts them once and adds them to the currents; the tally rides along
 //! in the same way into the block's i32 tally. Every entry has a magnitude
-//! of at most 128, so 255 of them stay inside [-32640, 32385] and the i16
-//! lanes can neither saturate nor wrap before a flush. Integer addition
+//! of at most 128, so the sums of 255 odd bytes (or tally entries) stay
+//! inside [-32640, 32385], and those of 255 even bytes (0..=255 each) inside
+//! an unsigned i16 lane: no sum is lost before a flush. Integer addition
 //! wraps and is associative, so the currents equal the rows added one by
 //! one (`fixed_delivery`'s i16/i32 path, the fallback and the reference of
 //! the unit test below). `available` says whether the CPU has AVX2;
 //! without it the run takes the fallback.
 //!
-//! Why not two channels per `vpmaddubsw` (the layout this replaced): at the
+//! Why the even and odd bytes: sign-extending 16 bytes (`vpmovsxbw`, the
+//! layout this replaced) took two loads, two extensions and two adds per
+//! 32 lanes, where the chunks take one load, one shift and two adds; the
+//! chip run got 3-4% faster.
+//!
+//! Why not two channels per `vpmaddubsw` (an earlier layout): at the
 //! wide model's spike density only about 1.15 spikes share a channel pair,
 //! so the pairs read nearly a row's bytes per spike, twice these rows'.
 
@@ -30,6 +39,9 @@ use super::dot4::Groups;
 /// Rows summed in i16 lanes before they are widened into i32: each entry
 /// has a magnitude of at most 128, and 255 * 128 = 32640 <= i16::MAX.
 const FLUSH: usize = 255;
+
+/// Output lanes per 32-byte load: 16 in the even bytes, 16 in the odd ones.
+const CHUNK: usize = 32;
 
 /// A projection's weights as byte mantissas, one row per input channel.
 pub(super) struct Rows8 {
@@ -59,8 +71,18 @@ impl Rows8 {
     /// when some mantissa does not fit a signed byte or some row has more
     /// than 127 zero weights in one group.
     pub fn new(m: &[i16], shift: u32, c_in: usize, c_out: usize, gr: Groups) -> Option<Rows8> {
-        let c_pad = c_out.next_multiple_of(16);
-        let (w, t, lanes) = super::dot4::interleave(m, c_in, c_out, c_pad, 1, gr)?;
+        let c_pad = c_out.next_multiple_of(CHUNK);
+        let (plain, t, lanes) = super::dot4::interleave(m, c_in, c_out, c_pad, 1, gr)?;
+        // Within each 32-byte chunk, byte 2j holds lane j offset by 128
+        // (an unsigned byte) and byte 2j + 1 lane 16 + j (signed), so that
+        // an i16 lane of the chunk is `hi * 256 + (lo + 128)`.
+        let mut w = vec![0i8; plain.len()];
+        for (row, out) in plain.chunks_exact(CHUNK).zip(w.chunks_exact_mut(CHUNK)) {
+            for j in 0..16 {
+                out[2 * j] = (row[j] as u8 ^ 0x80) as i8;
+                out[2 * j + 1] = row[16 + j];
+            }
+        }
         Some(Rows8 {
             w,
             t,
@@ -132,15 +154,11 @@ pub(super) unsafe fn add(
         tally.as_mut_ptr(),
     );
 
-    /// Widens the 16 i16 sums `r` of lanes `lo..lo + 16` (of which the
-    /// first `n` exist), shifts them by `sh` and adds them to `a`.
+    /// Shifts the 16 i32 sums `halves` of lanes `lo..lo + 16` (of which
+    /// the first `n` exist) by `sh` and adds them to `a`.
     #[inline]
     #[target_feature(enable = "avx2")]
-    unsafe fn flush(a: *mut i32, lo: usize, n: usize, r: __m256i, sh: __m128i) {
-        let halves = [
-            _mm256_cvtepi16_epi32(_mm256_castsi256_si128(r)),
-            _mm256_cvtepi16_epi32(_mm256_extracti128_si256::<1>(r)),
-        ];
+    unsafe fn flush(a: *mut i32, lo: usize, n: usize, halves: [__m256i; 2], sh: __m128i) {
         for (h, x) in halves.into_iter().enumerate() {
             let x = _mm256_sll_epi32(x, sh);
             let at = lo + 8 * h;
@@ -167,12 +185,32 @@ pub(super) unsafe fn add(
         }
     }
 
-    /// One pass over the channels for the `16 R` lanes from `lo` (of which
-    /// `c - lo` exist when fewer), and, with `TALLY`, the tally's first 16
-    /// lanes in the same pass.
+    /// The 16 i16 lanes of `r` widened to i32, signed or unsigned.
     #[inline]
     #[target_feature(enable = "avx2")]
-    unsafe fn pass<const R: usize, const TALLY: bool>(
+    fn widen<const SIGNED: bool>(r: __m256i) -> [__m256i; 2] {
+        let (l, h) = (_mm256_castsi256_si128(r), _mm256_extracti128_si256::<1>(r));
+        if SIGNED {
+            [_mm256_cvtepi16_epi32(l), _mm256_cvtepi16_epi32(h)]
+        } else {
+            [_mm256_cvtepu16_epi32(l), _mm256_cvtepu16_epi32(h)]
+        }
+    }
+
+    /// One pass over the channels for the `32 Q` lanes from `lo` (of which
+    /// `c - lo` exist when fewer), and, with `TALLY`, the tally's first 16
+    /// lanes in the same pass.
+    ///
+    /// Each 32-byte load is added as 16 i16 lanes to `s` (`hi * 256 + lo +
+    /// 128` per lane) and, shifted right by 8, to `h` (`hi`, the odd
+    /// bytes). After `n <= 255` rows `h` holds the odd bytes' sums, and
+    /// `s - 256 h` (mod 2^16) the even bytes' sums plus `128 n`: at most
+    /// 255 * 255 < 2^16, so it is exact as an unsigned lane. One load, one
+    /// shift and two adds per 32 lanes, where sign-extending 16 bytes at a
+    /// time took two loads, two extensions and two adds.
+    #[inline]
+    #[target_feature(enable = "avx2")]
+    unsafe fn pass<const Q: usize, const TALLY: bool>(
         (a, tp): (*mut i32, *mut i32),
         (w, tk): (*const i8, *const i8),
         (c, cp, lanes): (usize, usize, usize),
@@ -181,16 +219,18 @@ pub(super) unsafe fn add(
         sh: __m128i,
     ) {
         for chunk in chans.chunks(FLUSH) {
-            let mut r = [_mm256_setzero_si256(); R];
+            let mut s = [_mm256_setzero_si256(); Q];
+            let mut h = [_mm256_setzero_si256(); Q];
             let mut t = _mm256_setzero_si256();
             for &g in chunk {
                 // SAFETY (all loads): the bounds asserted in `add`: channel
-                // g's row for lanes lo .. lo + 16 R lies inside the padded
+                // g's row for lanes lo .. lo + 32 Q lies inside the padded
                 // weights, its first 16 tally lanes inside the tally rows.
                 let p = unsafe { w.add(g as usize * cp + lo) };
-                for (j, r) in r.iter_mut().enumerate() {
-                    let x = _mm256_cvtepi8_epi16(unsafe { _mm_loadu_si128(p.add(16 * j).cast()) });
-                    *r = _mm256_add_epi16(*r, x);
+                for j in 0..Q {
+                    let x = unsafe { _mm256_loadu_si256(p.add(CHUNK * j).cast()) };
+                    s[j] = _mm256_add_epi16(s[j], x);
+                    h[j] = _mm256_add_epi16(h[j], _mm256_srai_epi16::<8>(x));
                 }
                 if TALLY {
                     let x = _mm256_cvtepi8_epi16(unsafe {
@@ -199,16 +239,24 @@ pub(super) unsafe fn add(
                     t = _mm256_add_epi16(t, x);
                 }
             }
-            for (j, &r) in r.iter().enumerate() {
-                let at = lo + 16 * j;
+            let bias = _mm256_set1_epi32(128 * chunk.len() as i32);
+            for j in 0..Q {
+                let at = lo + CHUNK * j;
                 if at < c {
+                    let even = _mm256_sub_epi16(s[j], _mm256_slli_epi16::<8>(h[j]));
+                    let [e0, e1] = widen::<false>(even);
+                    let even = [_mm256_sub_epi32(e0, bias), _mm256_sub_epi32(e1, bias)];
                     // SAFETY: lanes at .. min(at + 16, c) lie inside acc.
-                    unsafe { flush(a, at, (c - at).min(16), r, sh) };
+                    unsafe { flush(a, at, (c - at).min(16), even, sh) };
+                }
+                if at + 16 < c {
+                    // SAFETY: lanes at + 16 .. min(at + 32, c) lie inside acc.
+                    unsafe { flush(a, at + 16, (c - at - 16).min(16), widen::<true>(h[j]), sh) };
                 }
             }
             if TALLY {
                 // SAFETY: the tally has at least 16 lanes (a multiple of 16).
-                unsafe { flush(tp, 0, 16, t, _mm_setzero_si128()) };
+                unsafe { flush(tp, 0, 16, widen::<true>(t), _mm_setzero_si128()) };
             }
         }
     }
@@ -217,18 +265,18 @@ pub(super) unsafe fn add(
     let fused = lanes == 16;
     let mut first = true;
     let mut lo = 0;
-    // Eight registers (128 lanes) per pass over the channels, then four, then one.
+    // Four chunks (128 lanes) per pass over the channels, then two, then one.
     while lo < c {
         let left = cp - lo;
         let ptrs = ((a, tp), (w, tk));
         let dims = (c, cp, lanes);
-        // SAFETY: lo + 16 R <= cp in every branch, and the bounds asserted above.
+        // SAFETY: lo + 32 Q <= cp in every branch, and the bounds asserted above.
         unsafe {
             match (left >= 128, left >= 64, fused && first) {
-                (true, _, true) => pass::<8, true>(ptrs.0, ptrs.1, dims, lo, chans, sh),
-                (true, _, false) => pass::<8, false>(ptrs.0, ptrs.1, dims, lo, chans, sh),
-                (false, true, true) => pass::<4, true>(ptrs.0, ptrs.1, dims, lo, chans, sh),
-                (false, true, false) => pass::<4, false>(ptrs.0, ptrs.1, dims, lo, chans, sh),
+                (true, _, true) => pass::<4, true>(ptrs.0, ptrs.1, dims, lo, chans, sh),
+                (true, _, false) => pass::<4, false>(ptrs.0, ptrs.1, dims, lo, chans, sh),
+                (false, true, true) => pass::<2, true>(ptrs.0, ptrs.1, dims, lo, chans, sh),
+                (false, true, false) => pass::<2, false>(ptrs.0, ptrs.1, dims, lo, chans, sh),
                 (false, false, true) => pass::<1, true>(ptrs.0, ptrs.1, dims, lo, chans, sh),
                 (false, false, false) => pass::<1, false>(ptrs.0, ptrs.1, dims, lo, chans, sh),
             }
@@ -236,7 +284,7 @@ pub(super) unsafe fn add(
         lo += match (left >= 128, left >= 64) {
             (true, _) => 128,
             (false, true) => 64,
-            _ => 16,
+            _ => CHUNK,
         };
         first = false;
     }
@@ -255,7 +303,7 @@ pub(super) unsafe fn add(
                 r = _mm256_add_epi16(r, x);
             }
             // SAFETY: lanes lo .. lo + 16 lie inside tally.
-            unsafe { flush(tp, lo, 16, r, _mm_setzero_si128()) };
+            unsafe { flush(tp, lo, 16, widen::<true>(r), _mm_setzero_si128()) };
         }
     }
 }
@@ -283,8 +331,9 @@ mod tests {
         if !available() {
             return;
         }
-        // The shared cases, every pass width, and more than 255 channels.
-        let cases = [&CASES[..], &[(256, 256, 64), (300, 200, 8)]].concat();
+        // The shared cases, every pass width, more than 255 channels, and
+        // one lane in a chunk's odd half (49 = 32 + 16 + 1).
+        let cases = [&CASES[..], &[(256, 256, 64), (300, 200, 8), (7, 49, 7)]].concat();
         let build = |m: &[i16], c_in, c_out, gr| {
             let p = Rows8::new(m, 7, c_in, c_out, gr).expect("byte mantissas");
             assert_eq!(p.shift, 7);
