@@ -7,23 +7,23 @@
 //! Contract: `Rows8::new` keeps a projection's stored weights as signed
 //! 8-bit mantissas with one shift (as `dot4::Quads` does, from
 //! `fixed_delivery::narrow`'s mantissas), laid out per kernel offset as
-//! `[c_in][c_pad]`, `c_pad` being `c_out` rounded up to 32 (the padding is
-//! zero). Within each 32-byte chunk of a row, byte `2j` holds lane `j`
-//! plus 128 (as an unsigned byte) and byte `2j + 1` lane `16 + j`. Beside
-//! them is one tally row per channel of `dot4`'s kind (`[1,
-//! zeros of group 0, zeros of group 1, ...]`, each entry at most 127,
-//! padded to 16 lanes; `dot4::Tally`, summed by sign extension). `add` reads the site's spiking
-//! channels straight from the `SpikeList` (no regrouping), sums their rows
-//! in i16 lanes, and at most every 255 channels widens the sums to i32,
-//! shifts them once and adds them to the currents; the tally rides along
-//! in the same way into the block's i32 tally. Every entry has a magnitude
-//! of at most 128, so the sums of 255 odd bytes (or tally entries) stay
-//! inside [-32640, 32385], and those of 255 even bytes (0..=255 each) inside
-//! an unsigned i16 lane: no sum is lost before a flush. Integer addition
-//! wraps and is associative, so the currents equal the rows added one by
-//! one (`fixed_delivery`'s i16/i32 path, the fallback and the reference of
-//! the unit test below). `available` says whether the CPU has AVX2;
-//! without it the run takes the fallback.
+//! `[c_in][c_pad]`, `c_pad` being `c_out` rounded up to 32 (the padding
+//! weights are zero). Within each 32-byte chunk of a row, byte `2j` holds
+//! lane `j` plus 128 (as an unsigned byte) and byte `2j + 1` lane `16 + j`.
+//! Beside them is one tally row per channel of `dot4`'s kind (`[1, zeros
+//! of group 0, zeros of group 1, ...]`, each entry at most 127, padded to
+//! 16 lanes; `dot4::Tally`, summed by sign extension). `add` reads the
+//! site's spiking channels straight from the `SpikeList` (no regrouping),
+//! sums their rows in i16 lanes, and at most every 255 channels widens the
+//! sums to i32, shifts them once and adds them to the currents; the tally
+//! rides along in the same way into the block's i32 tally. An odd byte or
+//! tally entry has a magnitude of at most 128, so the sums of 255 stay
+//! inside [-32640, 32385], and those of 255 even bytes (0..=255 each)
+//! inside an unsigned i16 lane: no sum is lost before a flush. Integer
+//! addition wraps and is associative, so the currents equal the rows added
+//! one by one (`fixed_delivery`'s i16/i32 path, the fallback and the
+//! reference of the unit test below). `available` says whether the CPU has
+//! AVX2; without it the run takes the fallback.
 //!
 //! Why the even and odd bytes: sign-extending 16 bytes (`vpmovsxbw`, the
 //! layout this replaced) took two loads, two extensions and two adds per
@@ -36,8 +36,10 @@
 
 use super::dot4::Groups;
 
-/// Rows summed in i16 lanes before they are widened into i32: each entry
-/// has a magnitude of at most 128, and 255 * 128 = 32640 <= i16::MAX.
+/// Rows summed in i16 lanes before they are widened into i32: an odd byte
+/// or tally entry has a magnitude of at most 128, and 255 * 128 = 32640 <=
+/// i16::MAX; an even byte (offset by 128) is at most 255, and 255 * 255 =
+/// 65025 < 2^16 as an unsigned lane.
 const FLUSH: usize = 255;
 
 /// Output lanes per 32-byte load: 16 in the even bytes, 16 in the odd ones.
