@@ -74,12 +74,13 @@ impl Rows8 {
     /// than 127 zero weights in one group.
     pub fn new(m: &[i16], shift: u32, c_in: usize, c_out: usize, gr: Groups) -> Option<Rows8> {
         let c_pad = c_out.next_multiple_of(CHUNK);
-        let (plain, t, lanes) = super::dot4::interleave(m, c_in, c_out, c_pad, 1, gr)?;
+        let (mut w, t, lanes) = super::dot4::interleave(m, c_in, c_out, c_pad, 1, gr)?;
         // Within each 32-byte chunk, byte 2j holds lane j offset by 128
         // (an unsigned byte) and byte 2j + 1 lane 16 + j (signed), so that
-        // an i16 lane of the chunk is `hi * 256 + (lo + 128)`.
-        let mut w = vec![0i8; plain.len()];
-        for (row, out) in plain.chunks_exact(CHUNK).zip(w.chunks_exact_mut(CHUNK)) {
+        // an i16 lane of the chunk is `hi * 256 + (lo + 128)`. In place:
+        // a copy would fault in as many fresh pages again.
+        for out in w.chunks_exact_mut(CHUNK) {
+            let row: [i8; CHUNK] = (*out).try_into().expect("a chunk");
             for j in 0..16 {
                 out[2 * j] = (row[j] as u8 ^ 0x80) as i8;
                 out[2 * j + 1] = row[16 + j];
