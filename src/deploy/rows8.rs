@@ -45,6 +45,14 @@ const FLUSH: usize = 255;
 /// Output lanes per 32-byte load: 16 in the even bytes, 16 in the odd ones.
 const CHUNK: usize = 32;
 
+/// Lanes in each half of a chunk (its even bytes, and its odd bytes).
+const HALF: usize = CHUNK / 2;
+
+/// What an even byte holds above its weight, so that it is unsigned: `new`
+/// stores `m ^ 0x80` (that is `m + 128` as a byte), `add` takes `128` per
+/// row off the even sums.
+const EVEN_OFFSET: i32 = 128;
+
 /// A projection's weights as byte mantissas, one row per input channel.
 pub(super) struct Rows8 {
     /// `[kernel offset][c_in][c_pad]`.
@@ -81,9 +89,9 @@ impl Rows8 {
         // a copy would fault in as many fresh pages again.
         for out in w.chunks_exact_mut(CHUNK) {
             let row: [i8; CHUNK] = (*out).try_into().expect("a chunk");
-            for j in 0..16 {
-                out[2 * j] = (row[j] as u8 ^ 0x80) as i8;
-                out[2 * j + 1] = row[16 + j];
+            for j in 0..HALF {
+                out[2 * j] = (row[j] as u8 ^ EVEN_OFFSET as u8) as i8;
+                out[2 * j + 1] = row[HALF + j];
             }
         }
         Some(Rows8 {
@@ -242,7 +250,7 @@ pub(super) unsafe fn add(
                     t = _mm256_add_epi16(t, x);
                 }
             }
-            let bias = _mm256_set1_epi32(128 * chunk.len() as i32);
+            let bias = _mm256_set1_epi32(EVEN_OFFSET * chunk.len() as i32);
             for j in 0..Q {
                 let at = lo + CHUNK * j;
                 if at < c {
